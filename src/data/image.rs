@@ -1,0 +1,97 @@
+//! Images to network input: pixels → [0, 1] → per-channel ImageNet normalisation, channel order
+//! R, G, B, for both streams (a surface-normal image is treated as an RGB image).
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::{Device, Tensor, TensorData};
+use image::RgbImage;
+use image::imageops::FilterType;
+
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Reads an image file as 8-bit RGB; the error names the file and what is wrong with it.
+pub fn read_rgb(path: &Path) -> Result<RgbImage> {
+    if !path.is_file() {
+        bail!("image {} does not exist", path.display());
+    }
+    let img = image::ImageReader::open(path)
+        .with_context(|| format!("cannot open image {}", path.display()))?
+        .with_guessed_format()
+        .with_context(|| format!("cannot read image {}", path.display()))?
+        .decode()
+        .with_context(|| format!("{} is not a readable image", path.display()))?;
+    Ok(img.to_rgb8())
+}
+
+/// Resizes to `size`×`size` when needed (bilinear), then normalises into a CHW `Vec`.
+pub fn normalised_chw(img: &RgbImage, size: usize) -> Vec<f32> {
+    let s = size as u32;
+    let resized;
+    let img = if img.width() == s && img.height() == s {
+        img
+    } else {
+        resized = image::imageops::resize(img, s, s, FilterType::Triangle);
+        &resized
+    };
+    let plane = size * size;
+    let mut out = vec![0.0f32; 3 * plane];
+    for (i, px) in img.pixels().enumerate() {
+        for c in 0..3 {
+            let v = px.0[c] as f32 / 255.0;
+            out[c * plane + i] = (v - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+        }
+    }
+    out
+}
+
+/// Stacks normalised CHW images into a `[B, 3, S, S]` tensor.
+pub fn batch(images: &[Vec<f32>], size: usize, device: &Device) -> Tensor<4> {
+    let data: Vec<f32> = images.concat();
+    Tensor::from_data(TensorData::new(data, [images.len(), 3, size, size]), device)
+}
+
+/// Reads one image file straight into a `[1, 3, S, S]` input tensor.
+pub fn input_from_file(path: &Path, size: usize, device: &Device) -> Result<Tensor<4>> {
+    let img = read_rgb(path)?;
+    Ok(batch(&[normalised_chw(&img, size)], size, device))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normalisation_is_imagenet_per_channel_in_rgb_order() {
+        let img = RgbImage::from_pixel(32, 32, image::Rgb([255, 0, 128]));
+        let v = normalised_chw(&img, 32);
+        let plane = 32 * 32;
+        assert!((v[0] - (1.0 - 0.485) / 0.229).abs() < 1e-6);
+        assert!((v[plane] - (0.0 - 0.456) / 0.224).abs() < 1e-6);
+        assert!((v[2 * plane] - (128.0 / 255.0 - 0.406) / 0.225).abs() < 1e-6);
+    }
+
+    #[test]
+    fn other_sizes_are_resized() {
+        let img = RgbImage::from_pixel(50, 20, image::Rgb([10, 20, 30]));
+        assert_eq!(normalised_chw(&img, 32).len(), 3 * 32 * 32);
+    }
+
+    #[test]
+    fn unreadable_image_names_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let bad = dir.path().join("broken.png");
+        std::fs::write(&bad, b"\x89PNG\r\n\x1a\nnot really").unwrap();
+        let msg = format!("{:#}", read_rgb(&bad).unwrap_err());
+        assert!(msg.contains("broken.png"), "{msg}");
+        let msg = format!(
+            "{:#}",
+            read_rgb(&dir.path().join("absent.png")).unwrap_err()
+        );
+        assert!(
+            msg.contains("absent.png") && msg.contains("does not exist"),
+            "{msg}"
+        );
+    }
+}

@@ -1,0 +1,3 @@
+//! Data in: image reading and the network's input convention.
+
+pub mod image;

@@ -1,0 +1,122 @@
+//! The native checkpoint: one burnpack file holding the weights, the network config and the
+//! class names, so that a checkpoint is all `predict` needs.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow, bail};
+use burn::store::burn_pack::Reader;
+use burn::store::{ApplyResult, BurnpackStore, ModuleSnapshot};
+use burn::tensor::Device;
+
+use super::{Network, NetworkConfig};
+
+const CONFIG_KEY: &str = "rcfusion.network";
+const CLASSES_KEY: &str = "rcfusion.classes";
+
+/// What travels with the weights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckpointInfo {
+    pub network: NetworkConfig,
+    /// Class names in class-index order.
+    pub classes: Vec<String>,
+}
+
+/// A native checkpoint is a burnpack file (`.bpk`).
+pub fn is_native(path: &Path) -> bool {
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("bpk"))
+}
+
+/// The temporary name a file is written under before it is renamed into place.
+pub fn temporary_name(path: &Path) -> PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(format!(".{}.tmp", std::process::id()));
+    PathBuf::from(name)
+}
+
+/// Writes `network` and `info` to `path` atomically (temporary name, then rename).
+pub fn save(network: &Network, info: &CheckpointInfo, path: &Path) -> Result<()> {
+    if info.classes.len() != info.network.num_classes {
+        bail!(
+            "{} class names for a {}-class network",
+            info.classes.len(),
+            info.network.num_classes
+        );
+    }
+    let mut network_config = info.network.clone();
+    // Weight paths were consumed at init; the checkpoint holds the weights themselves.
+    network_config.model.rgb_weights = None;
+    network_config.model.depth_weights = None;
+    let tmp = temporary_name(path);
+    let mut store = BurnpackStore::from_file(&tmp)
+        .auto_extension(false)
+        .overwrite(true)
+        .metadata(CONFIG_KEY, serde_json::to_string(&network_config)?)
+        .metadata(CLASSES_KEY, serde_json::to_string(&info.classes)?);
+    let written = match network {
+        Network::Fusion(net) => net.save_into(&mut store),
+        Network::Single { net, .. } => net.save_into(&mut store),
+    };
+    written.map_err(|e| anyhow!("cannot write checkpoint {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("cannot move checkpoint into place at {}", path.display()))?;
+    Ok(())
+}
+
+/// Reads the config and class names of a checkpoint without loading its weights.
+pub fn read_info(path: &Path) -> Result<CheckpointInfo> {
+    let reader = Reader::from_file_exact(path).map_err(|e| {
+        anyhow!(
+            "{} is not a readable rcfusion checkpoint: {e}",
+            path.display()
+        )
+    })?;
+    let meta = reader.metadata();
+    let field = |key: &str| {
+        meta.get(key).ok_or_else(|| {
+            anyhow!(
+                "{} is a burnpack file but not an rcfusion checkpoint (no `{key}` entry)",
+                path.display()
+            )
+        })
+    };
+    let network: NetworkConfig = serde_json::from_str(field(CONFIG_KEY)?)
+        .with_context(|| format!("{}: unreadable network config", path.display()))?;
+    let classes: Vec<String> = serde_json::from_str(field(CLASSES_KEY)?)
+        .with_context(|| format!("{}: unreadable class list", path.display()))?;
+    if classes.len() != network.num_classes {
+        bail!(
+            "{}: {} class names for a {}-class network",
+            path.display(),
+            classes.len(),
+            network.num_classes
+        );
+    }
+    Ok(CheckpointInfo { network, classes })
+}
+
+/// Loads a checkpoint: builds the network its config describes and fills every weight.
+pub fn load(path: &Path, device: &Device) -> Result<(Network, CheckpointInfo)> {
+    let info = read_info(path)?;
+    let mut network = info.network.init(device)?;
+    let mut store = BurnpackStore::from_file(path)
+        .auto_extension(false)
+        .allow_partial(true)
+        .validate(false);
+    let result: ApplyResult = match &mut network {
+        Network::Fusion(net) => net.load_from(&mut store),
+        Network::Single { net, .. } => net.load_from(&mut store),
+    }
+    .map_err(|e| anyhow!("cannot read weights from {}: {e}", path.display()))?;
+    let mut problems: Vec<String> = result.errors.iter().map(|e| e.to_string()).collect();
+    problems.extend(result.missing.iter().map(|(p, _)| format!("missing: {p}")));
+    problems.extend(result.unused.iter().map(|p| format!("unexpected: {p}")));
+    if !problems.is_empty() {
+        bail!(
+            "{} does not match the network it describes:\n  {}",
+            path.display(),
+            problems.join("\n  ")
+        );
+    }
+    Ok((network, info))
+}

@@ -1,0 +1,210 @@
+//! `rcfusion predict` and `rcfusion import` as a user runs them.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use common::max_abs_diff;
+
+fn rcfusion(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+        .args(args)
+        .output()
+        .expect("binary runs")
+}
+
+fn stdout_json(out: &Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("one JSON object")
+}
+
+fn write_config(case: &common::Case, path: &Path) {
+    let m = &case.model;
+    let text = format!(
+        "backend = \"flex\"\n[model]\nprojection_dim = {}\nmemory = {}\nimage_size = {}\n\
+         fusion = \"{}\"\nlevels = \"{}\"\nmodality = \"{}\"\n",
+        m.projection_dim,
+        m.memory,
+        m.image_size,
+        toml::Value::try_from(m.fusion).unwrap().as_str().unwrap(),
+        toml::Value::try_from(m.levels).unwrap().as_str().unwrap(),
+        m.modality.name()
+    );
+    std::fs::write(path, text).unwrap();
+}
+
+fn probabilities(v: &serde_json::Value) -> Vec<f32> {
+    v["probabilities"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p.as_f64().unwrap() as f32)
+        .collect()
+}
+
+#[test]
+fn predict_json_gives_pytorch_probabilities_for_imported_weights_and_native_checkpoints() {
+    let case = common::case("gru_all_224");
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("rcfusion.safetensors");
+    let config = dir.path().join("model.toml");
+    let classes = dir.path().join("classes.txt");
+    case.write_safetensors(&weights);
+    write_config(&case, &config);
+    std::fs::write(&classes, case.classes.join("\n")).unwrap();
+    let rgb = case.image(&case.images.rgb[1]);
+    let normals = case.image(&case.images.normals[1]);
+    let (rgb, normals) = (rgb.to_str().unwrap(), normals.to_str().unwrap());
+
+    let imported = stdout_json(&rcfusion(&[
+        "predict",
+        "--checkpoint",
+        weights.to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+        "--classes",
+        classes.to_str().unwrap(),
+        "--rgb",
+        rgb,
+        "--normals",
+        normals,
+        "--top-k",
+        "3",
+        "--json",
+    ]));
+    let expected = &case.expected.probabilities[1];
+    let found = probabilities(&imported);
+    assert!(
+        max_abs_diff(&found, expected) < 1e-4,
+        "{found:?} vs {expected:?}"
+    );
+    let top = imported["top"].as_array().unwrap();
+    assert_eq!(top.len(), 3);
+    let best = (0..expected.len())
+        .max_by(|&a, &b| expected[a].total_cmp(&expected[b]))
+        .unwrap();
+    assert_eq!(top[0]["label"], case.classes[best].as_str());
+
+    // The same weights as a native checkpoint need nothing but the images.
+    let native = dir.path().join("rcfusion.bpk");
+    let out = rcfusion(&[
+        "import",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+        "--classes",
+        classes.to_str().unwrap(),
+        "--out",
+        native.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let from_native = stdout_json(&rcfusion(&[
+        "predict",
+        "--checkpoint",
+        native.to_str().unwrap(),
+        "--rgb",
+        rgb,
+        "--normals",
+        normals,
+        "--json",
+    ]));
+    assert_eq!(probabilities(&from_native), found);
+}
+
+#[test]
+fn predict_without_config_for_a_state_dict_says_what_is_missing() {
+    let case = common::case("gru_all_64");
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("w.safetensors");
+    case.write_safetensors(&weights);
+    let out = rcfusion(&[
+        "predict",
+        "--checkpoint",
+        weights.to_str().unwrap(),
+        "--rgb",
+        "x.png",
+        "--normals",
+        "y.png",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--config"), "{err}");
+}
+
+#[test]
+fn missing_image_is_a_clear_error() {
+    let case = common::case("gru_all_64");
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("w.safetensors");
+    let config = dir.path().join("model.toml");
+    let classes = dir.path().join("classes.txt");
+    case.write_safetensors(&weights);
+    write_config(&case, &config);
+    std::fs::write(&classes, case.classes.join("\n")).unwrap();
+    let out = rcfusion(&[
+        "predict",
+        "--checkpoint",
+        weights.to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+        "--classes",
+        classes.to_str().unwrap(),
+        "--rgb",
+        "/nonexistent/rgb.png",
+        "--normals",
+        "/nonexistent/n.png",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/rgb.png"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn corrupt_or_foreign_checkpoints_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let corrupt = dir.path().join("broken.bpk");
+    std::fs::write(&corrupt, b"definitely not a burnpack").unwrap();
+    let unknown = dir.path().join("weights.onnx");
+    std::fs::write(&unknown, b"x").unwrap();
+    let missing = dir.path().join("absent.bpk");
+    for (path, needle) in [
+        (&corrupt, "broken.bpk"),
+        (&unknown, "unknown weight format"),
+        (&missing, "absent.bpk"),
+    ] {
+        let out = rcfusion(&[
+            "predict",
+            "--checkpoint",
+            path.to_str().unwrap(),
+            "--config",
+            common::fixtures()
+                .join("parity/model_d8_m6.toml")
+                .to_str()
+                .unwrap(),
+            "--classes",
+            common::fixtures()
+                .join("parity/classes.txt")
+                .to_str()
+                .unwrap(),
+            "--rgb",
+            "a.png",
+            "--normals",
+            "b.png",
+        ]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{needle}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}

@@ -1,0 +1,157 @@
+//! Test support: the parity fixtures written by `scripts/make_parity_fixtures.py`, their weight
+//! generator, and PyTorch-named state dicts built from them.
+#![allow(dead_code)] // each test binary uses its own part of this module
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use rcfusion::config::ModelConfig;
+use serde::Deserialize;
+
+pub fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+#[derive(Deserialize)]
+pub struct Parity {
+    pub cases: Vec<Case>,
+}
+
+#[derive(Deserialize)]
+pub struct Case {
+    pub name: String,
+    pub model: ModelConfig,
+    pub classes: Vec<String>,
+    pub images: Images,
+    pub weights: Weights,
+    pub expected: Expected,
+}
+
+#[derive(Deserialize)]
+pub struct Images {
+    pub rgb: Vec<String>,
+    pub normals: Vec<String>,
+}
+
+#[derive(Deserialize)]
+pub struct Weights {
+    pub seed: u64,
+    pub tensors: Vec<TensorSpec>,
+}
+
+#[derive(Deserialize, Clone)]
+pub struct TensorSpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub offset: f64,
+    pub scale: f64,
+}
+
+#[derive(Deserialize)]
+pub struct Expected {
+    pub rgb_levels: Option<Vec<Vec<Vec<f64>>>>,
+    pub depth_levels: Option<Vec<Vec<Vec<f64>>>>,
+    pub states: Option<Vec<Vec<Vec<f64>>>>,
+    pub logits: Vec<Vec<f64>>,
+    pub probabilities: Vec<Vec<f64>>,
+}
+
+pub fn parity() -> Parity {
+    let path = fixtures().join("parity/parity.json");
+    let text = std::fs::read_to_string(&path).expect("parity fixture present");
+    serde_json::from_str(&text).expect("parity fixture parses")
+}
+
+pub fn case(name: &str) -> Case {
+    parity()
+        .cases
+        .into_iter()
+        .find(|c| c.name == name)
+        .unwrap_or_else(|| panic!("no parity case {name}"))
+}
+
+impl Case {
+    pub fn image(&self, rel: &str) -> PathBuf {
+        fixtures().join("parity").join(rel)
+    }
+
+    /// The case's state dict as (name, PyTorch shape, values), in manifest order.
+    pub fn state_dict(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        self.weights
+            .tensors
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let n = t.shape.iter().product();
+                let values = generated(self.weights.seed, i as u64, n, t.offset, t.scale);
+                (t.name.clone(), t.shape.clone(), values)
+            })
+            .collect()
+    }
+
+    /// Writes the state dict as a PyTorch-named `.safetensors` file.
+    pub fn write_safetensors(&self, path: &Path) {
+        write_safetensors(&self.state_dict(), path);
+    }
+}
+
+pub fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The fixture generator: offset + scale · (2u − 1) in f64, u with 24 bits, stored as f32.
+pub fn generated(seed: u64, index: u64, n: usize, offset: f64, scale: f64) -> Vec<f32> {
+    let key = (seed << 52) | (index << 32);
+    (0..n as u64)
+        .map(|i| {
+            let u = (splitmix64(key + i) >> 40) as f64 / (1u64 << 24) as f64;
+            (offset + scale * (2.0 * u - 1.0)) as f32
+        })
+        .collect()
+}
+
+pub fn write_safetensors(tensors: &[(String, Vec<usize>, Vec<f32>)], path: &Path) {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), b)| {
+            let view =
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), b)
+                    .expect("consistent tensor");
+            (name.clone(), view)
+        })
+        .collect();
+    safetensors::serialize_to_file(views, None::<HashMap<String, String>>, path)
+        .expect("write safetensors");
+}
+
+/// Largest absolute difference between two equally shaped nested arrays, flattened.
+pub fn max_abs_diff(found: &[f32], expected: &[f64]) -> f64 {
+    assert_eq!(found.len(), expected.len(), "length mismatch");
+    found
+        .iter()
+        .zip(expected)
+        .map(|(a, b)| (*a as f64 - b).abs())
+        .fold(0.0, f64::max)
+}
+
+/// Largest difference relative to the reference's own scale (for unnormalised activations).
+pub fn max_rel_diff(found: &[f32], expected: &[f64]) -> f64 {
+    let scale = expected.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    max_abs_diff(found, expected) / scale
+}
+
+pub fn flat2(v: &[Vec<f64>]) -> Vec<f64> {
+    v.iter().flatten().copied().collect()
+}
+
+pub fn flat3(v: &[Vec<Vec<f64>>]) -> Vec<f64> {
+    v.iter().flatten().flatten().copied().collect()
+}

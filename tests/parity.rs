@@ -1,0 +1,163 @@
+//! Numerical parity with PyTorch: the fixtures of `scripts/make_parity_fixtures.py` imported
+//! through the real import path must give PyTorch's outputs.
+
+mod common;
+
+use std::path::Path;
+
+use burn::tensor::activation::softmax;
+use burn::tensor::{Device, Tensor};
+use common::{Case, flat2, flat3, max_abs_diff, max_rel_diff};
+use rcfusion::backend;
+use rcfusion::config::BackendKind;
+use rcfusion::data::image::{batch, normalised_chw, read_rgb};
+use rcfusion::model::Network;
+use rcfusion::predict::import_network;
+
+const TOLERANCE: f64 = 1e-4;
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn inputs(case: &Case, paths: &[String], device: &Device) -> Tensor<4> {
+    let size = case.model.image_size;
+    let images: Vec<Vec<f32>> = paths
+        .iter()
+        .map(|p| normalised_chw(&read_rgb(&case.image(p)).unwrap(), size))
+        .collect();
+    batch(&images, size, device)
+}
+
+/// Imports the case's state dict and checks every output PyTorch recorded.
+fn check_case(name: &str, kind: BackendKind, dir: &Path) {
+    let case = common::case(name);
+    let weights = dir.join(format!("{name}.safetensors"));
+    case.write_safetensors(&weights);
+    let device = backend::device(kind);
+    let (network, _) =
+        import_network(&weights, &case.model, case.classes.clone(), &device).unwrap();
+    let rgb = inputs(&case, &case.images.rgb, &device);
+    let normals = inputs(&case, &case.images.normals, &device);
+    let expected = &case.expected;
+
+    let logits = match &network {
+        Network::Fusion(net) => {
+            let trace = net.trace(rgb, normals);
+            for (which, found, want) in [
+                ("rgb", &trace.rgb, expected.rgb_levels.as_ref().unwrap()),
+                (
+                    "depth",
+                    &trace.depth,
+                    expected.depth_levels.as_ref().unwrap(),
+                ),
+            ] {
+                assert_eq!(found.len(), want.len(), "{name}: level count");
+                for (l, (f, w)) in found.iter().zip(want).enumerate() {
+                    let d = max_rel_diff(&values(f.clone()), &flat2(w));
+                    assert!(
+                        d < TOLERANCE,
+                        "{name} {kind:?}: {which} level {l} off by {d:e}"
+                    );
+                }
+            }
+            if let Some(want) = &expected.states {
+                let d = max_abs_diff(&values(trace.states.unwrap()), &flat3(want));
+                assert!(d < TOLERANCE, "{name} {kind:?}: GRU states off by {d:e}");
+            }
+            trace.logits
+        }
+        Network::Single { .. } => network.forward(rgb, normals),
+    };
+    let d = max_abs_diff(&values(logits.clone()), &flat2(&expected.logits));
+    assert!(d < TOLERANCE, "{name} {kind:?}: logits off by {d:e}");
+    let d = max_abs_diff(&values(softmax(logits, 1)), &flat2(&expected.probabilities));
+    assert!(d < TOLERANCE, "{name} {kind:?}: probabilities off by {d:e}");
+}
+
+#[test]
+fn gru_fusion_224_matches_pytorch_on_flex() {
+    check_case(
+        "gru_all_224",
+        BackendKind::Flex,
+        tempfile::tempdir().unwrap().path(),
+    );
+}
+
+#[test]
+fn gru_fusion_64_matches_pytorch_on_flex() {
+    check_case(
+        "gru_all_64",
+        BackendKind::Flex,
+        tempfile::tempdir().unwrap().path(),
+    );
+}
+
+#[test]
+fn fc_fusion_matches_pytorch_on_flex() {
+    check_case(
+        "fc_all_64",
+        BackendKind::Flex,
+        tempfile::tempdir().unwrap().path(),
+    );
+}
+
+#[test]
+fn res5_only_fusion_matches_pytorch_on_flex() {
+    check_case(
+        "gru_last_64",
+        BackendKind::Flex,
+        tempfile::tempdir().unwrap().path(),
+    );
+}
+
+#[test]
+fn single_modality_matches_pytorch_on_flex() {
+    check_case(
+        "rgb_64",
+        BackendKind::Flex,
+        tempfile::tempdir().unwrap().path(),
+    );
+}
+
+#[test]
+fn gru_fusion_224_matches_pytorch_on_ndarray() {
+    check_case(
+        "gru_all_224",
+        BackendKind::Ndarray,
+        tempfile::tempdir().unwrap().path(),
+    );
+}
+
+#[test]
+fn gru_fusion_64_matches_pytorch_on_ndarray() {
+    check_case(
+        "gru_all_64",
+        BackendKind::Ndarray,
+        tempfile::tempdir().unwrap().path(),
+    );
+}
+
+/// A perturbed weight must break parity: the comparison is not blind.
+#[test]
+fn a_changed_weight_breaks_parity() {
+    let case = common::case("gru_all_64");
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("w.safetensors");
+    let mut dict = case.state_dict();
+    let (_, _, v) = dict
+        .iter_mut()
+        .find(|(n, _, _)| n == "gru.weight_hh")
+        .unwrap();
+    v[0] += 0.5;
+    common::write_safetensors(&dict, &weights);
+    let device = backend::device(BackendKind::Flex);
+    let (network, _) =
+        import_network(&weights, &case.model, case.classes.clone(), &device).unwrap();
+    let logits = network.forward(
+        inputs(&case, &case.images.rgb, &device),
+        inputs(&case, &case.images.normals, &device),
+    );
+    let d = max_abs_diff(&values(logits), &flat2(&case.expected.logits));
+    assert!(d > 1e-3, "perturbation went unnoticed ({d:e})");
+}
