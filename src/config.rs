@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
+use crate::data::depth::{DepthEncoding, Intrinsics};
+
 /// Which burn backend runs the tensors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -121,6 +123,88 @@ impl ModelConfig {
     }
 }
 
+/// Which reader understands the dataset on disk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DataFormat {
+    /// The Washington RGB-D Object Dataset layout (also what `rcfusion synth` writes).
+    #[default]
+    Wrgbd,
+}
+
+/// How a crop that is not square becomes square.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Square {
+    /// Keep the aspect ratio and pad, centred (black for RGB, the neutral normal for depth).
+    #[default]
+    Pad,
+    /// Stretch to a square (the authors' code).
+    Stretch,
+}
+
+/// `[data]`: where the dataset is and how it becomes training-ready image pairs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    pub format: DataFormat,
+    /// The dataset as distributed.
+    pub root: PathBuf,
+    /// The trials file (`testinstance_ids.txt`); default: inside `root`.
+    pub splits: Option<PathBuf>,
+    /// Where `preprocess` writes the processed set.
+    pub processed: PathBuf,
+    /// Keep every n-th frame of each instance.
+    pub every_nth: usize,
+    pub depth_encoding: DepthEncoding,
+    /// Intrinsics of the full frame (Kinect defaults).
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    /// Paint depth outside the object mask with the neutral colour.
+    pub use_mask: bool,
+    pub square: Square,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        let k = Intrinsics::default();
+        Self {
+            format: DataFormat::Wrgbd,
+            root: PathBuf::from("data/wrgbd"),
+            splits: None,
+            processed: PathBuf::from("data/processed"),
+            every_nth: 1,
+            depth_encoding: DepthEncoding::SurfaceNormals,
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            use_mask: false,
+            square: Square::Pad,
+        }
+    }
+}
+
+impl DataConfig {
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics {
+            fx: self.fx,
+            fy: self.fy,
+            cx: self.cx,
+            cy: self.cy,
+        }
+    }
+
+    /// The trials file: `splits`, or `testinstance_ids.txt` in the root.
+    pub fn splits_path(&self) -> PathBuf {
+        self.splits
+            .clone()
+            .unwrap_or_else(|| self.root.join("testinstance_ids.txt"))
+    }
+}
+
 /// The whole configuration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -128,6 +212,7 @@ pub struct Config {
     pub backend: BackendKind,
     pub seed: u64,
     pub model: ModelConfig,
+    pub data: DataConfig,
 }
 
 impl Default for Config {
@@ -136,6 +221,7 @@ impl Default for Config {
             backend: BackendKind::Flex,
             seed: 42,
             model: ModelConfig::default(),
+            data: DataConfig::default(),
         }
     }
 }
@@ -150,13 +236,17 @@ impl Config {
             .model
             .validate()
             .with_context(|| origin.to_string())?;
-        for path in [
-            &mut config.model.rgb_weights,
-            &mut config.model.depth_weights,
-        ]
-        .into_iter()
-        .flatten()
-        {
+        if config.data.every_nth == 0 {
+            bail!("{origin}: data.every_nth must be at least 1");
+        }
+        let (model, data) = (&mut config.model, &mut config.data);
+        let optional = [
+            &mut model.rgb_weights,
+            &mut model.depth_weights,
+            &mut data.splits,
+        ];
+        let required = [&mut data.root, &mut data.processed];
+        for path in optional.into_iter().flatten().chain(required) {
             if path.is_relative() {
                 *path = base_dir.join(&*path);
             }

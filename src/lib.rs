@@ -4,6 +4,7 @@
 //! The modules follow the pipeline: [`data`] (images in), [`model`] (network, weight import,
 //! checkpoints), [`predict`], with [`config`] and [`backend`] beside them.
 
+pub mod atomic;
 pub mod backend;
 pub mod config;
 pub mod data;

@@ -6,6 +6,8 @@ use clap::{Args, Parser, Subcommand};
 
 use rcfusion::backend;
 use rcfusion::config::{BackendKind, Config};
+use rcfusion::data::preprocess;
+use rcfusion::data::synth::{SynthSpec, generate};
 use rcfusion::model::checkpoint;
 use rcfusion::predict::{Predictor, import_network, read_classes};
 
@@ -39,6 +41,61 @@ enum Command {
     /// Example: rcfusion import --weights rcfusion.pth --config configs/wrgbd.toml
     /// --classes classes.txt --out rcfusion.bpk
     Import(ImportArgs),
+    /// Generate the built-in synthetic RGB-D dataset in the Washington RGB-D layout.
+    ///
+    /// Categories cross colours with surface profiles under one silhouette, so RGB alone and
+    /// depth alone cannot tell them apart and both together can.
+    ///
+    /// Example: rcfusion synth --out data/synthetic --categories 4 --instances 4 --frames 12
+    Synth(SynthArgs),
+    /// Encode depth, square and resize a dataset into a training-ready processed set.
+    ///
+    /// Writes [data] processed: image pairs, manifest.json, classes.txt, splits.json, stats.json
+    /// and report.json (every skipped sample with the reason). A second run only redoes what is
+    /// missing or changed.
+    ///
+    /// Example: rcfusion preprocess --config configs/wrgbd.toml --json
+    Preprocess(PreprocessArgs),
+    /// Run the main job on the built-in synthetic dataset: synth, then preprocess.
+    Demo(DemoArgs),
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Output folder (the dataset root).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Number of categories (2 to 24).
+    #[arg(long, default_value_t = SynthSpec::default().categories)]
+    categories: usize,
+    /// Instances per category (at least 2; one is held out per trial).
+    #[arg(long, default_value_t = SynthSpec::default().instances)]
+    instances: usize,
+    /// Frames per instance.
+    #[arg(long, default_value_t = SynthSpec::default().frames)]
+    frames: usize,
+    #[arg(long, default_value_t = SynthSpec::default().seed)]
+    seed: u64,
+}
+
+#[derive(Args)]
+struct PreprocessArgs {
+    /// TOML config with a [data] section.
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    /// Print one JSON object: {"samples", "classes", "skipped", "splits", "processed"}.
+    #[arg(long)]
+    json: bool,
+    /// Fail if anything is skipped.
+    #[arg(long)]
+    strict: bool,
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Folder for the generated dataset and everything derived from it.
+    #[arg(long, value_name = "DIR", default_value = "runs/demo")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -153,11 +210,75 @@ fn import(args: ImportArgs) -> Result<()> {
     Ok(())
 }
 
+fn synth(args: SynthArgs) -> Result<()> {
+    let spec = SynthSpec {
+        categories: args.categories,
+        instances: args.instances,
+        frames: args.frames,
+        seed: args.seed,
+    };
+    let frames = generate(&args.out, &spec)?;
+    println!("wrote {frames} frames to {}", args.out.display());
+    Ok(())
+}
+
+fn print_summary(summary: &preprocess::Summary, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(summary)?);
+    } else {
+        println!(
+            "{} pairs in {} classes, {} trials, {} skipped ({} written now) -> {}",
+            summary.samples,
+            summary.classes,
+            summary.splits,
+            summary.skipped,
+            summary.written,
+            summary.processed
+        );
+    }
+    Ok(())
+}
+
+fn run_preprocess(args: PreprocessArgs) -> Result<()> {
+    let config = Config::load(&args.config)?;
+    let options = preprocess::Options {
+        strict: args.strict,
+        progress: !args.json,
+    };
+    let summary = preprocess::run(&config.data, config.model.image_size, options)?;
+    print_summary(&summary, args.json)
+}
+
+const SYNTHETIC_CONFIG: &str = include_str!("../configs/synthetic.toml");
+
+fn demo(args: DemoArgs) -> Result<()> {
+    let mut config = Config::parse(SYNTHETIC_CONFIG, "configs/synthetic.toml", &args.out)?;
+    config.data.root = args.out.join("dataset");
+    config.data.processed = args.out.join("processed");
+    let spec = SynthSpec::default();
+    if config.data.root.join("testinstance_ids.txt").is_file() {
+        println!("synth: reusing {}", config.data.root.display());
+    } else {
+        let frames = generate(&config.data.root, &spec)?;
+        println!("synth: {frames} frames -> {}", config.data.root.display());
+    }
+    let options = preprocess::Options {
+        strict: true,
+        progress: true,
+    };
+    let summary = preprocess::run(&config.data, config.model.image_size, options)?;
+    print!("preprocess: ");
+    print_summary(&summary, false)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Predict(args) => predict(args),
         Command::Import(args) => import(args),
+        Command::Synth(args) => synth(args),
+        Command::Preprocess(args) => run_preprocess(args),
+        Command::Demo(args) => demo(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,3 +1,7 @@
 //! Data in: image reading and the network's input convention.
 
+pub mod depth;
 pub mod image;
+pub mod preprocess;
+pub mod synth;
+pub mod wrgbd;

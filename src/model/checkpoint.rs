@@ -1,7 +1,7 @@
 //! The native checkpoint: one burnpack file holding the weights, the network config and the
 //! class names, so that a checkpoint is all `predict` needs.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result, anyhow, bail};
 use burn::store::burn_pack::Reader;
@@ -9,6 +9,7 @@ use burn::store::{ApplyResult, BurnpackStore, ModuleSnapshot};
 use burn::tensor::Device;
 
 use super::{Network, NetworkConfig};
+use crate::atomic;
 
 const CONFIG_KEY: &str = "rcfusion.network";
 const CLASSES_KEY: &str = "rcfusion.classes";
@@ -27,13 +28,6 @@ pub fn is_native(path: &Path) -> bool {
         .is_some_and(|e| e.eq_ignore_ascii_case("bpk"))
 }
 
-/// The temporary name a file is written under before it is renamed into place.
-pub fn temporary_name(path: &Path) -> PathBuf {
-    let mut name = path.as_os_str().to_owned();
-    name.push(format!(".{}.tmp", std::process::id()));
-    PathBuf::from(name)
-}
-
 /// Writes `network` and `info` to `path` atomically (temporary name, then rename).
 pub fn save(network: &Network, info: &CheckpointInfo, path: &Path) -> Result<()> {
     if info.classes.len() != info.network.num_classes {
@@ -47,20 +41,20 @@ pub fn save(network: &Network, info: &CheckpointInfo, path: &Path) -> Result<()>
     // Weight paths were consumed at init; the checkpoint holds the weights themselves.
     network_config.model.rgb_weights = None;
     network_config.model.depth_weights = None;
-    let tmp = temporary_name(path);
-    let mut store = BurnpackStore::from_file(&tmp)
-        .auto_extension(false)
-        .overwrite(true)
-        .metadata(CONFIG_KEY, serde_json::to_string(&network_config)?)
-        .metadata(CLASSES_KEY, serde_json::to_string(&info.classes)?);
-    let written = match network {
-        Network::Fusion(net) => net.save_into(&mut store),
-        Network::Single { net, .. } => net.save_into(&mut store),
-    };
-    written.map_err(|e| anyhow!("cannot write checkpoint {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("cannot move checkpoint into place at {}", path.display()))?;
-    Ok(())
+    let config_json = serde_json::to_string(&network_config)?;
+    let classes_json = serde_json::to_string(&info.classes)?;
+    atomic::write_with(path, |tmp| {
+        let mut store = BurnpackStore::from_file(tmp)
+            .auto_extension(false)
+            .overwrite(true)
+            .metadata(CONFIG_KEY, config_json)
+            .metadata(CLASSES_KEY, classes_json);
+        match network {
+            Network::Fusion(net) => net.save_into(&mut store),
+            Network::Single { net, .. } => net.save_into(&mut store),
+        }
+        .map_err(|e| anyhow!("cannot write checkpoint {}: {e}", tmp.display()))
+    })
 }
 
 /// Reads the config and class names of a checkpoint without loading its weights.

@@ -1,0 +1,254 @@
+//! The Washington RGB-D Object Dataset (evaluation set): `<category>/<category>_<n>/` holding
+//! `<category>_<n>_<video>_<frame>_{crop,depthcrop,maskcrop}.png` and `_loc.txt`, and the
+//! ten category-recognition trials of `testinstance_ids.txt`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+/// One frame's files.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RawSample {
+    /// `<category>_<n>_<video>_<frame>`.
+    pub id: String,
+    pub category: String,
+    /// `<category>_<n>`.
+    pub instance: String,
+    pub video: u32,
+    pub frame: u32,
+    pub rgb: PathBuf,
+    pub depth: PathBuf,
+    pub mask: PathBuf,
+    pub loc: PathBuf,
+}
+
+/// Something the reader passed over, and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Skip {
+    /// The sample id, or the path of the file or folder concerned.
+    pub item: String,
+    pub reason: String,
+}
+
+/// One trial: the instances it holds out for testing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Trial {
+    pub trial: u32,
+    pub test_instances: Vec<String>,
+}
+
+const PARTS: [&str; 4] = ["_crop.png", "_depthcrop.png", "_maskcrop.png", "_loc.txt"];
+
+/// The numeric suffix of an instance folder (`coffee_mug_3` → 3), for numeric ordering.
+fn instance_number(category: &str, name: &str) -> Option<u32> {
+    name.strip_prefix(category)?.strip_prefix('_')?.parse().ok()
+}
+
+fn sorted_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort();
+    Ok(dirs)
+}
+
+fn name_of(p: &Path) -> String {
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+/// Scans `root`. Incomplete tuples, unparsable names and empty category folders are skips;
+/// a missing or empty root is an error.
+pub fn scan(root: &Path, every_nth: usize) -> Result<(Vec<RawSample>, Vec<Skip>)> {
+    if !root.is_dir() {
+        bail!("dataset root {} is not a folder", root.display());
+    }
+    let every_nth = every_nth.max(1);
+    let (mut samples, mut skips) = (Vec::new(), Vec::new());
+    let categories = sorted_dirs(root)?;
+    if categories.is_empty() {
+        bail!("dataset root {} holds no category folders", root.display());
+    }
+    for cat_dir in categories {
+        let category = name_of(&cat_dir);
+        let mut instances: Vec<(u32, PathBuf)> = Vec::new();
+        for inst_dir in sorted_dirs(&cat_dir)? {
+            match instance_number(&category, &name_of(&inst_dir)) {
+                Some(n) => instances.push((n, inst_dir)),
+                None => skips.push(Skip {
+                    item: inst_dir.display().to_string(),
+                    reason: format!("folder name is not {category}_<number>"),
+                }),
+            }
+        }
+        instances.sort();
+        let before = samples.len();
+        for (_, inst_dir) in instances {
+            let instance = name_of(&inst_dir);
+            // stem -> which of the four parts exist
+            let mut tuples: BTreeMap<(u32, u32), (String, [bool; 4])> = BTreeMap::new();
+            for entry in std::fs::read_dir(&inst_dir)
+                .with_context(|| format!("cannot read {}", inst_dir.display()))?
+            {
+                let file = name_of(&entry?.path());
+                let Some((part, stem)) = PARTS
+                    .iter()
+                    .enumerate()
+                    .find_map(|(i, suffix)| file.strip_suffix(suffix).map(|s| (i, s)))
+                else {
+                    continue;
+                };
+                let parsed = stem
+                    .strip_prefix(&instance)
+                    .and_then(|rest| rest.strip_prefix('_'))
+                    .and_then(|rest| rest.split_once('_'))
+                    .and_then(|(v, f)| Some((v.parse().ok()?, f.parse().ok()?)));
+                match parsed {
+                    Some(key) => {
+                        tuples
+                            .entry(key)
+                            .or_insert_with(|| (stem.to_string(), [false; 4]))
+                            .1[part] = true
+                    }
+                    None => skips.push(Skip {
+                        item: inst_dir.join(&file).display().to_string(),
+                        reason: format!(
+                            "file name is not {instance}_<video>_<frame>{}",
+                            PARTS[part]
+                        ),
+                    }),
+                }
+            }
+            for (i, ((video, frame), (stem, present))) in tuples.into_iter().enumerate() {
+                if present.iter().any(|p| !p) {
+                    let missing: Vec<String> = PARTS
+                        .iter()
+                        .zip(present)
+                        .filter(|(_, p)| !p)
+                        .map(|(s, _)| format!("{stem}{s}"))
+                        .collect();
+                    skips.push(Skip {
+                        item: stem,
+                        reason: format!("incomplete: missing {}", missing.join(", ")),
+                    });
+                    continue;
+                }
+                if i % every_nth != 0 {
+                    continue;
+                }
+                let file = |suffix: &str| inst_dir.join(format!("{stem}{suffix}"));
+                samples.push(RawSample {
+                    rgb: file(PARTS[0]),
+                    depth: file(PARTS[1]),
+                    mask: file(PARTS[2]),
+                    loc: file(PARTS[3]),
+                    id: stem,
+                    category: category.clone(),
+                    instance: instance.clone(),
+                    video,
+                    frame,
+                });
+            }
+        }
+        if samples.len() == before {
+            skips.push(Skip {
+                item: cat_dir.display().to_string(),
+                reason: "category folder holds no complete sample".into(),
+            });
+        }
+    }
+    Ok((samples, skips))
+}
+
+/// Parses `testinstance_ids.txt`: header lines such as `***** trial 1 *****` (spacing and case
+/// vary between copies) each followed by held-out instance names, one per line.
+pub fn parse_trials(text: &str, origin: &str) -> Result<Vec<Trial>> {
+    let mut trials: Vec<Trial> = Vec::new();
+    for (n, raw) in text.lines().enumerate() {
+        let line = raw.trim();
+        if line.is_empty() {
+            continue;
+        }
+        let lower = line.to_ascii_lowercase();
+        let header = lower.trim_matches(|c: char| c == '*' || c.is_whitespace());
+        if let Some(rest) = header.strip_prefix("trial") {
+            let number: u32 = rest.trim().parse().with_context(|| {
+                format!(
+                    "{origin}:{}: cannot read the trial number in {line:?}",
+                    n + 1
+                )
+            })?;
+            trials.push(Trial {
+                trial: number,
+                test_instances: Vec::new(),
+            });
+        } else if line.starts_with('*') {
+            bail!("{origin}:{}: unrecognised header {line:?}", n + 1);
+        } else {
+            match trials.last_mut() {
+                Some(t) => t.test_instances.push(line.to_string()),
+                None => bail!(
+                    "{origin}:{}: instance {line:?} before any trial header",
+                    n + 1
+                ),
+            }
+        }
+    }
+    if trials.is_empty() {
+        bail!("{origin}: no trials found");
+    }
+    Ok(trials)
+}
+
+/// Reads the trials file at `path`.
+pub fn read_trials(path: &Path) -> Result<Vec<Trial>> {
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("mat"))
+    {
+        bail!(
+            "{}: MATLAB split files are not read yet; use testinstance_ids.txt",
+            path.display()
+        );
+    }
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read split file {}", path.display()))?;
+    parse_trials(&text, &path.display().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trial_headers_vary_in_spacing_and_case() {
+        let text = "******** trial 1 ********\napple_1\nball_2\n\n\
+                    ***Trial  2***\r\napple_3\r\n\r\n  **********TRIAL 10********** \nball_1\n";
+        let t = parse_trials(text, "ids.txt").unwrap();
+        assert_eq!(t.len(), 3);
+        assert_eq!(t[0].test_instances, ["apple_1", "ball_2"]);
+        assert_eq!(t[1].trial, 2);
+        assert_eq!(t[1].test_instances, ["apple_3"]);
+        assert_eq!(t[2].trial, 10);
+    }
+
+    #[test]
+    fn malformed_split_files_are_errors_with_line_numbers() {
+        let e = parse_trials("apple_1\n", "ids.txt").unwrap_err();
+        assert!(format!("{e:#}").contains("ids.txt:1"));
+        let e = parse_trials("*** trial x ***\n", "ids.txt").unwrap_err();
+        assert!(format!("{e:#}").contains("trial number"));
+        assert!(parse_trials("\n\n", "ids.txt").is_err());
+    }
+
+    #[test]
+    fn instance_numbers_allow_underscored_categories() {
+        assert_eq!(instance_number("coffee_mug", "coffee_mug_12"), Some(12));
+        assert_eq!(instance_number("coffee_mug", "coffee_mugs_1"), None);
+    }
+}

@@ -1,0 +1,277 @@
+//! `rcfusion synth` + `rcfusion preprocess`: the processed set, resumability, determinism, and
+//! every kind of bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use rcfusion::config::Config;
+use rcfusion::data::preprocess::{self, Options};
+use rcfusion::data::synth::{SynthSpec, generate};
+
+fn rcfusion(args: &[&str], threads: &str) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+        .args(args)
+        .env("RAYON_NUM_THREADS", threads)
+        .output()
+        .expect("binary runs")
+}
+
+const SPEC: SynthSpec = SynthSpec {
+    categories: 4,
+    instances: 3,
+    frames: 3,
+    seed: 11,
+};
+
+/// A synthetic dataset and a config pointing at it.
+fn dataset(dir: &Path) -> PathBuf {
+    generate(&dir.join("raw"), &SPEC).unwrap();
+    let config = dir.join("c.toml");
+    std::fs::write(
+        &config,
+        "[model]\nimage_size = 32\n[data]\nroot = \"raw\"\nprocessed = \"out\"\n",
+    )
+    .unwrap();
+    config
+}
+
+fn run(config: &Path) -> anyhow::Result<preprocess::Summary> {
+    let c = Config::load(config).unwrap();
+    preprocess::run(&c.data, c.model.image_size, Options::default())
+}
+
+fn report(dir: &Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(dir.join("out/report.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+fn skipped_with(dir: &Path, item: &str, reason: &str) -> bool {
+    report(dir).iter().any(|s| {
+        s["item"].as_str().unwrap().contains(item) && s["reason"].as_str().unwrap().contains(reason)
+    })
+}
+
+#[test]
+fn synth_then_preprocess_gives_ten_trials_and_a_clean_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dataset(dir.path());
+    let out = rcfusion(
+        &["preprocess", "--config", config.to_str().unwrap(), "--json"],
+        "2",
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["samples"], 4 * 3 * 3);
+    assert_eq!(v["classes"], 4);
+    assert_eq!(v["skipped"], 0);
+    assert_eq!(v["splits"], 10);
+    let p = dir.path().join("out");
+    let classes = std::fs::read_to_string(p.join("classes.txt")).unwrap();
+    assert_eq!(
+        classes.lines().collect::<Vec<_>>(),
+        ["green_cone", "green_dome", "red_cone", "red_dome"]
+    );
+    let manifest: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(p.join("manifest.json")).unwrap()).unwrap();
+    let first = &manifest[0];
+    let rgb = image::open(p.join(first["rgb"].as_str().unwrap())).unwrap();
+    assert_eq!((rgb.width(), rgb.height()), (32, 32));
+    assert!(p.join(first["normals"].as_str().unwrap()).is_file());
+    let splits: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(p.join("splits.json")).unwrap()).unwrap();
+    assert_eq!(splits[0]["test_instances"].as_array().unwrap().len(), 4);
+    let stats: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(p.join("stats.json")).unwrap()).unwrap();
+    assert_eq!(stats.len(), 10);
+    assert_eq!(stats[0]["training_samples"], 4 * 2 * 3);
+}
+
+#[test]
+fn a_second_run_does_nothing_and_a_changed_input_is_redone() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dataset(dir.path());
+    assert_eq!(run(&config).unwrap().written, 36);
+    assert_eq!(run(&config).unwrap().written, 0);
+    // Rewriting one input makes its sample stale.
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    let loc = dir
+        .path()
+        .join("raw/red_dome/red_dome_1/red_dome_1_1_1_loc.txt");
+    let text = std::fs::read_to_string(&loc).unwrap();
+    std::fs::write(&loc, text).unwrap();
+    assert_eq!(run(&config).unwrap().written, 1);
+    // No temporary file is left behind.
+    let leftovers = walk(&dir.path().join("out"))
+        .into_iter()
+        .filter(|p| p.to_string_lossy().ends_with(".tmp"))
+        .count();
+    assert_eq!(leftovers, 0);
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn outputs_are_byte_identical_across_thread_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dataset(dir.path());
+    let c = config.to_str().unwrap();
+    assert!(
+        rcfusion(&["preprocess", "--config", c], "1")
+            .status
+            .success()
+    );
+    let one: Vec<(PathBuf, Vec<u8>)> = walk(&dir.path().join("out"))
+        .into_iter()
+        .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+        .collect();
+    std::fs::remove_dir_all(dir.path().join("out")).unwrap();
+    assert!(
+        rcfusion(&["preprocess", "--config", c], "2")
+            .status
+            .success()
+    );
+    for (path, bytes) in &one {
+        assert_eq!(
+            &std::fs::read(path).unwrap(),
+            bytes,
+            "{} differs",
+            path.display()
+        );
+    }
+    assert_eq!(walk(&dir.path().join("out")).len(), one.len());
+}
+
+#[test]
+fn every_bad_input_is_a_named_skip() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dataset(dir.path());
+    let raw = dir.path().join("raw");
+    let file = |inst: &str, stem: &str, part: &str| {
+        let cat = inst.rsplit_once('_').unwrap().0;
+        raw.join(cat)
+            .join(inst)
+            .join(format!("{inst}_{stem}_{part}"))
+    };
+    // Truncated RGB PNG.
+    let crop = file("red_dome_1", "1_1", "crop.png");
+    let bytes = std::fs::read(&crop).unwrap();
+    std::fs::write(&crop, &bytes[..bytes.len() / 2]).unwrap();
+    // 8-bit depth.
+    image::GrayImage::new(60, 60)
+        .save(file("red_dome_2", "1_1", "depthcrop.png"))
+        .unwrap();
+    // RGB / depth size mismatch.
+    let rgb = file("red_dome_3", "1_1", "crop.png");
+    let (w, h) = image::image_dimensions(&rgb).unwrap();
+    image::RgbImage::new(w + 3, h).save(&rgb).unwrap();
+    // Missing partner file.
+    std::fs::remove_file(file("green_dome_1", "1_1", "maskcrop.png")).unwrap();
+    // Unparsable loc.
+    std::fs::write(file("green_dome_2", "1_1", "loc.txt"), "left-ish\n").unwrap();
+    // An empty category folder.
+    std::fs::create_dir_all(raw.join("empty_thing")).unwrap();
+    // A split naming an instance that does not exist.
+    let ids = raw.join("testinstance_ids.txt");
+    let text = std::fs::read_to_string(&ids).unwrap();
+    std::fs::write(
+        &ids,
+        text.replacen("red_dome_1\n", "red_dome_1\nghost_9\n", 1),
+    )
+    .unwrap();
+
+    let summary = run(&config).unwrap();
+    let d = dir.path();
+    assert!(
+        skipped_with(d, "red_dome_1_1_1", "not a readable image"),
+        "{:#?}",
+        report(d)
+    );
+    assert!(
+        skipped_with(d, "red_dome_2_1_1", "8-bit"),
+        "{:#?}",
+        report(d)
+    );
+    assert!(
+        skipped_with(d, "red_dome_3_1_1", "RGB crop is"),
+        "{:#?}",
+        report(d)
+    );
+    assert!(skipped_with(
+        d,
+        "green_dome_1_1_1",
+        "missing green_dome_1_1_1_maskcrop.png"
+    ));
+    assert!(
+        skipped_with(d, "green_dome_2_1_1", "expected `x,y`"),
+        "{:#?}",
+        report(d)
+    );
+    assert!(
+        skipped_with(d, "empty_thing", "no complete sample"),
+        "{:#?}",
+        report(d)
+    );
+    assert!(
+        skipped_with(d, "ghost_9", "does not have"),
+        "{:#?}",
+        report(d)
+    );
+    assert_eq!(summary.skipped, 7);
+    assert_eq!(summary.samples, 36 - 5);
+    assert_eq!(summary.classes, 4);
+
+    // --strict turns the skips into a failure, after writing the report.
+    let out = rcfusion(
+        &[
+            "preprocess",
+            "--config",
+            config.to_str().unwrap(),
+            "--strict",
+        ],
+        "2",
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--strict") && err.contains("report.json"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn an_unusable_dataset_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("c.toml");
+    std::fs::write(&config, "[data]\nroot = \"nothing\"\nprocessed = \"out\"\n").unwrap();
+    let msg = format!("{:#}", run(&config).unwrap_err());
+    assert!(
+        msg.contains("nothing") && msg.contains("not a folder"),
+        "{msg}"
+    );
+
+    std::fs::create_dir_all(dir.path().join("nothing")).unwrap();
+    let msg = format!("{:#}", run(&config).unwrap_err());
+    assert!(msg.contains("no category folders"), "{msg}");
+
+    let config = dataset(dir.path());
+    std::fs::remove_file(dir.path().join("raw/testinstance_ids.txt")).unwrap();
+    let msg = format!("{:#}", run(&config).unwrap_err());
+    assert!(msg.contains("testinstance_ids.txt"), "{msg}");
+}
