@@ -7,6 +7,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
 use crate::data::depth::{DepthEncoding, Intrinsics};
+use crate::data::loader::Augment;
 
 /// Which burn backend runs the tensors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -165,6 +166,8 @@ pub struct DataConfig {
     /// Paint depth outside the object mask with the neutral colour.
     pub use_mask: bool,
     pub square: Square,
+    /// Training-time augmentation (`[data.augment]`).
+    pub augment: Augment,
 }
 
 impl Default for DataConfig {
@@ -183,6 +186,7 @@ impl Default for DataConfig {
             cy: k.cy,
             use_mask: false,
             square: Square::Pad,
+            augment: Augment::default(),
         }
     }
 }

@@ -2,6 +2,7 @@
 
 pub mod depth;
 pub mod image;
+pub mod loader;
 pub mod preprocess;
 pub mod synth;
 pub mod wrgbd;
