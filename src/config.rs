@@ -7,6 +7,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
 use crate::data::depth::{DepthEncoding, Intrinsics};
+use crate::data::lists::{ListDepth, ListGroup, OcidLayout};
 use crate::data::loader::Augment;
 
 /// Which burn backend runs the tensors.
@@ -131,6 +132,10 @@ pub enum DataFormat {
     /// The Washington RGB-D Object Dataset layout (also what `rcfusion synth` writes).
     #[default]
     Wrgbd,
+    /// The RCFusion authors' OCID crops (ARID20 for training, ARID10 for testing).
+    Ocid,
+    /// A CSV/TSV list: rgb path, depth path, label, split or instance.
+    List,
 }
 
 /// How a crop that is not square becomes square.
@@ -168,6 +173,14 @@ pub struct DataConfig {
     pub square: Square,
     /// Training-time augmentation (`[data.augment]`).
     pub augment: Augment,
+    /// `format = "ocid"`: the layout under `root` (`[data.ocid]`).
+    pub ocid: OcidLayout,
+    /// `format = "list"`: the list file.
+    pub list: Option<PathBuf>,
+    /// `format = "list"`: raw 16-bit depth or already encoded images.
+    pub list_depth: ListDepth,
+    /// `format = "list"`: whether the fourth column is a split name or an instance id.
+    pub list_group: ListGroup,
 }
 
 impl Default for DataConfig {
@@ -187,6 +200,10 @@ impl Default for DataConfig {
             use_mask: false,
             square: Square::Pad,
             augment: Augment::default(),
+            ocid: OcidLayout::default(),
+            list: None,
+            list_depth: ListDepth::Raw,
+            list_group: ListGroup::Split,
         }
     }
 }
@@ -248,6 +265,7 @@ impl Config {
             &mut model.rgb_weights,
             &mut model.depth_weights,
             &mut data.splits,
+            &mut data.list,
         ];
         let required = [&mut data.root, &mut data.processed];
         for path in optional.into_iter().flatten().chain(required) {

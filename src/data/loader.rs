@@ -16,9 +16,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::dataset::Trial;
 use super::image::{batch, normalised_chw};
 use super::preprocess::{Sample, Settings};
-use super::wrgbd::Trial;
 
 /// Which part of a trial.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

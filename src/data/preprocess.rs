@@ -17,8 +17,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::dataset::{self, Dataset, DepthSource, RawSample, Skip};
 use super::depth::{DepthEncoding, DepthMap, Intrinsics, encode};
-use super::wrgbd::{self, RawSample, Skip};
 use crate::atomic;
 use crate::config::{DataConfig, Square};
 
@@ -200,45 +200,73 @@ fn fit(img: &RgbImage, size: u32, square: Square, pad: [u8; 3]) -> RgbImage {
     image::imageops::resize(img, size, size, FilterType::Triangle)
 }
 
-/// Encodes one raw sample into its pair of output images.
-pub fn encode_pair(raw: &RawSample, settings: &Settings) -> Result<(RgbImage, RgbImage)> {
-    let rgb = open_image(&raw.rgb, "RGB crop")?.to_rgb8();
-    let depth = read_depth(&raw.depth)?;
-    let mask: Option<GrayImage> = if settings.use_mask {
-        Some(open_image(&raw.mask, "mask")?.to_luma8())
-    } else {
-        None
+/// Encodes a raw depth crop (with its mask and location where given) as a 3-channel image.
+fn encode_raw(
+    depth_path: &Path,
+    mask_path: Option<&Path>,
+    loc_path: Option<&Path>,
+    rgb_dims: (usize, usize),
+    settings: &Settings,
+) -> Result<RgbImage> {
+    let depth = read_depth(depth_path)?;
+    let mask: Option<GrayImage> = match (settings.use_mask, mask_path) {
+        (false, _) => None,
+        (true, Some(p)) => Some(open_image(p, "mask")?.to_luma8()),
+        (true, None) => bail!("use_mask is set but this dataset has no masks"),
     };
-    let offset = read_loc(&raw.loc)?;
-    let dims = (rgb.width() as usize, rgb.height() as usize);
-    if dims != (depth.width, depth.height) {
+    let offset = loc_path.map(read_loc).transpose()?.unwrap_or((0.0, 0.0));
+    if rgb_dims != (depth.width, depth.height) {
         bail!(
             "RGB crop is {}×{} but depth crop is {}×{}",
-            dims.0,
-            dims.1,
+            rgb_dims.0,
+            rgb_dims.1,
             depth.width,
             depth.height
         );
     }
     if let Some(m) = &mask
-        && (m.width() as usize, m.height() as usize) != dims
+        && (m.width() as usize, m.height() as usize) != rgb_dims
     {
         bail!(
             "mask is {}×{} but the crops are {}×{}",
             m.width(),
             m.height(),
-            dims.0,
-            dims.1
+            rgb_dims.0,
+            rgb_dims.1
         );
     }
-    let encoded = encode(
+    encode(
         &depth,
         offset,
         &settings.intrinsics,
         settings.depth_encoding,
         mask.as_ref(),
     )
-    .with_context(|| format!("depth crop {}", raw.depth.display()))?;
+    .with_context(|| format!("depth crop {}", depth_path.display()))
+}
+
+/// Encodes one raw sample into its pair of output images.
+pub fn encode_pair(raw: &RawSample, settings: &Settings) -> Result<(RgbImage, RgbImage)> {
+    let rgb = open_image(&raw.rgb, "RGB crop")?.to_rgb8();
+    let dims = (rgb.width() as usize, rgb.height() as usize);
+    let encoded = match &raw.depth {
+        DepthSource::Raw { depth, mask, loc } => {
+            encode_raw(depth, mask.as_deref(), loc.as_deref(), dims, settings)?
+        }
+        DepthSource::Encoded(path) => {
+            let img = open_image(path, "depth image")?.to_rgb8();
+            if (img.width() as usize, img.height() as usize) != dims {
+                bail!(
+                    "RGB crop is {}×{} but depth image is {}×{}",
+                    dims.0,
+                    dims.1,
+                    img.width(),
+                    img.height()
+                );
+            }
+            img
+        }
+    };
     let size = settings.image_size as u32;
     Ok((
         fit(&rgb, size, settings.square, [0, 0, 0]),
@@ -258,11 +286,7 @@ fn modified(path: &Path) -> Option<SystemTime> {
 /// The output images of `raw` are there and newer than every input.
 fn up_to_date(raw: &RawSample, outputs: &[PathBuf; 2]) -> bool {
     let oldest_output = outputs.iter().map(|p| modified(p)).min().flatten();
-    let newest_input = [&raw.rgb, &raw.depth, &raw.mask, &raw.loc]
-        .iter()
-        .map(|p| modified(p))
-        .max()
-        .flatten();
+    let newest_input = raw.inputs().into_iter().map(modified).max().flatten();
     matches!((oldest_output, newest_input), (Some(o), Some(i)) if o >= i)
 }
 
@@ -297,6 +321,16 @@ fn relative_outputs(raw: &RawSample) -> [String; 2] {
     ]
 }
 
+/// Category names in class-index order: numerically where every name is a number (OCID's
+/// labels), alphabetically otherwise.
+fn class_order(names: BTreeSet<String>) -> Vec<String> {
+    let mut names: Vec<String> = names.into_iter().collect();
+    if names.iter().all(|n| n.parse::<u64>().is_ok()) {
+        names.sort_by_key(|n| n.parse::<u64>().unwrap_or(0));
+    }
+    names
+}
+
 /// Options of one run.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Options {
@@ -308,22 +342,11 @@ pub struct Options {
 
 /// Runs the whole preprocessing of `data` at `image_size`.
 pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Summary> {
-    let (raw, mut skips) = wrgbd::scan(&data.root, data.every_nth)?;
-    let trials = wrgbd::read_trials(&data.splits_path())?;
-    let instances: BTreeSet<&str> = raw.iter().map(|s| s.instance.as_str()).collect();
-    for t in &trials {
-        for inst in &t.test_instances {
-            if !instances.contains(inst.as_str()) {
-                skips.push(Skip {
-                    item: inst.clone(),
-                    reason: format!(
-                        "trial {} holds out instance {inst}, which the dataset does not have",
-                        t.trial
-                    ),
-                });
-            }
-        }
-    }
+    let Dataset {
+        samples: raw,
+        mut skips,
+        trials,
+    } = dataset::read(data)?;
 
     let out = &data.processed;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
@@ -383,12 +406,7 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
             out.join("report.json").display()
         );
     }
-    let classes: Vec<String> = kept
-        .iter()
-        .map(|(s, _)| s.category.clone())
-        .collect::<BTreeSet<_>>()
-        .into_iter()
-        .collect();
+    let classes = class_order(kept.iter().map(|(s, _)| s.category.clone()).collect());
     let label: BTreeMap<&str, usize> = classes
         .iter()
         .enumerate()
@@ -402,8 +420,8 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
                 id: s.id.clone(),
                 category: s.category.clone(),
                 instance: s.instance.clone(),
-                video: Some(s.video),
-                frame: Some(s.frame),
+                video: s.video,
+                frame: s.frame,
                 rgb,
                 normals,
                 label: label[s.category.as_str()],

@@ -6,38 +6,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use serde::{Deserialize, Serialize};
 
-/// One frame's files.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RawSample {
-    /// `<category>_<n>_<video>_<frame>`.
-    pub id: String,
-    pub category: String,
-    /// `<category>_<n>`.
-    pub instance: String,
-    pub video: u32,
-    pub frame: u32,
-    pub rgb: PathBuf,
-    pub depth: PathBuf,
-    pub mask: PathBuf,
-    pub loc: PathBuf,
-}
-
-/// Something the reader passed over, and why.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Skip {
-    /// The sample id, or the path of the file or folder concerned.
-    pub item: String,
-    pub reason: String,
-}
-
-/// One trial: the instances it holds out for testing.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Trial {
-    pub trial: u32,
-    pub test_instances: Vec<String>,
-}
+use super::dataset::{Dataset, DepthSource, RawSample, Skip, Trial};
+use crate::config::DataConfig;
 
 const PARTS: [&str; 4] = ["_crop.png", "_depthcrop.png", "_maskcrop.png", "_loc.txt"];
 
@@ -144,14 +115,16 @@ pub fn scan(root: &Path, every_nth: usize) -> Result<(Vec<RawSample>, Vec<Skip>)
                 let file = |suffix: &str| inst_dir.join(format!("{stem}{suffix}"));
                 samples.push(RawSample {
                     rgb: file(PARTS[0]),
-                    depth: file(PARTS[1]),
-                    mask: file(PARTS[2]),
-                    loc: file(PARTS[3]),
+                    depth: DepthSource::Raw {
+                        depth: file(PARTS[1]),
+                        mask: Some(file(PARTS[2])),
+                        loc: Some(file(PARTS[3])),
+                    },
                     id: stem,
                     category: category.clone(),
                     instance: instance.clone(),
-                    video,
-                    frame,
+                    video: Some(video),
+                    frame: Some(frame),
                 });
             }
         }
@@ -163,6 +136,33 @@ pub fn scan(root: &Path, every_nth: usize) -> Result<(Vec<RawSample>, Vec<Skip>)
         }
     }
     Ok((samples, skips))
+}
+
+/// Reads a Washington-layout dataset and its trials; a trial naming an instance the dataset
+/// lacks is reported.
+pub fn read(data: &DataConfig) -> Result<Dataset> {
+    let (samples, mut skips) = scan(&data.root, data.every_nth)?;
+    let trials = read_trials(&data.splits_path())?;
+    let instances: std::collections::BTreeSet<&str> =
+        samples.iter().map(|s| s.instance.as_str()).collect();
+    for t in &trials {
+        for inst in &t.test_instances {
+            if !instances.contains(inst.as_str()) {
+                skips.push(Skip {
+                    item: inst.clone(),
+                    reason: format!(
+                        "trial {} holds out instance {inst}, which the dataset does not have",
+                        t.trial
+                    ),
+                });
+            }
+        }
+    }
+    Ok(Dataset {
+        samples,
+        skips,
+        trials,
+    })
 }
 
 /// Parses `testinstance_ids.txt`: header lines such as `***** trial 1 *****` (spacing and case

@@ -1,0 +1,240 @@
+//! Datasets described by list files: the RCFusion authors' OCID crops (ARID20 → ARID10), and a
+//! generic CSV/TSV list (JHUIT-50 or any private dataset).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+use super::dataset::{Dataset, DepthSource, RawSample, Skip, Trial, id_from_path, inside};
+use super::wrgbd::read_trials;
+use crate::config::DataConfig;
+
+/// `[data.ocid]`: where the OCID crops keep what, relative to `root` (defaults: the authors'
+/// distribution).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OcidLayout {
+    pub train_list: PathBuf,
+    pub test_list: PathBuf,
+    pub train_root: PathBuf,
+    pub test_root: PathBuf,
+    pub rgb_dir: String,
+    pub normals_dir: String,
+}
+
+impl Default for OcidLayout {
+    fn default() -> Self {
+        Self {
+            train_list: "split_files_and_labels/arid20_clean_sync_instances.txt".into(),
+            test_list: "split_files_and_labels/arid10_clean_sync_instances.txt".into(),
+            train_root: "ARID20_crops".into(),
+            test_root: "ARID10_crops".into(),
+            rgb_dir: "squared_rgb".into(),
+            normals_dir: "surfnorm++".into(),
+        }
+    }
+}
+
+/// What the depth column of a generic list holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ListDepth {
+    /// 16-bit millimetres, encoded by `depth_encoding`.
+    #[default]
+    Raw,
+    /// An already encoded 3-channel image.
+    Encoded,
+}
+
+/// What the fourth column of a generic list holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ListGroup {
+    /// `train` or `test`: one fixed split.
+    #[default]
+    Split,
+    /// An instance id; trials come from the `splits` file (testinstance_ids format).
+    Instance,
+}
+
+fn read_text(path: &Path, what: &str) -> Result<String> {
+    std::fs::read_to_string(path).with_context(|| format!("cannot read {what} {}", path.display()))
+}
+
+/// One trial holding out every `test/<category>` group.
+fn fixed_split(samples: &[RawSample]) -> Vec<Trial> {
+    let test: BTreeSet<String> = samples
+        .iter()
+        .filter(|s| s.instance.starts_with("test/"))
+        .map(|s| s.instance.clone())
+        .collect();
+    vec![Trial {
+        trial: 1,
+        test_instances: test.into_iter().collect(),
+    }]
+}
+
+/// Drops samples whose files are missing (a skip each) and keeps every n-th of the rest.
+fn existing(candidates: Vec<RawSample>, every_nth: usize, skips: &mut Vec<Skip>) -> Vec<RawSample> {
+    let mut kept = Vec::new();
+    for s in candidates {
+        match s.inputs().into_iter().find(|p| !p.is_file()) {
+            Some(missing) => skips.push(Skip {
+                item: s.id.clone(),
+                reason: format!("incomplete: missing {}", missing.display()),
+            }),
+            None => kept.push(s),
+        }
+    }
+    kept.into_iter().step_by(every_nth.max(1)).collect()
+}
+
+/// The RCFusion authors' OCID crops: an RGB tree and a surface-normal tree with the same
+/// relative paths, and `relpath label` lists for train (ARID20) and test (ARID10).
+pub fn read_ocid(data: &DataConfig) -> Result<Dataset> {
+    let layout = &data.ocid;
+    if !data.root.is_dir() {
+        bail!("dataset root {} is not a folder", data.root.display());
+    }
+    let (mut candidates, mut skips) = (Vec::new(), Vec::new());
+    for (split, list, tree) in [
+        ("train", &layout.train_list, &layout.train_root),
+        ("test", &layout.test_list, &layout.test_root),
+    ] {
+        let list_path = data.root.join(list);
+        let text = read_text(&list_path, "OCID list")?;
+        let tree = data.root.join(tree);
+        for (n, line) in text.lines().enumerate() {
+            let line = line.trim();
+            if line.is_empty() {
+                continue;
+            }
+            let Some((rel, label)) = line.rsplit_once(char::is_whitespace) else {
+                skips.push(Skip {
+                    item: format!("{}:{}", list_path.display(), n + 1),
+                    reason: format!("expected `relative/path label`, found {line:?}"),
+                });
+                continue;
+            };
+            let rel = rel.trim();
+            let where_ = || format!("{}:{}", list_path.display(), n + 1);
+            let rgb = inside(&tree.join(&layout.rgb_dir), rel).with_context(where_)?;
+            let normals = inside(&tree.join(&layout.normals_dir), rel).with_context(where_)?;
+            candidates.push(RawSample {
+                id: id_from_path(&format!("{split}__"), rel),
+                category: label.to_string(),
+                instance: format!("{split}/{label}"),
+                video: None,
+                frame: None,
+                rgb,
+                depth: DepthSource::Encoded(normals),
+            });
+        }
+    }
+    let samples = existing(candidates, data.every_nth, &mut skips);
+    let trials = fixed_split(&samples);
+    Ok(Dataset {
+        samples,
+        skips,
+        trials,
+    })
+}
+
+/// A generic list: `rgb, depth, label, split-or-instance` per line (comma- or tab-separated,
+/// `#` comments, an optional header), paths relative to the list file.
+pub fn read_list(data: &DataConfig) -> Result<Dataset> {
+    let Some(list_path) = &data.list else {
+        bail!("format = \"list\" needs data.list, the path of the list file");
+    };
+    let text = read_text(list_path, "list file")?;
+    let base = list_path.parent().unwrap_or(Path::new("."));
+    let (mut candidates, mut skips) = (Vec::new(), Vec::new());
+    let mut ids = BTreeMap::new();
+    for (n, raw_line) in text.lines().enumerate() {
+        let line = raw_line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let here = format!("{}:{}", list_path.display(), n + 1);
+        let cols: Vec<&str> = if line.contains('\t') {
+            line.split('\t')
+        } else {
+            line.split(',')
+        }
+        .map(str::trim)
+        .collect();
+        if cols.len() == 4 && cols[2].eq_ignore_ascii_case("label") {
+            continue; // header
+        }
+        if cols.len() != 4 {
+            skips.push(Skip {
+                item: here,
+                reason: format!(
+                    "expected 4 columns (rgb, depth, label, split or instance), found {}",
+                    cols.len()
+                ),
+            });
+            continue;
+        }
+        let (label, group) = (cols[2], cols[3]);
+        let instance = match data.list_group {
+            ListGroup::Split => match group.to_ascii_lowercase().as_str() {
+                split @ ("train" | "test") => format!("{split}/{label}"),
+                _ => {
+                    skips.push(Skip {
+                        item: here,
+                        reason: format!("split must be train or test, found {group:?}"),
+                    });
+                    continue;
+                }
+            },
+            ListGroup::Instance => group.to_string(),
+        };
+        let rgb = inside(base, cols[0]).with_context(|| here.clone())?;
+        let depth_path = inside(base, cols[1]).with_context(|| here.clone())?;
+        let id = id_from_path("", cols[0]);
+        if let Some(first) = ids.insert(id.clone(), n + 1) {
+            skips.push(Skip {
+                item: here,
+                reason: format!("same RGB file as line {first}"),
+            });
+            continue;
+        }
+        candidates.push(RawSample {
+            id,
+            category: label.to_string(),
+            instance,
+            video: None,
+            frame: None,
+            rgb,
+            depth: match data.list_depth {
+                ListDepth::Raw => DepthSource::Raw {
+                    depth: depth_path,
+                    mask: None,
+                    loc: None,
+                },
+                ListDepth::Encoded => DepthSource::Encoded(depth_path),
+            },
+        });
+    }
+    let samples = existing(candidates, data.every_nth, &mut skips);
+    let trials = match data.list_group {
+        ListGroup::Split => fixed_split(&samples),
+        ListGroup::Instance => match &data.splits {
+            Some(path) => read_trials(path)?,
+            None => bail!(
+                "list_group = \"instance\" needs data.splits, a testinstance_ids-style trials file"
+            ),
+        },
+    };
+    if samples.is_empty() && skips.is_empty() {
+        bail!("list file {} names no sample", list_path.display());
+    }
+    Ok(Dataset {
+        samples,
+        skips,
+        trials,
+    })
+}

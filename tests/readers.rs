@@ -1,0 +1,175 @@
+//! The OCID and generic-list readers, through `preprocess`.
+
+use std::path::Path;
+
+use rcfusion::config::Config;
+use rcfusion::data::loader::{ProcessedSet, Subset};
+use rcfusion::data::preprocess::{self, Options};
+use rcfusion::data::synth::{SynthSpec, generate};
+
+fn write_config(dir: &Path, data: &str) -> Config {
+    let path = dir.join("c.toml");
+    std::fs::write(
+        &path,
+        format!("[model]\nimage_size = 32\n[data]\nprocessed = \"out\"\n{data}"),
+    )
+    .unwrap();
+    Config::load(&path).unwrap()
+}
+
+fn run(c: &Config) -> anyhow::Result<preprocess::Summary> {
+    preprocess::run(&c.data, c.model.image_size, Options::default())
+}
+
+fn png(path: &Path, colour: [u8; 3], w: u32, h: u32) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    image::RgbImage::from_pixel(w, h, image::Rgb(colour))
+        .save(path)
+        .unwrap();
+}
+
+#[test]
+fn ocid_crops_train_on_arid20_and_test_on_arid10() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ocid");
+    let mut lists = [String::new(), String::new()];
+    for (k, (tree, n)) in [("ARID20_crops", 6), ("ARID10_crops", 3)]
+        .into_iter()
+        .enumerate()
+    {
+        for i in 0..n {
+            let rel = format!("table/seq{i}/crop_{i}.png");
+            let label = [2, 10, 7][i % 3];
+            png(
+                &root.join(tree).join("squared_rgb").join(&rel),
+                [i as u8 * 20, 0, 0],
+                40,
+                40,
+            );
+            png(
+                &root.join(tree).join("surfnorm++").join(&rel),
+                [128, 128, 255],
+                40,
+                40,
+            );
+            lists[k].push_str(&format!("{rel} {label}\n"));
+        }
+    }
+    lists[1].push_str("table/seq9/missing.png 2\n");
+    let split_dir = root.join("split_files_and_labels");
+    std::fs::create_dir_all(&split_dir).unwrap();
+    std::fs::write(split_dir.join("arid20_clean_sync_instances.txt"), &lists[0]).unwrap();
+    std::fs::write(split_dir.join("arid10_clean_sync_instances.txt"), &lists[1]).unwrap();
+
+    let c = write_config(dir.path(), "format = \"ocid\"\nroot = \"ocid\"\n");
+    let summary = run(&c).unwrap();
+    assert_eq!(
+        (
+            summary.samples,
+            summary.classes,
+            summary.splits,
+            summary.skipped
+        ),
+        (9, 3, 1, 1)
+    );
+    let set = ProcessedSet::open(&dir.path().join("out")).unwrap();
+    // Numeric labels keep their numeric order.
+    assert_eq!(set.classes, ["2", "7", "10"]);
+    let test = set.subset(1, Subset::Test, 0).unwrap();
+    assert_eq!(test.len(), 3);
+    assert!(
+        test.iter()
+            .all(|&i| set.samples[i].id.starts_with("test__"))
+    );
+    let train = set.subset(1, Subset::Train, 0).unwrap();
+    let val = set.subset(1, Subset::Validation, 0).unwrap();
+    assert_eq!(train.len() + val.len(), 6);
+}
+
+/// A generic list over a synthetic Washington set's raw files.
+fn synthetic_list(dir: &Path, sep: &str, extra: &str) -> String {
+    let spec = SynthSpec {
+        categories: 2,
+        instances: 2,
+        frames: 2,
+        seed: 3,
+    };
+    generate(&dir.join("raw"), &spec).unwrap();
+    let mut list = format!("rgb{sep}depth{sep}label{sep}split\n# a comment\n");
+    for cat in ["red_dome", "green_dome"] {
+        for inst in 1..=2 {
+            for (video, frame) in [(1, 1), (2, 1)] {
+                let stem = format!("raw/{cat}/{cat}_{inst}/{cat}_{inst}_{video}_{frame}");
+                let split = if inst == 2 { "test" } else { "train" };
+                list.push_str(&format!(
+                    "{stem}_crop.png{sep}{stem}_depthcrop.png{sep}{cat}{sep}{split}\n"
+                ));
+            }
+        }
+    }
+    list.push_str(extra);
+    list
+}
+
+#[test]
+fn a_csv_or_tsv_list_with_raw_depth_is_encoded_like_washington() {
+    for sep in [",", "\t"] {
+        let dir = tempfile::tempdir().unwrap();
+        let list = synthetic_list(
+            dir.path(),
+            sep,
+            &format!("a.png{sep}b.png{sep}x\nbad line\n"),
+        );
+        std::fs::write(dir.path().join("list.csv"), list).unwrap();
+        let c = write_config(
+            dir.path(),
+            "format = \"list\"\nlist = \"list.csv\"\nlist_depth = \"raw\"\n",
+        );
+        let summary = run(&c).unwrap();
+        assert_eq!(summary.samples, 8, "{sep:?}");
+        assert_eq!(summary.classes, 2);
+        assert_eq!(summary.skipped, 2, "a 3-column row and a 1-column row");
+        let set = ProcessedSet::open(&dir.path().join("out")).unwrap();
+        assert_eq!(set.subset(1, Subset::Test, 0).unwrap().len(), 4);
+        let normals = image::open(dir.path().join("out").join(&set.samples[0].normals))
+            .unwrap()
+            .to_rgb8();
+        assert_ne!(normals.get_pixel(16, 16).0, [0, 0, 0]);
+    }
+}
+
+#[test]
+fn list_paths_that_leave_the_root_are_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    for (row, needle) in [
+        ("../outside.png,raw/x.png,a,train\n", "../outside.png"),
+        ("/etc/hostname,raw/x.png,a,train\n", "/etc/hostname"),
+    ] {
+        let list = synthetic_list(dir.path(), ",", row);
+        std::fs::write(dir.path().join("list.csv"), list).unwrap();
+        let c = write_config(dir.path(), "format = \"list\"\nlist = \"list.csv\"\n");
+        let msg = format!("{:#}", run(&c).unwrap_err());
+        assert!(msg.contains(needle) && msg.contains("list.csv:"), "{msg}");
+    }
+}
+
+#[test]
+fn instance_lists_need_a_trials_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let list = synthetic_list(dir.path(), ",", "");
+    std::fs::write(
+        dir.path().join("list.csv"),
+        list.replace(",train\n", ",red_dome_1\n"),
+    )
+    .unwrap();
+    let c = write_config(
+        dir.path(),
+        "format = \"list\"\nlist = \"list.csv\"\nlist_group = \"instance\"\n",
+    );
+    assert!(format!("{:#}", run(&c).unwrap_err()).contains("data.splits"));
+    let c = write_config(
+        dir.path(),
+        "format = \"list\"\nlist = \"list.csv\"\nlist_group = \"instance\"\nsplits = \"raw/testinstance_ids.txt\"\n",
+    );
+    assert_eq!(run(&c).unwrap().splits, 10);
+}
