@@ -4,12 +4,12 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 
-use rcfusion::backend;
 use rcfusion::config::{BackendKind, Config};
 use rcfusion::data::preprocess;
 use rcfusion::data::synth::{SynthSpec, generate};
 use rcfusion::model::checkpoint;
 use rcfusion::predict::{Predictor, import_network, read_classes};
+use rcfusion::{backend, bench};
 
 /// RCFusion: RGB-D object recognition with recurrent convolutional fusion.
 ///
@@ -58,6 +58,35 @@ enum Command {
     Preprocess(PreprocessArgs),
     /// Run the main job on the built-in synthetic dataset: synth, then preprocess.
     Demo(DemoArgs),
+    /// Time the real code paths: inference, preprocessing, loading.
+    ///
+    /// Reports the median and spread of pairs/s (crops/s for preprocess) after one warm-up
+    /// step, GFLOP/s from the analytic FLOP count, and peak resident memory. infer needs no
+    /// dataset: it runs on random inputs of the configured size.
+    ///
+    /// Example: rcfusion bench --config configs/wrgbd.toml --mode infer --batch 8 --steps 5
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// TOML config (backend, [model], [data]).
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    #[arg(long, value_enum, default_value = "infer")]
+    mode: bench::Mode,
+    /// Pairs per step (infer, load); crops per run (preprocess).
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Timed steps after the warm-up.
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// Class count of the benchmarked network.
+    #[arg(long, default_value_t = 51)]
+    classes: usize,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -76,6 +105,12 @@ struct SynthArgs {
     frames: usize,
     #[arg(long, default_value_t = SynthSpec::default().seed)]
     seed: u64,
+    /// Smallest crop side in pixels.
+    #[arg(long, default_value_t = SynthSpec::default().crop[0])]
+    min_crop: u32,
+    /// Largest crop side in pixels.
+    #[arg(long, default_value_t = SynthSpec::default().crop[1])]
+    max_crop: u32,
 }
 
 #[derive(Args)]
@@ -216,6 +251,7 @@ fn synth(args: SynthArgs) -> Result<()> {
         instances: args.instances,
         frames: args.frames,
         seed: args.seed,
+        crop: [args.min_crop, args.max_crop],
     };
     let frames = generate(&args.out, &spec)?;
     println!("wrote {frames} frames to {}", args.out.display());
@@ -271,6 +307,35 @@ fn demo(args: DemoArgs) -> Result<()> {
     print_summary(&summary, false)
 }
 
+fn run_bench(args: BenchArgs) -> Result<()> {
+    let config = Config::load(&args.config)?;
+    let report = bench::run(&config, args.mode, args.batch, args.steps, args.classes)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        let unit = if args.mode == bench::Mode::Preprocess {
+            "crops/s"
+        } else {
+            "pairs/s"
+        };
+        println!(
+            "{:?} on {:?}, batch {}: {:.2} {unit} (min {:.2}, max {:.2}){}, peak RSS {:.0} MB",
+            report.mode,
+            report.backend,
+            report.batch,
+            report.pairs_per_s,
+            report.min_pairs_per_s,
+            report.max_pairs_per_s,
+            report
+                .gflops
+                .map(|g| format!(", {g:.1} GFLOP/s"))
+                .unwrap_or_default(),
+            report.peak_rss_mb
+        );
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -279,6 +344,7 @@ fn main() -> ExitCode {
         Command::Synth(args) => synth(args),
         Command::Preprocess(args) => run_preprocess(args),
         Command::Demo(args) => demo(args),
+        Command::Bench(args) => run_bench(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -14,6 +14,7 @@ fn processed(dir: &std::path::Path, instances: usize) -> ProcessedSet {
         instances,
         frames: 4,
         seed: 5,
+        ..SynthSpec::default()
     };
     generate(&dir.join("raw"), &spec).unwrap();
     std::fs::write(

@@ -21,6 +21,7 @@ const SPEC: SynthSpec = SynthSpec {
     instances: 3,
     frames: 3,
     seed: 11,
+    crop: [48, 96],
 };
 
 /// A synthetic dataset and a config pointing at it.

@@ -93,6 +93,7 @@ fn synthetic_list(dir: &Path, sep: &str, extra: &str) -> String {
         instances: 2,
         frames: 2,
         seed: 3,
+        ..SynthSpec::default()
     };
     generate(&dir.join("raw"), &spec).unwrap();
     let mut list = format!("rgb{sep}depth{sep}label{sep}split\n# a comment\n");

@@ -57,6 +57,8 @@ pub struct SynthSpec {
     pub instances: usize,
     pub frames: usize,
     pub seed: u64,
+    /// Smallest and largest crop side in pixels (Washington's crops are mostly 80–200).
+    pub crop: [u32; 2],
 }
 
 impl Default for SynthSpec {
@@ -66,6 +68,7 @@ impl Default for SynthSpec {
             instances: 4,
             frames: 12,
             seed: 7,
+            crop: [48, 96],
         }
     }
 }
@@ -117,7 +120,7 @@ struct Frame {
     loc: (u32, u32),
 }
 
-fn render(category: &Category, instance_rng_seed: u64, frame_seed: u64) -> Frame {
+fn render(category: &Category, crop: [u32; 2], instance_rng_seed: u64, frame_seed: u64) -> Frame {
     // Per-instance traits (tint, size) stay fixed across its frames.
     let mut inst = ChaCha8Rng::seed_from_u64(instance_rng_seed);
     let tint: [f64; 3] = [0, 1, 2].map(|_| inst.random_range(-25.0..25.0));
@@ -125,7 +128,10 @@ fn render(category: &Category, instance_rng_seed: u64, frame_seed: u64) -> Frame
     let tall = inst.random_range(0.6..1.0);
 
     let mut rng = ChaCha8Rng::seed_from_u64(frame_seed);
-    let (w, h) = (rng.random_range(48..=96u32), rng.random_range(48..=96u32));
+    let (w, h) = (
+        rng.random_range(crop[0]..=crop[1]),
+        rng.random_range(crop[0]..=crop[1]),
+    );
     let loc = (rng.random_range(1..=640 - w), rng.random_range(1..=480 - h));
     let centre = (
         w as f64 / 2.0 + rng.random_range(-3.0..3.0),
@@ -197,6 +203,12 @@ pub fn generate(out: &Path, spec: &SynthSpec) -> Result<usize> {
     if spec.frames == 0 {
         bail!("--frames must be at least 1");
     }
+    if spec.crop[0] < 8 || spec.crop[0] > spec.crop[1] || spec.crop[1] > 400 {
+        bail!(
+            "crop sides must satisfy 8 <= min <= max <= 400, got {:?}",
+            spec.crop
+        );
+    }
     let cats = categories(spec.categories)?;
     let jobs: Vec<(usize, usize, usize)> = (0..cats.len())
         .flat_map(|c| {
@@ -214,7 +226,7 @@ pub fn generate(out: &Path, spec: &SynthSpec) -> Result<usize> {
                 .wrapping_mul(0x9E37_79B9_7F4A_7C15)
                 .wrapping_add(((c as u64) << 40) | ((i as u64) << 20) | salt)
         };
-        let frame = render(cat, key(0xFFFFF), key(f as u64));
+        let frame = render(cat, spec.crop, key(0xFFFFF), key(f as u64));
         let stem = format!("{instance}_{}_{}", VIDEOS[f % 3], f / 3 + 1);
         let path = |suffix: &str| dir.join(format!("{stem}_{suffix}"));
         frame.rgb.save(path("crop.png"))?;
@@ -258,12 +270,12 @@ mod tests {
     fn rendering_is_deterministic_and_profile_only_shows_in_depth() {
         let cats = categories(4).unwrap();
         let (dome, cone) = (&cats[0], &cats[2]);
-        let a = render(dome, 1, 2);
-        let b = render(dome, 1, 2);
+        let a = render(dome, [48, 96], 1, 2);
+        let b = render(dome, [48, 96], 1, 2);
         assert_eq!(a.rgb, b.rgb);
         assert_eq!(a.depth, b.depth);
         // Same seeds, other profile: the RGB crop and mask are identical, the depth is not.
-        let c = render(cone, 1, 2);
+        let c = render(cone, [48, 96], 1, 2);
         assert_eq!(a.rgb, c.rgb);
         assert_eq!(a.mask, c.mask);
         assert_ne!(a.depth, c.depth);

@@ -71,6 +71,51 @@ impl NetworkConfig {
     }
 }
 
+impl NetworkConfig {
+    /// Multiply-adds ×2 of one forward pass for one pair (convolutions, projections, fusion and
+    /// classifier; BN, pooling and activations are negligible and left out).
+    pub fn forward_flops(&self) -> f64 {
+        let m = &self.model;
+        let s = m.image_size as f64;
+        let conv = |c_in: f64, c_out: f64, k: f64, out: f64| 2.0 * c_in * c_out * k * k * out * out;
+        let mut stream = conv(3.0, 64.0, 7.0, s / 2.0);
+        for (stage, (c_in, c_out)) in [(64.0, 64.0), (64.0, 128.0), (128.0, 256.0), (256.0, 512.0)]
+            .into_iter()
+            .enumerate()
+        {
+            let out = s / resnet::LEVEL_STRIDES[1 + 2 * stage] as f64;
+            stream += conv(c_in, c_out, 3.0, out) + 3.0 * conv(c_out, c_out, 3.0, out);
+            if c_in != c_out {
+                stream += conv(c_in, c_out, 1.0, out);
+            }
+        }
+        let d = m.projection_dim as f64;
+        let (mem, k) = (m.memory as f64, self.num_classes as f64);
+        let levels: Vec<usize> = match m.levels {
+            crate::config::Levels::All => (0..9).collect(),
+            crate::config::Levels::Last => vec![8],
+        };
+        let projections: f64 = levels
+            .iter()
+            .map(|&l| {
+                let h = m.image_size / resnet::LEVEL_STRIDES[l];
+                let kernel = projection::spatial_kernel(h);
+                let out = ((h - kernel) / kernel + 1) as f64;
+                conv(resnet::LEVEL_CHANNELS[l] as f64, d, kernel as f64, out) + conv(d, d, 1.0, out)
+            })
+            .sum();
+        let steps = levels.len() as f64;
+        let fusion = match m.fusion {
+            crate::config::Fusion::Gru => steps * 2.0 * (2.0 * d * 3.0 * mem + mem * 3.0 * mem),
+            crate::config::Fusion::Fc => 2.0 * steps * 2.0 * d * mem,
+        };
+        match m.modality {
+            Modality::Rgbd => 2.0 * (stream + projections) + fusion + 2.0 * mem * k,
+            _ => stream + 2.0 * resnet::FEATURE_DIM as f64 * k,
+        }
+    }
+}
+
 /// A built network of any configured variant.
 #[derive(Debug)]
 pub enum Network {
@@ -93,5 +138,29 @@ impl Network {
                 _ => net.forward(rgb),
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flop_count_matches_the_known_figures() {
+        // ResNet-18 at 224²: 1.82 GMAC; RCFusion (D = 512, M = 50): about 10.9 GFLOP per pair.
+        let rgb = NetworkConfig::new(
+            ModelConfig {
+                modality: Modality::Rgb,
+                ..ModelConfig::default()
+            },
+            1000,
+        );
+        assert!(
+            (rgb.forward_flops() / 2e9 - 1.82).abs() < 0.02,
+            "{}",
+            rgb.forward_flops()
+        );
+        let fusion = NetworkConfig::new(ModelConfig::default(), 51).forward_flops();
+        assert!((10.5e9..11.2e9).contains(&fusion), "{fusion}");
     }
 }

@@ -1,0 +1,178 @@
+//! `rcfusion bench`: the real code paths, timed after warm-up.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use burn::tensor::{Distribution, Tensor};
+use serde::Serialize;
+
+use crate::backend;
+use crate::config::{BackendKind, Config, DataConfig, DataFormat};
+use crate::data::loader::{Loader, LoaderOptions, ProcessedSet, Subset};
+use crate::data::preprocess::{self, Options};
+use crate::data::synth::{SynthSpec, generate};
+use crate::model::NetworkConfig;
+
+/// What to time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Forward pass in eval mode on random inputs.
+    Infer,
+    /// Depth encoding, squaring and resizing of Washington-sized crops (crops/s).
+    Preprocess,
+    /// The loader with augmentation over a processed set (pairs/s).
+    Load,
+}
+
+/// One benchmark's figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub mode: Mode,
+    pub backend: BackendKind,
+    pub batch: usize,
+    /// Median over the timed steps (pairs, or crops for `preprocess`, per second).
+    pub pairs_per_s: f64,
+    pub min_pairs_per_s: f64,
+    pub max_pairs_per_s: f64,
+    /// From the analytic FLOP count (`infer` only).
+    pub gflops: Option<f64>,
+    pub peak_rss_mb: f64,
+}
+
+/// Peak resident memory of this process so far (Linux; 0 elsewhere).
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+            line.split_whitespace().nth(1)?.parse::<f64>().ok()
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Times `step` (which handles `items` items) `steps` times after one warm-up.
+fn time(steps: usize, items: usize, mut step: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
+    step()?;
+    let mut rates = Vec::with_capacity(steps);
+    for _ in 0..steps.max(1) {
+        let start = Instant::now();
+        step()?;
+        rates.push(items as f64 / start.elapsed().as_secs_f64());
+    }
+    rates.sort_by(f64::total_cmp);
+    Ok(rates)
+}
+
+/// `data` pointed at a fresh synthetic Washington-layout set under `dir`, with crops of
+/// Washington's sizes and no subsampling, and the number of crops in it.
+fn synthetic_data(
+    config: &Config,
+    dir: &std::path::Path,
+    frames: usize,
+) -> Result<(DataConfig, usize)> {
+    let spec = SynthSpec {
+        categories: 4,
+        instances: 4,
+        frames: frames.div_ceil(16).max(1),
+        seed: 1,
+        crop: [100, 180],
+    };
+    generate(&dir.join("raw"), &spec)?;
+    let data = DataConfig {
+        format: DataFormat::Wrgbd,
+        root: dir.join("raw"),
+        splits: None,
+        processed: dir.join("out"),
+        every_nth: 1,
+        ..config.data.clone()
+    };
+    Ok((data, spec.categories * spec.instances * spec.frames))
+}
+
+pub fn run(
+    config: &Config,
+    mode: Mode,
+    batch: usize,
+    steps: usize,
+    classes: usize,
+) -> Result<Report> {
+    let batch = batch.max(1);
+    let size = config.model.image_size;
+    let (rates, gflops) = match mode {
+        Mode::Infer => {
+            let device = backend::device(config.backend);
+            let network_config = NetworkConfig::new(config.model.clone(), classes);
+            let network = network_config.init(&device)?;
+            let input = || {
+                Tensor::<4>::random(
+                    [batch, 3, size, size],
+                    Distribution::Normal(0.0, 1.0),
+                    &device,
+                )
+            };
+            let (rgb, normals) = (input(), input());
+            let rates = time(steps, batch, || {
+                let logits = network.forward(rgb.clone(), normals.clone());
+                // Reading the result back waits for the device.
+                logits.into_data();
+                Ok(())
+            })?;
+            let g = network_config.forward_flops() * rates[rates.len() / 2] / 1e9;
+            (rates, Some(g))
+        }
+        Mode::Preprocess => {
+            let dir = tempfile_dir()?;
+            let (data, crops) = synthetic_data(config, &dir, batch)?;
+            let rates = time(steps, crops, || {
+                let _ = std::fs::remove_dir_all(&data.processed);
+                preprocess::run(&data, size, Options::default()).map(|_| ())
+            })?;
+            let _ = std::fs::remove_dir_all(&dir);
+            (rates, None)
+        }
+        Mode::Load => {
+            let dir = tempfile_dir()?;
+            let (data, _) = synthetic_data(config, &dir, 4 * batch)?;
+            preprocess::run(&data, size, Options::default())?;
+            let set = ProcessedSet::open(&data.processed)?;
+            let indices = set.subset(1, Subset::Train, config.seed)?;
+            let options = LoaderOptions {
+                batch_size: batch,
+                shuffle: true,
+                augment: Some(config.data.augment.clone()),
+                seed: config.seed,
+                prefetch: 2,
+            };
+            let device = backend::device(config.backend);
+            let mut epoch = 0;
+            let rates = time(steps, indices.len(), || {
+                epoch += 1;
+                for b in Loader::new(&set, &indices, &options, epoch, &device) {
+                    b?;
+                }
+                Ok(())
+            })?;
+            let _ = std::fs::remove_dir_all(&dir);
+            (rates, None)
+        }
+    };
+    Ok(Report {
+        mode,
+        backend: config.backend,
+        batch,
+        pairs_per_s: rates[rates.len() / 2],
+        min_pairs_per_s: rates[0],
+        max_pairs_per_s: rates[rates.len() - 1],
+        gflops,
+        peak_rss_mb: peak_rss_mb(),
+    })
+}
+
+/// A fresh scratch folder under the system temp dir.
+fn tempfile_dir() -> Result<std::path::PathBuf> {
+    let dir = std::env::temp_dir().join(format!("rcfusion-bench-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}
