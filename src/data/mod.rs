@@ -5,6 +5,7 @@ pub mod depth;
 pub mod image;
 pub mod lists;
 pub mod loader;
+pub mod matfile;
 pub mod preprocess;
 pub mod synth;
 pub mod wrgbd;

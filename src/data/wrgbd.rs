@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 
 use super::dataset::{Dataset, DepthSource, RawSample, Skip, Trial};
+use super::matfile;
 use crate::config::DataConfig;
 
 const PARTS: [&str; 4] = ["_crop.png", "_depthcrop.png", "_maskcrop.png", "_loc.txt"];
@@ -142,7 +143,20 @@ pub fn scan(root: &Path, every_nth: usize) -> Result<(Vec<RawSample>, Vec<Skip>)
 /// lacks is reported.
 pub fn read(data: &DataConfig) -> Result<Dataset> {
     let (samples, mut skips) = scan(&data.root, data.every_nth)?;
-    let trials = read_trials(&data.splits_path())?;
+    let splits = data.splits_path();
+    let trials = if splits
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("mat"))
+    {
+        let categories: Vec<String> = sorted_dirs(&data.root)?
+            .iter()
+            .map(|p| name_of(p))
+            .collect();
+        trials_from_matrix(&matfile::read_matrix(&splits)?, &categories)
+            .with_context(|| splits.display().to_string())?
+    } else {
+        read_trials(&splits)?
+    };
     let instances: std::collections::BTreeSet<&str> =
         samples.iter().map(|s| s.instance.as_str()).collect();
     for t in &trials {
@@ -163,6 +177,40 @@ pub fn read(data: &DataConfig) -> Result<Dataset> {
         skips,
         trials,
     })
+}
+
+/// Trials from a `splits.mat` matrix of held-out instance numbers: one row per category (in
+/// sorted folder order) and one column per trial, or the transpose.
+pub fn trials_from_matrix(m: &matfile::Matrix, categories: &[String]) -> Result<Vec<Trial>> {
+    let by_rows = m.rows == categories.len();
+    if !by_rows && m.cols != categories.len() {
+        bail!(
+            "a {}×{} split matrix does not fit {} category folders",
+            m.rows,
+            m.cols,
+            categories.len()
+        );
+    }
+    let trials = if by_rows { m.cols } else { m.rows };
+    (0..trials)
+        .map(|t| {
+            let test_instances = categories
+                .iter()
+                .enumerate()
+                .map(|(c, name)| {
+                    let v = if by_rows { m.at(c, t) } else { m.at(t, c) };
+                    if v.fract() != 0.0 || v < 1.0 {
+                        bail!("trial {}: {v} is not an instance number", t + 1);
+                    }
+                    Ok(format!("{name}_{}", v as u64))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            Ok(Trial {
+                trial: t as u32 + 1,
+                test_instances,
+            })
+        })
+        .collect()
 }
 
 /// Parses `testinstance_ids.txt`: header lines such as `***** trial 1 *****` (spacing and case
@@ -207,15 +255,6 @@ pub fn parse_trials(text: &str, origin: &str) -> Result<Vec<Trial>> {
 
 /// Reads the trials file at `path`.
 pub fn read_trials(path: &Path) -> Result<Vec<Trial>> {
-    if path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("mat"))
-    {
-        bail!(
-            "{}: MATLAB split files are not read yet; use testinstance_ids.txt",
-            path.display()
-        );
-    }
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("cannot read split file {}", path.display()))?;
     parse_trials(&text, &path.display().to_string())
@@ -244,6 +283,67 @@ mod tests {
         let e = parse_trials("*** trial x ***\n", "ids.txt").unwrap_err();
         assert!(format!("{e:#}").contains("trial number"));
         assert!(parse_trials("\n\n", "ids.txt").is_err());
+    }
+
+    #[test]
+    fn splits_mat_holds_out_the_listed_instance_numbers() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = crate::data::synth::SynthSpec {
+            categories: 4,
+            instances: 3,
+            frames: 1,
+            ..Default::default()
+        };
+        crate::data::synth::generate(dir.path(), &spec).unwrap();
+        // 4 categories (sorted: green_cone, green_dome, red_cone, red_dome) × 2 trials.
+        let numbers = [1.0, 2.0, 3.0, 1.0, 2.0, 2.0, 2.0, 3.0];
+        for (rows, cols, values) in [(4, 2, numbers.to_vec()), (2, 4, transpose(&numbers, 4, 2))] {
+            let mat = dir.path().join("splits.mat");
+            std::fs::write(
+                &mat,
+                crate::data::matfile::tests::mat_file(rows, cols, &values, true),
+            )
+            .unwrap();
+            let data = DataConfig {
+                root: dir.path().to_path_buf(),
+                splits: Some(mat),
+                ..DataConfig::default()
+            };
+            let dataset = read(&data).unwrap();
+            assert_eq!(dataset.trials.len(), 2);
+            assert_eq!(
+                dataset.trials[1].test_instances,
+                ["green_cone_2", "green_dome_2", "red_cone_2", "red_dome_3"]
+            );
+            assert!(dataset.skips.is_empty(), "{:?}", dataset.skips);
+        }
+        let bad = dir.path().join("bad.mat");
+        std::fs::write(
+            &bad,
+            crate::data::matfile::tests::mat_file(3, 2, &[1.0; 6], false),
+        )
+        .unwrap();
+        let data = DataConfig {
+            root: dir.path().to_path_buf(),
+            splits: Some(bad),
+            ..DataConfig::default()
+        };
+        let msg = format!("{:#}", read(&data).unwrap_err());
+        assert!(
+            msg.contains("bad.mat") && msg.contains("does not fit 4 category folders"),
+            "{msg}"
+        );
+    }
+
+    /// Column-major `rows`×`cols` values → the column-major values of the transpose.
+    fn transpose(v: &[f64], rows: usize, cols: usize) -> Vec<f64> {
+        let mut out = vec![0.0; v.len()];
+        for r in 0..rows {
+            for c in 0..cols {
+                out[c + r * cols] = v[r + c * rows];
+            }
+        }
+        out
     }
 
     #[test]
