@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::depth::{DepthEncoding, Intrinsics};
 use crate::data::lists::{ListDepth, ListGroup, OcidLayout};
 use crate::data::loader::Augment;
+use crate::train::TrainConfig;
 
 /// Which burn backend runs the tensors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -234,6 +235,7 @@ pub struct Config {
     pub seed: u64,
     pub model: ModelConfig,
     pub data: DataConfig,
+    pub train: TrainConfig,
 }
 
 impl Default for Config {
@@ -243,6 +245,7 @@ impl Default for Config {
             seed: 42,
             model: ModelConfig::default(),
             data: DataConfig::default(),
+            train: TrainConfig::default(),
         }
     }
 }
@@ -267,7 +270,11 @@ impl Config {
             &mut data.splits,
             &mut data.list,
         ];
-        let required = [&mut data.root, &mut data.processed];
+        let required = [
+            &mut data.root,
+            &mut data.processed,
+            &mut config.train.output,
+        ];
         for path in optional.into_iter().flatten().chain(required) {
             if path.is_relative() {
                 *path = base_dir.join(&*path);

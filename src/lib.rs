@@ -9,5 +9,7 @@ pub mod backend;
 pub mod bench;
 pub mod config;
 pub mod data;
+pub mod eval;
 pub mod model;
 pub mod predict;
+pub mod train;

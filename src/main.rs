@@ -7,9 +7,10 @@ use clap::{Args, Parser, Subcommand};
 use rcfusion::config::{BackendKind, Config};
 use rcfusion::data::preprocess;
 use rcfusion::data::synth::{SynthSpec, generate};
+use rcfusion::eval::{self, parse_splits};
 use rcfusion::model::checkpoint;
 use rcfusion::predict::{Predictor, import_network, read_classes};
-use rcfusion::{backend, bench};
+use rcfusion::{backend, bench, train};
 
 /// RCFusion: RGB-D object recognition with recurrent convolutional fusion.
 ///
@@ -56,7 +57,21 @@ enum Command {
     ///
     /// Example: rcfusion preprocess --config configs/wrgbd.toml --json
     Preprocess(PreprocessArgs),
-    /// Run the main job on the built-in synthetic dataset: synth, then preprocess.
+    /// Train the configured stages (rgb, depth, fusion) on one or more splits.
+    ///
+    /// Each stage keeps its validation-selected checkpoint and its per-epoch metrics
+    /// (metrics.jsonl, metrics.csv) in [train] output/split_<N>/<stage>/.
+    ///
+    /// Example: rcfusion train --config configs/wrgbd.toml --splits 1-10
+    Train(TrainArgs),
+    /// Test accuracy of every trained stage per split, with mean ± std (the paper's Table I).
+    ///
+    /// Prints the table and writes eval.md and eval.json into [train] output.
+    ///
+    /// Example: rcfusion eval --config configs/wrgbd.toml --splits 1-10 --json
+    Eval(EvalArgs),
+    /// Run the main job on the built-in synthetic dataset: synth, preprocess, train the three
+    /// stages on split 1, evaluate, and print the RGB / Depth / RGB-D table.
     Demo(DemoArgs),
     /// Time the real code paths: inference, preprocessing, loading.
     ///
@@ -124,6 +139,29 @@ struct PreprocessArgs {
     /// Fail if anything is skipped.
     #[arg(long)]
     strict: bool,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// TOML config ([model], [data], [train]).
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    /// Splits to train: 3, 1-10 or 1,4,7.
+    #[arg(long, alias = "split", default_value = "1")]
+    splits: String,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// TOML config ([data] processed, [train] output).
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    /// Splits to evaluate: 3, 1-10 or 1,4,7.
+    #[arg(long, default_value = "1")]
+    splits: String,
+    /// Print {"splits": [{"split", "rgb", "depth", "rgbd"}], "mean": {...}, "std": {...}}.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -285,6 +323,31 @@ fn run_preprocess(args: PreprocessArgs) -> Result<()> {
     print_summary(&summary, args.json)
 }
 
+fn run_train(args: TrainArgs) -> Result<()> {
+    let config = Config::load(&args.config)?;
+    for split in parse_splits(&args.splits)? {
+        for (stage, best) in train::train_split(&config, split, true)? {
+            println!(
+                "split {split} {}: best validation accuracy {:.1}%",
+                stage.name(),
+                100.0 * best
+            );
+        }
+    }
+    Ok(())
+}
+
+fn run_eval(args: EvalArgs) -> Result<()> {
+    let config = Config::load(&args.config)?;
+    let report = eval::evaluate(&config, &parse_splits(&args.splits)?)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{}", eval::table(&report));
+    }
+    Ok(())
+}
+
 const SYNTHETIC_CONFIG: &str = include_str!("../configs/synthetic.toml");
 
 fn demo(args: DemoArgs) -> Result<()> {
@@ -304,7 +367,12 @@ fn demo(args: DemoArgs) -> Result<()> {
     };
     let summary = preprocess::run(&config.data, config.model.image_size, options)?;
     print!("preprocess: ");
-    print_summary(&summary, false)
+    print_summary(&summary, false)?;
+    config.train.output = args.out.join("runs");
+    train::train_split(&config, 1, true)?;
+    let report = eval::evaluate(&config, &[1])?;
+    println!("\ntest accuracy (%), split 1:\n{}", eval::table(&report));
+    Ok(())
 }
 
 fn run_bench(args: BenchArgs) -> Result<()> {
@@ -343,6 +411,8 @@ fn main() -> ExitCode {
         Command::Import(args) => import(args),
         Command::Synth(args) => synth(args),
         Command::Preprocess(args) => run_preprocess(args),
+        Command::Train(args) => run_train(args),
+        Command::Eval(args) => run_eval(args),
         Command::Demo(args) => demo(args),
         Command::Bench(args) => run_bench(args),
     };

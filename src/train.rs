@@ -1,0 +1,471 @@
+//! `rcfusion train`: the paper's stages on one split of a processed set — `rgb` and `depth`
+//! (one ResNet-18 + classifier each), then `fusion` (RCFusion, its streams started from the
+//! stage checkpoints) — with RMSprop, a step LR decay, the max-norm constraint on the GRU and
+//! classifier weights, and model selection on the validation subset.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::module::{Module, Param};
+use burn::nn::Linear;
+use burn::nn::loss::CrossEntropyLossConfig;
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::{GradientsParams, RmsPropConfig};
+use burn::tensor::{Device, Tensor};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use crate::atomic;
+use crate::backend;
+use crate::config::{Config, Modality};
+use crate::data::loader::{Batch, Loader, LoaderOptions, ProcessedSet, Subset};
+use crate::model::checkpoint::{self, CheckpointInfo};
+use crate::model::{Network, NetworkConfig, RcFusion, SingleStream};
+
+/// One training stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    Rgb,
+    Depth,
+    Fusion,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 3] = [Stage::Rgb, Stage::Depth, Stage::Fusion];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Rgb => "rgb",
+            Stage::Depth => "depth",
+            Stage::Fusion => "fusion",
+        }
+    }
+
+    pub fn modality(self) -> Modality {
+        match self {
+            Stage::Rgb => Modality::Rgb,
+            Stage::Depth => Modality::Depth,
+            Stage::Fusion => Modality::Rgbd,
+        }
+    }
+}
+
+/// `[train]`. Defaults follow the paper (Section IV.C).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub stages: Vec<Stage>,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub momentum: f32,
+    pub alpha: f32,
+    pub epsilon: f32,
+    pub weight_decay: f32,
+    /// Fraction of the epochs after which the learning rate is multiplied by `lr_decay`.
+    pub lr_decay_at: f64,
+    pub lr_decay: f64,
+    /// Max-norm weight constraint on the GRU and classifier weights, applied after each step.
+    pub max_norm: Option<f64>,
+    /// Train only the projection blocks, fusion and classifier (the authors' released code).
+    pub freeze_backbones: bool,
+    /// Run folder: one sub-folder per split and stage.
+    pub output: PathBuf,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            stages: Stage::ALL.to_vec(),
+            epochs: 10,
+            batch_size: 64,
+            learning_rate: 1e-3,
+            momentum: 0.9,
+            alpha: 0.99,
+            epsilon: 1e-5,
+            weight_decay: 2e-4,
+            lr_decay_at: 0.5,
+            lr_decay: 0.1,
+            max_norm: Some(4.0),
+            freeze_backbones: false,
+            output: PathBuf::from("runs/wrgbd"),
+        }
+    }
+}
+
+/// Where a stage of a split keeps its files.
+pub fn stage_dir(output: &Path, split: u32, stage: Stage) -> PathBuf {
+    output.join(format!("split_{split}")).join(stage.name())
+}
+
+/// The checkpoint selected on validation.
+pub fn best_checkpoint(output: &Path, split: u32, stage: Stage) -> PathBuf {
+    stage_dir(output, split, stage).join("best.bpk")
+}
+
+/// One epoch's figures, as written to `metrics.jsonl` and `metrics.csv`.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpochMetrics {
+    pub epoch: usize,
+    pub learning_rate: f64,
+    pub train_loss: f64,
+    pub train_accuracy: f64,
+    pub validation_accuracy: f64,
+    pub pairs_per_s: f64,
+}
+
+/// Rescales each column (one output unit's incoming weights) to norm at most `max`.
+fn max_norm(weight: Param<Tensor<2>>, max: f64) -> Param<Tensor<2>> {
+    weight.map(|w| {
+        let w = w.detach();
+        let norms = w.clone().powf_scalar(2.0).sum_dim(0).sqrt();
+        let scale = norms
+            .add_scalar(1e-7)
+            .recip()
+            .mul_scalar(max)
+            .clamp_max(1.0);
+        (w * scale).detach()
+    })
+}
+
+fn constrain_linear(mut l: Linear, max: f64) -> Linear {
+    l.weight = max_norm(l.weight, max);
+    l
+}
+
+/// What the loop needs from a trainable network.
+trait Trainable: Module + Sized {
+    fn logits(&self, batch: &Batch) -> Tensor<2>;
+    fn constrain(self, max: f64) -> Self;
+    fn freeze_backbones(self) -> Self;
+    fn into_network(self, modality: Modality) -> Network;
+}
+
+impl Trainable for RcFusion {
+    fn logits(&self, batch: &Batch) -> Tensor<2> {
+        self.forward(batch.rgb.clone(), batch.normals.clone())
+    }
+
+    fn constrain(mut self, max: f64) -> Self {
+        if let Some(mut gru) = self.gru.take() {
+            gru.input = constrain_linear(gru.input, max);
+            gru.hidden = constrain_linear(gru.hidden, max);
+            self.gru = Some(gru);
+        }
+        self.classifier = constrain_linear(self.classifier, max);
+        self
+    }
+
+    fn freeze_backbones(mut self) -> Self {
+        self.rgb = self.rgb.freeze();
+        self.depth = self.depth.freeze();
+        self
+    }
+
+    fn into_network(self, _: Modality) -> Network {
+        Network::Fusion(self)
+    }
+}
+
+impl Trainable for SingleStream {
+    fn logits(&self, batch: &Batch) -> Tensor<2> {
+        // Which image a single stream reads is decided by the loader's caller (see `reads`).
+        self.forward(batch.rgb.clone())
+    }
+
+    fn constrain(mut self, max: f64) -> Self {
+        self.classifier = constrain_linear(self.classifier, max);
+        self
+    }
+
+    fn freeze_backbones(mut self) -> Self {
+        self.backbone = self.backbone.freeze();
+        self
+    }
+
+    fn into_network(self, modality: Modality) -> Network {
+        Network::Single {
+            net: self,
+            modality,
+        }
+    }
+}
+
+/// A depth-only batch is fed to the single stream through its `rgb` slot.
+fn for_stage(batch: Batch, stage: Stage) -> Batch {
+    match stage {
+        Stage::Depth => Batch {
+            rgb: batch.normals.clone(),
+            ..batch
+        },
+        _ => batch,
+    }
+}
+
+/// Accuracy of `network` on `indices`, with no augmentation.
+pub fn accuracy(
+    network: &Network,
+    set: &ProcessedSet,
+    indices: &[usize],
+    batch_size: usize,
+    device: &Device,
+) -> Result<(f64, Vec<(usize, usize)>)> {
+    let options = LoaderOptions {
+        batch_size,
+        shuffle: false,
+        augment: None,
+        seed: 0,
+        prefetch: 2,
+    };
+    let mut pairs = Vec::with_capacity(indices.len());
+    for batch in Loader::new(set, indices, &options, 0, device) {
+        let batch = batch?;
+        let predicted = network.forward(batch.rgb, batch.normals).argmax(1);
+        let predicted: Vec<i64> = predicted
+            .into_data()
+            .convert::<i64>()
+            .try_to_vec()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        for (p, &i) in predicted.iter().zip(&batch.indices) {
+            pairs.push((set.samples[i].label, *p as usize));
+        }
+    }
+    let correct = pairs.iter().filter(|(t, p)| t == p).count();
+    Ok((correct as f64 / pairs.len().max(1) as f64, pairs))
+}
+
+struct StageRun<'a> {
+    config: &'a Config,
+    set: &'a ProcessedSet,
+    split: u32,
+    stage: Stage,
+    progress: bool,
+}
+
+impl StageRun<'_> {
+    fn train<M: Trainable>(&self, mut model: M) -> Result<f64> {
+        let t = &self.config.train;
+        let dir = stage_dir(&t.output, self.split, self.stage);
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        let plain = backend::device(self.config.backend);
+        let device = plain.clone().autodiff();
+        let train_ix = self
+            .set
+            .subset(self.split, Subset::Train, self.config.seed)?;
+        let val_ix = self
+            .set
+            .subset(self.split, Subset::Validation, self.config.seed)?;
+        if train_ix.is_empty() || val_ix.is_empty() {
+            bail!(
+                "split {}: {} training and {} validation samples; both must be non-empty",
+                self.split,
+                train_ix.len(),
+                val_ix.len()
+            );
+        }
+        if t.freeze_backbones {
+            model = model.freeze_backbones();
+        }
+        let mut optim = RmsPropConfig::new()
+            .with_alpha(t.alpha)
+            .with_momentum(t.momentum)
+            .with_epsilon(t.epsilon)
+            .with_weight_decay(
+                (t.weight_decay > 0.0).then(|| WeightDecayConfig::new(t.weight_decay)),
+            )
+            .init();
+        let loss_fn = CrossEntropyLossConfig::new().init(&device);
+        let options = LoaderOptions {
+            batch_size: t.batch_size,
+            shuffle: true,
+            augment: Some(self.config.data.augment.clone()),
+            seed: self.config.seed,
+            prefetch: 2,
+        };
+        let info = CheckpointInfo {
+            network: NetworkConfig::new(
+                crate::config::ModelConfig {
+                    modality: self.stage.modality(),
+                    ..self.config.model.clone()
+                },
+                self.set.classes.len(),
+            ),
+            classes: self.set.classes.clone(),
+        };
+        let decay_epoch = (t.epochs as f64 * t.lr_decay_at).round() as usize;
+        let metrics_path = dir.join("metrics.jsonl");
+        let mut metrics = std::fs::File::create(&metrics_path)
+            .with_context(|| format!("cannot write {}", metrics_path.display()))?;
+        let mut csv = String::from(
+            "epoch,learning_rate,train_loss,train_accuracy,validation_accuracy,pairs_per_s\n",
+        );
+        let mut best = f64::NEG_INFINITY;
+        for epoch in 0..t.epochs {
+            let lr = if epoch >= decay_epoch {
+                t.learning_rate * t.lr_decay
+            } else {
+                t.learning_rate
+            };
+            let bar = if self.progress {
+                ProgressBar::new(train_ix.len() as u64)
+            } else {
+                ProgressBar::hidden()
+            };
+            bar.set_style(
+                ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} {msg} eta {eta}")
+                    .expect("valid template"),
+            );
+            bar.set_prefix(format!(
+                "split {} {} epoch {}/{}",
+                self.split,
+                self.stage.name(),
+                epoch + 1,
+                t.epochs
+            ));
+            let start = Instant::now();
+            let (mut loss_sum, mut correct, mut seen) = (0.0, 0usize, 0usize);
+            for batch in Loader::new(self.set, &train_ix, &options, epoch as u64, &device) {
+                let batch = for_stage(batch?, self.stage);
+                let logits = model.logits(&batch);
+                let n = batch.indices.len();
+                let predicted: Vec<i64> = logits
+                    .clone()
+                    .argmax(1)
+                    .into_data()
+                    .convert::<i64>()
+                    .try_to_vec()
+                    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                let labels: Vec<i64> = batch
+                    .labels
+                    .clone()
+                    .into_data()
+                    .convert::<i64>()
+                    .try_to_vec()
+                    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                correct += predicted
+                    .iter()
+                    .zip(&labels)
+                    .filter(|(p, l)| p == l)
+                    .count();
+                let loss = loss_fn.forward(logits, batch.labels);
+                let loss_value: f64 = loss.clone().into_scalar::<f32>() as f64;
+                if !loss_value.is_finite() {
+                    bail!(
+                        "split {} {}: the loss became {loss_value} in epoch {}; the last good checkpoint is {}",
+                        self.split,
+                        self.stage.name(),
+                        epoch + 1,
+                        dir.join("best.bpk").display()
+                    );
+                }
+                let grads = GradientsParams::from_grads(loss.backward(), &model);
+                model = optim.step(lr, model, grads);
+                if let Some(m) = t.max_norm {
+                    model = model.constrain(m);
+                }
+                loss_sum += loss_value * n as f64;
+                seen += n;
+                bar.inc(n as u64);
+                bar.set_message(format!(
+                    "loss {:.3} acc {:.1}%",
+                    loss_sum / seen as f64,
+                    100.0 * correct as f64 / seen as f64
+                ));
+            }
+            bar.finish_and_clear();
+            let pairs_per_s = seen as f64 / start.elapsed().as_secs_f64();
+            let network = model.valid().into_network(self.stage.modality());
+            let (val_acc, _) = accuracy(&network, self.set, &val_ix, t.batch_size, &plain)?;
+            let m = EpochMetrics {
+                epoch: epoch + 1,
+                learning_rate: lr,
+                train_loss: loss_sum / seen.max(1) as f64,
+                train_accuracy: correct as f64 / seen.max(1) as f64,
+                validation_accuracy: val_acc,
+                pairs_per_s,
+            };
+            writeln!(metrics, "{}", serde_json::to_string(&m)?)?;
+            csv.push_str(&format!(
+                "{},{},{},{},{},{}\n",
+                m.epoch,
+                m.learning_rate,
+                m.train_loss,
+                m.train_accuracy,
+                m.validation_accuracy,
+                m.pairs_per_s
+            ));
+            atomic::write(&dir.join("metrics.csv"), csv.as_bytes())?;
+            if self.progress {
+                eprintln!(
+                    "split {} {} epoch {}/{}: loss {:.3}, train {:.1}%, validation {:.1}%, {:.1} pairs/s",
+                    self.split,
+                    self.stage.name(),
+                    m.epoch,
+                    t.epochs,
+                    m.train_loss,
+                    100.0 * m.train_accuracy,
+                    100.0 * val_acc,
+                    pairs_per_s
+                );
+            }
+            if val_acc > best {
+                best = val_acc;
+                checkpoint::save(&network, &info, &dir.join("best.bpk"))?;
+            }
+        }
+        Ok(best)
+    }
+}
+
+/// Starts a stream of the fusion network from a trained single-modality checkpoint.
+fn stream_from_stage(path: &Path, device: &Device) -> Result<crate::model::resnet::ResNet18> {
+    let (network, _) = checkpoint::load(path, device)?;
+    match network {
+        Network::Single { net, .. } => Ok(net.backbone),
+        Network::Fusion(_) => bail!(
+            "{} is a fusion checkpoint, not a single-modality one",
+            path.display()
+        ),
+    }
+}
+
+/// Trains the configured stages on one split; returns each stage's best validation accuracy.
+pub fn train_split(config: &Config, split: u32, progress: bool) -> Result<Vec<(Stage, f64)>> {
+    let set = ProcessedSet::open(&config.data.processed)?;
+    let device = backend::device(config.backend).autodiff();
+    let mut results = Vec::new();
+    for &stage in &config.train.stages {
+        let run = StageRun {
+            config,
+            set: &set,
+            split,
+            stage,
+            progress,
+        };
+        let model_config = crate::config::ModelConfig {
+            modality: stage.modality(),
+            ..config.model.clone()
+        };
+        let network =
+            NetworkConfig::new(model_config, set.classes.len()).init_with_backbones(&device)?;
+        let best = match network {
+            Network::Fusion(mut net) => {
+                for (which, stream) in [(Stage::Rgb, &mut net.rgb), (Stage::Depth, &mut net.depth)]
+                {
+                    let path = best_checkpoint(&config.train.output, split, which);
+                    if path.is_file() {
+                        *stream = stream_from_stage(&path, &device)?;
+                    }
+                }
+                run.train(net)?
+            }
+            Network::Single { net, .. } => run.train(net)?,
+        };
+        results.push((stage, best));
+    }
+    Ok(results)
+}
