@@ -446,6 +446,8 @@ pub fn train_split(config: &Config, split: u32, progress: bool) -> Result<Vec<(S
             stage,
             progress,
         };
+        // Initialisation and dropout draw from the device's generator.
+        device.seed(config.seed.wrapping_add(stage as u64));
         let model_config = crate::config::ModelConfig {
             modality: stage.modality(),
             ..config.model.clone()

@@ -1,0 +1,185 @@
+//! The whole job through the binary on a small synthetic set: synth, preprocess, train all
+//! stages, eval, predict — and the errors a user meets on the way.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn rcfusion(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+        .args(args)
+        .output()
+        .expect("binary runs")
+}
+
+fn ok(out: Output) -> String {
+    assert!(
+        out.status.success(),
+        "failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn failure(out: Output) -> String {
+    assert!(
+        !out.status.success(),
+        "should have failed: {}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!err.contains("panicked"), "{err}");
+    err
+}
+
+fn config(dir: &Path, image_size: usize, train: &str) -> String {
+    let path = dir.join("c.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "seed = 3\n[model]\nprojection_dim = 32\nmemory = 16\nimage_size = {image_size}\ndropout = 0.2\n\
+             [data]\nroot = \"raw\"\nprocessed = \"processed\"\n[train]\noutput = \"runs\"\n{train}"
+        ),
+    )
+    .unwrap();
+    path.to_str().unwrap().to_string()
+}
+
+#[test]
+fn fusion_beats_each_modality_and_predict_answers() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw");
+    ok(rcfusion(&[
+        "synth",
+        "--out",
+        raw.to_str().unwrap(),
+        "--categories",
+        "4",
+        "--instances",
+        "4",
+        "--frames",
+        "10",
+        "--seed",
+        "2",
+    ]));
+    let c = config(dir.path(), 64, "epochs = 6\nbatch_size = 16\n");
+    ok(rcfusion(&["preprocess", "--config", &c, "--json"]));
+    ok(rcfusion(&["train", "--config", &c, "--split", "1"]));
+    for stage in ["rgb", "depth", "fusion"] {
+        let d = dir.path().join("runs/split_1").join(stage);
+        assert!(d.join("best.bpk").is_file(), "{stage}");
+        let lines = std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
+        assert_eq!(lines.lines().count(), 6, "{stage}");
+        assert!(
+            std::fs::read_to_string(d.join("metrics.csv"))
+                .unwrap()
+                .starts_with("epoch,")
+        );
+    }
+
+    let report: serde_json::Value =
+        serde_json::from_str(&ok(rcfusion(&["eval", "--config", &c, "--json"]))).unwrap();
+    let split = &report["splits"][0];
+    let (rgb, depth, rgbd) = (
+        split["rgb"].as_f64().unwrap(),
+        split["depth"].as_f64().unwrap(),
+        split["rgbd"].as_f64().unwrap(),
+    );
+    eprintln!("test accuracy: rgb {rgb:.3} depth {depth:.3} rgbd {rgbd:.3}");
+    assert!(
+        rgbd >= rgb + 0.15 && rgbd >= depth + 0.15,
+        "fusion must win clearly: {report}"
+    );
+    assert!(report["mean"]["rgbd"].is_number() && report["std"]["rgbd"].is_number());
+    assert!(dir.path().join("runs/eval.md").is_file());
+
+    // predict on a processed test pair with the fusion checkpoint: nothing else needed.
+    let manifest: Vec<serde_json::Value> = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("processed/manifest.json")).unwrap(),
+    )
+    .unwrap();
+    let sample = &manifest[0];
+    let p = |k: &str| {
+        dir.path()
+            .join("processed")
+            .join(sample[k].as_str().unwrap())
+            .to_str()
+            .unwrap()
+            .to_string()
+    };
+    let fusion = dir.path().join("runs/split_1/fusion/best.bpk");
+    let answer: serde_json::Value = serde_json::from_str(&ok(rcfusion(&[
+        "predict",
+        "--checkpoint",
+        fusion.to_str().unwrap(),
+        "--rgb",
+        &p("rgb"),
+        "--normals",
+        &p("normals"),
+        "--json",
+    ])))
+    .unwrap();
+    let probs: Vec<f64> = answer["probabilities"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(probs.len(), 4);
+    assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-4);
+
+    // A corrupt checkpoint is a clear error naming it.
+    let rgb_ckpt = dir.path().join("runs/split_1/rgb/best.bpk");
+    let bytes = std::fs::read(&rgb_ckpt).unwrap();
+    std::fs::write(&rgb_ckpt, &bytes[..bytes.len() / 3]).unwrap();
+    let err = failure(rcfusion(&["eval", "--config", &c]));
+    assert!(err.contains("rgb/best.bpk"), "{err}");
+    // A split that was never trained.
+    let err = failure(rcfusion(&["eval", "--config", &c, "--splits", "2"]));
+    assert!(
+        err.contains("split 2") && err.contains("no trained stage"),
+        "{err}"
+    );
+}
+
+#[test]
+fn ten_split_eval_gives_ten_rows_with_mean_and_std() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw");
+    ok(rcfusion(&[
+        "synth",
+        "--out",
+        raw.to_str().unwrap(),
+        "--categories",
+        "2",
+        "--instances",
+        "2",
+        "--frames",
+        "2",
+    ]));
+    let c = config(
+        dir.path(),
+        32,
+        "stages = [\"rgb\"]\nepochs = 1\nbatch_size = 4\n",
+    );
+    ok(rcfusion(&["preprocess", "--config", &c]));
+    ok(rcfusion(&["train", "--config", &c, "--splits", "1-10"]));
+    let report: serde_json::Value = serde_json::from_str(&ok(rcfusion(&[
+        "eval", "--config", &c, "--splits", "1-10", "--json",
+    ])))
+    .unwrap();
+    let splits = report["splits"].as_array().unwrap();
+    assert_eq!(splits.len(), 10);
+    assert!(
+        splits
+            .iter()
+            .all(|s| s["rgb"].is_number() && s.get("rgbd").is_none())
+    );
+    assert!(report["mean"]["rgb"].is_number() && report["std"]["rgb"].is_number());
+    assert!(report["mean"].get("depth").is_none());
+
+    // A processed set with other classes does not fit the checkpoints.
+    std::fs::write(dir.path().join("processed/classes.txt"), "a\nb\nc\n").unwrap();
+    let err = failure(rcfusion(&["eval", "--config", &c]));
+    assert!(err.contains("classes"), "{err}");
+}
