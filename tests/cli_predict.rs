@@ -47,36 +47,63 @@ fn probabilities(v: &serde_json::Value) -> Vec<f32> {
         .collect()
 }
 
+/// A case's state dict, `[model]` config and class list, written as a user would have them.
+struct Imported {
+    _dir: tempfile::TempDir,
+    weights: String,
+    config: String,
+    classes: String,
+}
+
+impl Imported {
+    fn new(case: &common::Case) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let path = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+        let (weights, config, classes) = (
+            path("rcfusion.safetensors"),
+            path("model.toml"),
+            path("classes.txt"),
+        );
+        case.write_safetensors(Path::new(&weights));
+        write_config(case, Path::new(&config));
+        std::fs::write(&classes, case.classes.join("\n")).unwrap();
+        Self {
+            _dir: dir,
+            weights,
+            config,
+            classes,
+        }
+    }
+
+    /// `predict` on this state dict with the given images and extra flags.
+    fn predict(&self, rgb: &str, normals: &str, extra: &[&str]) -> Output {
+        let mut args = vec![
+            "predict",
+            "--checkpoint",
+            &self.weights,
+            "--config",
+            &self.config,
+            "--classes",
+            &self.classes,
+            "--rgb",
+            rgb,
+            "--normals",
+            normals,
+        ];
+        args.extend_from_slice(extra);
+        rcfusion(&args)
+    }
+}
+
 #[test]
 fn predict_json_gives_pytorch_probabilities_for_imported_weights_and_native_checkpoints() {
     let case = common::case("gru_all_224");
-    let dir = tempfile::tempdir().unwrap();
-    let weights = dir.path().join("rcfusion.safetensors");
-    let config = dir.path().join("model.toml");
-    let classes = dir.path().join("classes.txt");
-    case.write_safetensors(&weights);
-    write_config(&case, &config);
-    std::fs::write(&classes, case.classes.join("\n")).unwrap();
+    let files = Imported::new(&case);
     let rgb = case.image(&case.images.rgb[1]);
     let normals = case.image(&case.images.normals[1]);
     let (rgb, normals) = (rgb.to_str().unwrap(), normals.to_str().unwrap());
 
-    let imported = stdout_json(&rcfusion(&[
-        "predict",
-        "--checkpoint",
-        weights.to_str().unwrap(),
-        "--config",
-        config.to_str().unwrap(),
-        "--classes",
-        classes.to_str().unwrap(),
-        "--rgb",
-        rgb,
-        "--normals",
-        normals,
-        "--top-k",
-        "3",
-        "--json",
-    ]));
+    let imported = stdout_json(&files.predict(rgb, normals, &["--top-k", "3", "--json"]));
     let expected = &case.expected.probabilities[1];
     let found = probabilities(&imported);
     assert!(
@@ -91,15 +118,16 @@ fn predict_json_gives_pytorch_probabilities_for_imported_weights_and_native_chec
     assert_eq!(top[0]["label"], case.classes[best].as_str());
 
     // The same weights as a native checkpoint need nothing but the images.
-    let native = dir.path().join("rcfusion.bpk");
+    let out_dir = tempfile::tempdir().unwrap();
+    let native = out_dir.path().join("rcfusion.bpk");
     let out = rcfusion(&[
         "import",
         "--weights",
-        weights.to_str().unwrap(),
+        &files.weights,
         "--config",
-        config.to_str().unwrap(),
+        &files.config,
         "--classes",
-        classes.to_str().unwrap(),
+        &files.classes,
         "--out",
         native.to_str().unwrap(),
     ]);
@@ -143,27 +171,8 @@ fn predict_without_config_for_a_state_dict_says_what_is_missing() {
 
 #[test]
 fn missing_image_is_a_clear_error() {
-    let case = common::case("gru_all_64");
-    let dir = tempfile::tempdir().unwrap();
-    let weights = dir.path().join("w.safetensors");
-    let config = dir.path().join("model.toml");
-    let classes = dir.path().join("classes.txt");
-    case.write_safetensors(&weights);
-    write_config(&case, &config);
-    std::fs::write(&classes, case.classes.join("\n")).unwrap();
-    let out = rcfusion(&[
-        "predict",
-        "--checkpoint",
-        weights.to_str().unwrap(),
-        "--config",
-        config.to_str().unwrap(),
-        "--classes",
-        classes.to_str().unwrap(),
-        "--rgb",
-        "/nonexistent/rgb.png",
-        "--normals",
-        "/nonexistent/n.png",
-    ]);
+    let files = Imported::new(&common::case("gru_all_64"));
+    let out = files.predict("/nonexistent/rgb.png", "/nonexistent/n.png", &[]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("/nonexistent/rgb.png"), "{err}");

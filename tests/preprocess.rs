@@ -198,41 +198,21 @@ fn every_bad_input_is_a_named_skip() {
 
     let summary = run(&config).unwrap();
     let d = dir.path();
-    assert!(
-        skipped_with(d, "red_dome_1_1_1", "not a readable image"),
-        "{:#?}",
-        report(d)
-    );
-    assert!(
-        skipped_with(d, "red_dome_2_1_1", "8-bit"),
-        "{:#?}",
-        report(d)
-    );
-    assert!(
-        skipped_with(d, "red_dome_3_1_1", "RGB crop is"),
-        "{:#?}",
-        report(d)
-    );
-    assert!(skipped_with(
-        d,
-        "green_dome_1_1_1",
-        "missing green_dome_1_1_1_maskcrop.png"
-    ));
-    assert!(
-        skipped_with(d, "green_dome_2_1_1", "expected `x,y`"),
-        "{:#?}",
-        report(d)
-    );
-    assert!(
-        skipped_with(d, "empty_thing", "no complete sample"),
-        "{:#?}",
-        report(d)
-    );
-    assert!(
-        skipped_with(d, "ghost_9", "does not have"),
-        "{:#?}",
-        report(d)
-    );
+    for (item, reason) in [
+        ("red_dome_1_1_1", "not a readable image"),
+        ("red_dome_2_1_1", "8-bit"),
+        ("red_dome_3_1_1", "RGB crop is"),
+        ("green_dome_1_1_1", "missing green_dome_1_1_1_maskcrop.png"),
+        ("green_dome_2_1_1", "expected `x,y`"),
+        ("empty_thing", "no complete sample"),
+        ("ghost_9", "does not have"),
+    ] {
+        assert!(
+            skipped_with(d, item, reason),
+            "{item}: {reason}\n{:#?}",
+            report(d)
+        );
+    }
     assert_eq!(summary.skipped, 7);
     assert_eq!(summary.samples, 36 - 5);
     assert_eq!(summary.classes, 4);

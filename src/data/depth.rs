@@ -314,22 +314,17 @@ mod tests {
         let k = Intrinsics::default();
         let mut mask = GrayImage::new(16, 12);
         mask.put_pixel(5, 5, image::Luma([255]));
-        let a = encode(
-            &depth,
-            (100.0, 100.0),
-            &k,
-            DepthEncoding::SurfaceNormals,
-            Some(&mask),
-        )
-        .unwrap();
-        let b = encode(
-            &depth,
-            (100.0, 100.0),
-            &k,
-            DepthEncoding::SurfaceNormals,
-            Some(&mask),
-        )
-        .unwrap();
+        let run = || {
+            encode(
+                &depth,
+                (100.0, 100.0),
+                &k,
+                DepthEncoding::SurfaceNormals,
+                Some(&mask),
+            )
+            .unwrap()
+        };
+        let (a, b) = (run(), run());
         assert_eq!(a, b);
         assert_eq!(a.get_pixel(0, 0).0, NEUTRAL_NORMAL);
         assert_ne!(a.get_pixel(5, 5).0, NEUTRAL_NORMAL);
