@@ -149,6 +149,9 @@ struct TrainArgs {
     /// Splits to train: 3, 1-10 or 1,4,7.
     #[arg(long, alias = "split", default_value = "1")]
     splits: String,
+    /// Continue an interrupted run from its last finished epoch (finished stages are kept).
+    #[arg(long)]
+    resume: bool,
 }
 
 #[derive(Args)]
@@ -325,8 +328,9 @@ fn run_preprocess(args: PreprocessArgs) -> Result<()> {
 
 fn run_train(args: TrainArgs) -> Result<()> {
     let config = Config::load(&args.config)?;
+    train::install_interrupt_handler()?;
     for split in parse_splits(&args.splits)? {
-        for (stage, best) in train::train_split(&config, split, true)? {
+        for (stage, best) in train::train_split(&config, split, true, args.resume)? {
             println!(
                 "split {split} {}: best validation accuracy {:.1}%",
                 stage.name(),
@@ -369,7 +373,8 @@ fn demo(args: DemoArgs) -> Result<()> {
     print!("preprocess: ");
     print_summary(&summary, false)?;
     config.train.output = args.out.join("runs");
-    train::train_split(&config, 1, true)?;
+    train::install_interrupt_handler()?;
+    train::train_split(&config, 1, true, true)?;
     let report = eval::evaluate(&config, &[1])?;
     println!("\ntest accuracy (%), split 1:\n{}", eval::table(&report));
     Ok(())

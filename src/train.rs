@@ -3,12 +3,12 @@
 //! stage checkpoints) — with RMSprop, a step LR decay, the max-norm constraint on the GRU and
 //! classifier weights, and model selection on the validation subset.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use burn::module::{Module, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::nn::Linear;
 use burn::nn::loss::CrossEntropyLossConfig;
 use burn::optim::decay::WeightDecayConfig;
@@ -107,7 +107,7 @@ pub fn best_checkpoint(output: &Path, split: u32, stage: Stage) -> PathBuf {
 }
 
 /// One epoch's figures, as written to `metrics.jsonl` and `metrics.csv`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpochMetrics {
     pub epoch: usize,
     pub learning_rate: f64,
@@ -115,6 +115,87 @@ pub struct EpochMetrics {
     pub train_accuracy: f64,
     pub validation_accuracy: f64,
     pub pairs_per_s: f64,
+}
+
+/// Set by Ctrl-C; the training loop stops at the next batch.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// Makes Ctrl-C stop training cleanly: the last finished epoch stays saved for `--resume`.
+pub fn install_interrupt_handler() -> Result<()> {
+    ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst))
+        .context("cannot install the Ctrl-C handler")
+}
+
+/// Where a stage stands, committed after each epoch (the file names it points to are written
+/// first, so the state never refers to a half-written file).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageState {
+    pub epochs_done: usize,
+    pub best_validation: f64,
+    pub history: Vec<EpochMetrics>,
+    /// Weights and optimizer state after the last finished epoch (file names in the stage folder).
+    pub weights: Option<String>,
+    pub optimizer: Option<String>,
+    /// Parameter identities of the model the optimizer state belongs to.
+    pub param_ids: Vec<u64>,
+    pub finished: bool,
+}
+
+fn read_state(path: &Path) -> Result<StageState> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a training state", path.display()))
+}
+
+/// The generator seed of a stage's epoch: a function of the epoch alone, so a resumed run draws
+/// what an uninterrupted one would.
+fn epoch_seed(seed: u64, stage: Stage, epoch: usize) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((stage as u64) << 32) ^ epoch as u64
+}
+
+/// The identities of a module's trainable parameters, in visit order: optimizer state is keyed
+/// by them. (Running statistics and frozen parameters have none.)
+fn param_ids<M: Module>(module: &M) -> Vec<u64> {
+    struct Ids(Vec<u64>);
+    impl ModuleVisitor for Ids {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if param.val().is_require_grad() {
+                self.0.push(param.id.val());
+            }
+        }
+    }
+    let mut ids = Ids(Vec::new());
+    module.visit(&mut ids);
+    ids.0
+}
+
+/// Gives a module's parameters the identities `ids` (in visit order), so that a module rebuilt
+/// from a checkpoint matches the optimizer state saved beside it.
+fn with_param_ids<M: Module>(module: M, ids: &[u64]) -> Result<M> {
+    struct Assign<'a> {
+        ids: &'a [u64],
+        next: usize,
+    }
+    impl ModuleMapper for Assign<'_> {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (mut id, tensor, mapper) = param.consume();
+            if tensor.is_require_grad() {
+                id = self.ids.get(self.next).map_or(id, |&v| ParamId::from(v));
+                self.next += 1;
+            }
+            Param::from_mapped_value(id, tensor, mapper)
+        }
+    }
+    let count = param_ids(&module).len();
+    if count != ids.len() {
+        bail!(
+            "the saved state has {} parameter identities for {count} parameters",
+            ids.len()
+        );
+    }
+    let mut assign = Assign { ids, next: 0 };
+    Ok(module.map(&mut assign))
 }
 
 /// Rescales each column (one output unit's incoming weights) to norm at most `max`.
@@ -127,7 +208,7 @@ fn max_norm(weight: Param<Tensor<2>>, max: f64) -> Param<Tensor<2>> {
             .recip()
             .mul_scalar(max)
             .clamp_max(1.0);
-        (w * scale).detach()
+        (w * scale).detach().require_grad()
     })
 }
 
@@ -243,6 +324,7 @@ struct StageRun<'a> {
     split: u32,
     stage: Stage,
     progress: bool,
+    resume: bool,
 }
 
 impl StageRun<'_> {
@@ -297,14 +379,37 @@ impl StageRun<'_> {
             classes: self.set.classes.clone(),
         };
         let decay_epoch = (t.epochs as f64 * t.lr_decay_at).round() as usize;
-        let metrics_path = dir.join("metrics.jsonl");
-        let mut metrics = std::fs::File::create(&metrics_path)
-            .with_context(|| format!("cannot write {}", metrics_path.display()))?;
-        let mut csv = String::from(
-            "epoch,learning_rate,train_loss,train_accuracy,validation_accuracy,pairs_per_s\n",
-        );
-        let mut best = f64::NEG_INFINITY;
-        for epoch in 0..t.epochs {
+        let state_path = dir.join("state.json");
+        let mut state = if self.resume && state_path.is_file() {
+            read_state(&state_path)?
+        } else {
+            StageState {
+                best_validation: f64::NEG_INFINITY,
+                ..StageState::default()
+            }
+        };
+        if state.finished {
+            return Ok(state.best_validation);
+        }
+        if let (Some(weights), Some(optimizer)) = (&state.weights, &state.optimizer) {
+            checkpoint::fill(&mut model, &dir.join(weights))?;
+            model = with_param_ids(model, &state.param_ids)
+                .with_context(|| format!("{}", state_path.display()))?;
+            let path = dir.join(optimizer);
+            optim = optim.load(&path).map_err(|e| {
+                anyhow::anyhow!("cannot read optimizer state {}: {e:?}", path.display())
+            })?;
+            if self.progress {
+                eprintln!(
+                    "split {} {}: resuming after epoch {}",
+                    self.split,
+                    self.stage.name(),
+                    state.epochs_done
+                );
+            }
+        }
+        for epoch in state.epochs_done..t.epochs {
+            device.seed(epoch_seed(self.config.seed, self.stage, epoch));
             let lr = if epoch >= decay_epoch {
                 t.learning_rate * t.lr_decay
             } else {
@@ -329,6 +434,15 @@ impl StageRun<'_> {
             let start = Instant::now();
             let (mut loss_sum, mut correct, mut seen) = (0.0, 0usize, 0usize);
             for batch in Loader::new(self.set, &train_ix, &options, epoch as u64, &device) {
+                if INTERRUPTED.load(Ordering::SeqCst) {
+                    bail!(
+                        "interrupted in epoch {} of split {} {}; `rcfusion train --resume` continues after epoch {}",
+                        epoch + 1,
+                        self.split,
+                        self.stage.name(),
+                        state.epochs_done
+                    );
+                }
                 let batch = for_stage(batch?, self.stage);
                 let logits = model.logits(&batch);
                 let n = batch.indices.len();
@@ -388,17 +502,8 @@ impl StageRun<'_> {
                 validation_accuracy: val_acc,
                 pairs_per_s,
             };
-            writeln!(metrics, "{}", serde_json::to_string(&m)?)?;
-            csv.push_str(&format!(
-                "{},{},{},{},{},{}\n",
-                m.epoch,
-                m.learning_rate,
-                m.train_loss,
-                m.train_accuracy,
-                m.validation_accuracy,
-                m.pairs_per_s
-            ));
-            atomic::write(&dir.join("metrics.csv"), csv.as_bytes())?;
+            state.history.push(m.clone());
+            write_metrics(&dir, &state.history)?;
             if self.progress {
                 eprintln!(
                     "split {} {} epoch {}/{}: loss {:.3}, train {:.1}%, validation {:.1}%, {:.1} pairs/s",
@@ -412,13 +517,58 @@ impl StageRun<'_> {
                     pairs_per_s
                 );
             }
-            if val_acc > best {
-                best = val_acc;
+            if val_acc > state.best_validation {
+                state.best_validation = val_acc;
                 checkpoint::save(&network, &info, &dir.join("best.bpk"))?;
             }
+            let weights = format!("epoch_{}.bpk", epoch + 1);
+            let optimizer = format!("epoch_{}.optim.bpk", epoch + 1);
+            checkpoint::save(&network, &info, &dir.join(&weights))?;
+            atomic::write_with(&dir.join(&optimizer), |tmp| {
+                optim.save(tmp).map_err(|e| {
+                    anyhow::anyhow!("cannot write optimizer state {}: {e:?}", tmp.display())
+                })
+            })?;
+            let previous = [
+                state.weights.replace(weights),
+                state.optimizer.replace(optimizer),
+            ];
+            state.epochs_done = epoch + 1;
+            state.param_ids = param_ids(&model);
+            state.finished = state.epochs_done == t.epochs;
+            atomic::write(
+                &state_path,
+                serde_json::to_string_pretty(&state)?.as_bytes(),
+            )?;
+            for old in previous.into_iter().flatten() {
+                let _ = std::fs::remove_file(dir.join(old));
+            }
         }
-        Ok(best)
+        Ok(state.best_validation)
     }
+}
+
+/// `metrics.jsonl` and `metrics.csv` from the epochs so far.
+fn write_metrics(dir: &Path, history: &[EpochMetrics]) -> Result<()> {
+    let mut jsonl = String::new();
+    let mut csv = String::from(
+        "epoch,learning_rate,train_loss,train_accuracy,validation_accuracy,pairs_per_s\n",
+    );
+    for m in history {
+        jsonl.push_str(&serde_json::to_string(m)?);
+        jsonl.push('\n');
+        csv.push_str(&format!(
+            "{},{},{},{},{},{}\n",
+            m.epoch,
+            m.learning_rate,
+            m.train_loss,
+            m.train_accuracy,
+            m.validation_accuracy,
+            m.pairs_per_s
+        ));
+    }
+    atomic::write(&dir.join("metrics.jsonl"), jsonl.as_bytes())?;
+    atomic::write(&dir.join("metrics.csv"), csv.as_bytes())
 }
 
 /// Starts a stream of the fusion network from a trained single-modality checkpoint.
@@ -434,7 +584,12 @@ fn stream_from_stage(path: &Path, device: &Device) -> Result<crate::model::resne
 }
 
 /// Trains the configured stages on one split; returns each stage's best validation accuracy.
-pub fn train_split(config: &Config, split: u32, progress: bool) -> Result<Vec<(Stage, f64)>> {
+pub fn train_split(
+    config: &Config,
+    split: u32,
+    progress: bool,
+    resume: bool,
+) -> Result<Vec<(Stage, f64)>> {
     let set = ProcessedSet::open(&config.data.processed)?;
     let device = backend::device(config.backend).autodiff();
     let mut results = Vec::new();
@@ -445,6 +600,7 @@ pub fn train_split(config: &Config, split: u32, progress: bool) -> Result<Vec<(S
             split,
             stage,
             progress,
+            resume,
         };
         // Initialisation and dropout draw from the device's generator.
         device.seed(config.seed.wrapping_add(stage as u64));
@@ -470,4 +626,48 @@ pub fn train_split(config: &Config, split: u32, progress: bool) -> Result<Vec<(S
         results.push((stage, best));
     }
     Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_module_refilled_from_a_checkpoint_gets_its_parameter_identities_back() {
+        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
+        let cfg = crate::config::ModelConfig {
+            modality: Modality::Rgb,
+            image_size: 32,
+            ..Default::default()
+        };
+        let original = SingleStream::new(&cfg, 3, &device);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.bpk");
+        let info = CheckpointInfo {
+            network: NetworkConfig::new(cfg.clone(), 3),
+            classes: vec!["a".into(), "b".into(), "c".into()],
+        };
+        let network = original.valid().into_network(Modality::Rgb);
+        checkpoint::save(&network, &info, &path).unwrap();
+        let mut refilled = SingleStream::new(&cfg, 3, &device);
+        checkpoint::fill(&mut refilled, &path).unwrap();
+        let refilled = with_param_ids(refilled, &param_ids(&original)).unwrap();
+        assert_eq!(param_ids(&refilled), param_ids(&original));
+        assert!(refilled.classifier.weight.val().is_require_grad());
+        assert!(with_param_ids(refilled, &[1, 2]).is_err());
+    }
+
+    #[test]
+    fn the_max_norm_constraint_caps_columns_and_keeps_weights_trainable() {
+        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
+        let weight = Tensor::<2>::from_data([[3.0f32, 0.1], [4.0, 0.2]], &device).require_grad();
+        let constrained = max_norm(Param::from_tensor(weight), 2.0).val();
+        assert!(constrained.is_require_grad());
+        let v: Vec<f32> = constrained.into_data().try_to_vec().unwrap();
+        // Column 0 had norm 5 → scaled to 2; column 1 is within the bound.
+        let expected = [1.2f32, 0.1, 1.6, 0.2];
+        for (a, b) in v.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-5, "{v:?}");
+        }
+    }
 }

@@ -89,19 +89,16 @@ pub fn read_info(path: &Path) -> Result<CheckpointInfo> {
     Ok(CheckpointInfo { network, classes })
 }
 
-/// Loads a checkpoint: builds the network its config describes and fills every weight.
-pub fn load(path: &Path, device: &Device) -> Result<(Network, CheckpointInfo)> {
-    let info = read_info(path)?;
-    let mut network = info.network.init(device)?;
+/// Fills every weight of `module` from the checkpoint at `path` (parameter identities too, so
+/// saved optimizer state still applies).
+pub fn fill<M: ModuleSnapshot>(module: &mut M, path: &Path) -> Result<()> {
     let mut store = BurnpackStore::from_file(path)
         .auto_extension(false)
         .allow_partial(true)
         .validate(false);
-    let result: ApplyResult = match &mut network {
-        Network::Fusion(net) => net.load_from(&mut store),
-        Network::Single { net, .. } => net.load_from(&mut store),
-    }
-    .map_err(|e| anyhow!("cannot read weights from {}: {e}", path.display()))?;
+    let result: ApplyResult = module
+        .load_from(&mut store)
+        .map_err(|e| anyhow!("cannot read weights from {}: {e}", path.display()))?;
     let mut problems: Vec<String> = result.errors.iter().map(|e| e.to_string()).collect();
     problems.extend(result.missing.iter().map(|(p, _)| format!("missing: {p}")));
     problems.extend(result.unused.iter().map(|p| format!("unexpected: {p}")));
@@ -111,6 +108,17 @@ pub fn load(path: &Path, device: &Device) -> Result<(Network, CheckpointInfo)> {
             path.display(),
             problems.join("\n  ")
         );
+    }
+    Ok(())
+}
+
+/// Loads a checkpoint: builds the network its config describes and fills every weight.
+pub fn load(path: &Path, device: &Device) -> Result<(Network, CheckpointInfo)> {
+    let info = read_info(path)?;
+    let mut network = info.network.init(device)?;
+    match &mut network {
+        Network::Fusion(net) => fill(net, path)?,
+        Network::Single { net, .. } => fill(net, path)?,
     }
     Ok((network, info))
 }

@@ -1,0 +1,132 @@
+//! A training run killed mid-way and resumed ends where an uninterrupted run ends.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+fn rcfusion() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+}
+
+fn prepare(dir: &Path) -> String {
+    let raw = dir.join("raw");
+    let status = rcfusion()
+        .args([
+            "synth",
+            "--out",
+            raw.to_str().unwrap(),
+            "--categories",
+            "2",
+            "--instances",
+            "3",
+            "--frames",
+            "8",
+        ])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let config = dir.join("c.toml");
+    std::fs::write(
+        &config,
+        "seed = 5\n[model]\nimage_size = 64\nprojection_dim = 8\nmemory = 4\n\
+         [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
+         [train]\nstages = [\"rgb\"]\nepochs = 4\nbatch_size = 8\noutput = \"runs\"\n",
+    )
+    .unwrap();
+    let c = config.to_str().unwrap().to_string();
+    assert!(
+        rcfusion()
+            .args(["preprocess", "--config", &c])
+            .status()
+            .unwrap()
+            .success()
+    );
+    c
+}
+
+/// Everything in the metrics but the timing.
+fn metrics(dir: &Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(dir.join("runs/split_1/rgb/metrics.jsonl")).unwrap();
+    text.lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().remove("pairs_per_s");
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn resume_after_a_kill_reaches_the_uninterrupted_result() {
+    let straight = tempfile::tempdir().unwrap();
+    let c = prepare(straight.path());
+    assert!(
+        rcfusion()
+            .args(["train", "--config", &c])
+            .status()
+            .unwrap()
+            .success()
+    );
+
+    let killed = tempfile::tempdir().unwrap();
+    let c2 = prepare(killed.path());
+    let mut child = rcfusion().args(["train", "--config", &c2]).spawn().unwrap();
+    let state = killed.path().join("runs/split_1/rgb/state.json");
+    let start = Instant::now();
+    while !state.is_file() {
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "no epoch finished"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+    assert_eq!(
+        saved["finished"], false,
+        "the run finished before it could be killed"
+    );
+
+    let out = rcfusion()
+        .args(["train", "--config", &c2, "--resume"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("resuming after epoch"));
+    assert_eq!(metrics(killed.path()), metrics(straight.path()));
+    // The selected checkpoints compute the same thing (their files differ only in parameter ids).
+    let answer = |d: &Path| {
+        let manifest: Vec<serde_json::Value> = serde_json::from_str(
+            &std::fs::read_to_string(d.join("processed/manifest.json")).unwrap(),
+        )
+        .unwrap();
+        let image = d
+            .join("processed")
+            .join(manifest[0]["rgb"].as_str().unwrap());
+        let ckpt = d.join("runs/split_1/rgb/best.bpk");
+        let out = rcfusion()
+            .args([
+                "predict",
+                "--checkpoint",
+                ckpt.to_str().unwrap(),
+                "--rgb",
+                image.to_str().unwrap(),
+                "--json",
+            ])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    assert_eq!(answer(killed.path()), answer(straight.path()));
+}
