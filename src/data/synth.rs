@@ -65,7 +65,7 @@ impl Default for SynthSpec {
     fn default() -> Self {
         Self {
             categories: 4,
-            instances: 4,
+            instances: 5,
             frames: 12,
             seed: 7,
             crop: [48, 96],
