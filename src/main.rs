@@ -9,7 +9,7 @@ use rcfusion::data::preprocess;
 use rcfusion::data::synth::{SynthSpec, generate};
 use rcfusion::eval::{self, parse_splits};
 use rcfusion::model::checkpoint;
-use rcfusion::predict::{Predictor, import_network, read_classes};
+use rcfusion::predict::{DepthInput, Predictor, import_network, read_classes};
 use rcfusion::{backend, bench, train};
 
 /// RCFusion: RGB-D object recognition with recurrent convolutional fusion.
@@ -189,8 +189,16 @@ struct PredictArgs {
     #[arg(long, value_name = "PNG")]
     rgb: Option<PathBuf>,
     /// The surface-normal image of the same crop.
-    #[arg(long, value_name = "PNG")]
+    #[arg(long, value_name = "PNG", conflicts_with = "depth")]
     normals: Option<PathBuf>,
+    /// Or the raw 16-bit millimetre depth crop: encoded, squared and resized as `preprocess`
+    /// does, with the checkpoint's settings.
+    #[arg(long, value_name = "PNG")]
+    depth: Option<PathBuf>,
+    /// With --depth: the crop's 1-based top-left corner x,y in the full frame (default: the
+    /// _loc.txt beside a _depthcrop.png).
+    #[arg(long, value_name = "X,Y", requires = "depth")]
+    loc: Option<String>,
     /// How many of the most probable classes to list.
     #[arg(long, default_value_t = 5, value_name = "N")]
     top_k: usize,
@@ -244,11 +252,16 @@ fn predict(args: PredictArgs) -> Result<()> {
         .unwrap_or_default();
     let predictor = Predictor::open(
         &args.checkpoint,
-        config.as_ref().map(|c| &c.model),
+        config.as_ref(),
         args.classes.as_deref(),
         backend::device(kind),
     )?;
-    let prediction = predictor.predict(args.rgb.as_deref(), args.normals.as_deref(), args.top_k)?;
+    let depth = match (&args.depth, &args.normals) {
+        (Some(d), _) => Some(DepthInput::raw(d, args.loc.as_deref())?),
+        (None, Some(n)) => Some(DepthInput::Encoded(n)),
+        (None, None) => None,
+    };
+    let prediction = predictor.predict(args.rgb.as_deref(), depth, args.top_k)?;
     if args.json {
         println!("{}", serde_json::to_string(&prediction)?);
     } else {
@@ -274,7 +287,11 @@ fn import(args: ImportArgs) -> Result<()> {
     let config = Config::load(&args.config)?;
     let classes = read_classes(&args.classes)?;
     let device = backend::device(BackendKind::Flex);
-    let (network, info) = import_network(&args.weights, &config.model, classes, &device)?;
+    let (network, mut info) = import_network(&args.weights, &config.model, classes, &device)?;
+    info.preprocessing = Some(preprocess::Settings::new(
+        &config.data,
+        config.model.image_size,
+    ));
     checkpoint::save(&network, &info, &args.out)
         .with_context(|| format!("cannot write {}", args.out.display()))?;
     println!(

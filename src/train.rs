@@ -377,6 +377,7 @@ impl StageRun<'_> {
                 self.set.classes.len(),
             ),
             classes: self.set.classes.clone(),
+            preprocessing: Some(self.set.settings.clone()),
         };
         let decay_epoch = (t.epochs as f64 * t.lr_decay_at).round() as usize;
         let state_path = dir.join("state.json");
@@ -646,6 +647,7 @@ mod tests {
         let info = CheckpointInfo {
             network: NetworkConfig::new(cfg.clone(), 3),
             classes: vec!["a".into(), "b".into(), "c".into()],
+            preprocessing: None,
         };
         let network = original.valid().into_network(Modality::Rgb);
         checkpoint::save(&network, &info, &path).unwrap();

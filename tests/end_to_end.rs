@@ -132,6 +132,37 @@ fn fusion_beats_each_modality_and_predict_answers() {
     assert_eq!(probs.len(), 4);
     assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-4);
 
+    // The raw crops of the same sample, encoded by predict with the checkpoint's settings, give
+    // the very same answer; so does naming the crop's location by hand.
+    let id = sample["id"].as_str().unwrap();
+    let (category, instance) = (
+        sample["category"].as_str().unwrap(),
+        sample["instance"].as_str().unwrap(),
+    );
+    let raw_file = |suffix: &str| {
+        raw.join(category)
+            .join(instance)
+            .join(format!("{id}_{suffix}"))
+    };
+    let (crop, depthcrop) = (raw_file("crop.png"), raw_file("depthcrop.png"));
+    let raw_args = [
+        "predict",
+        "--checkpoint",
+        fusion.to_str().unwrap(),
+        "--rgb",
+        crop.to_str().unwrap(),
+        "--depth",
+        depthcrop.to_str().unwrap(),
+        "--json",
+    ];
+    let from_raw: serde_json::Value = serde_json::from_str(&ok(rcfusion(&raw_args))).unwrap();
+    assert_eq!(from_raw["probabilities"], answer["probabilities"]);
+    let loc = std::fs::read_to_string(raw_file("loc.txt")).unwrap();
+    let mut with_loc = raw_args.to_vec();
+    with_loc.extend(["--loc", loc.trim()]);
+    let located: serde_json::Value = serde_json::from_str(&ok(rcfusion(&with_loc))).unwrap();
+    assert_eq!(located["probabilities"], answer["probabilities"]);
+
     // A corrupt checkpoint is a clear error naming it.
     let rgb_ckpt = dir.path().join("runs/split_1/rgb/best.bpk");
     let bytes = std::fs::read(&rgb_ckpt).unwrap();

@@ -11,14 +11,23 @@ use crate::config::{DataConfig, DataFormat};
 /// Where a sample's depth image comes from.
 #[derive(Debug, Clone, PartialEq)]
 pub enum DepthSource {
-    /// 16-bit millimetres, with the crop's mask and `x,y` location file where the dataset has them.
+    /// 16-bit millimetres, with the crop's mask and location where the dataset has them.
     Raw {
         depth: PathBuf,
         mask: Option<PathBuf>,
-        loc: Option<PathBuf>,
+        loc: Option<Location>,
     },
     /// An already encoded 3-channel image (such as the OCID crops' surface normals).
     Encoded(PathBuf),
+}
+
+/// Where a crop sits in the full frame (for back-projection).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Location {
+    /// A `_loc.txt` file holding `x,y`, the crop's 1-based top-left corner.
+    File(PathBuf),
+    /// The crop's 1-based top-left corner itself.
+    Corner(f64, f64),
 }
 
 /// One RGB-D pair as distributed.
@@ -44,7 +53,9 @@ impl RawSample {
             DepthSource::Raw { depth, mask, loc } => {
                 files.push(depth);
                 files.extend(mask.iter().map(PathBuf::as_path));
-                files.extend(loc.iter().map(PathBuf::as_path));
+                if let Some(Location::File(p)) = loc {
+                    files.push(p);
+                }
             }
             DepthSource::Encoded(p) => files.push(p),
         }

@@ -17,7 +17,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::dataset::{self, Dataset, DepthSource, RawSample, Skip};
+use super::dataset::{self, Dataset, DepthSource, Location, RawSample, Skip};
 use super::depth::{DepthEncoding, DepthMap, Intrinsics, encode};
 use crate::atomic;
 use crate::config::{DataConfig, Square};
@@ -30,6 +30,18 @@ pub struct Settings {
     pub intrinsics: Intrinsics,
     pub use_mask: bool,
     pub square: Square,
+}
+
+impl Settings {
+    pub fn new(data: &DataConfig, image_size: usize) -> Self {
+        Self {
+            image_size,
+            depth_encoding: data.depth_encoding,
+            intrinsics: data.intrinsics(),
+            use_mask: data.use_mask,
+            square: data.square,
+        }
+    }
 }
 
 /// One training-ready pair.
@@ -204,7 +216,7 @@ fn fit(img: &RgbImage, size: u32, square: Square, pad: [u8; 3]) -> RgbImage {
 fn encode_raw(
     depth_path: &Path,
     mask_path: Option<&Path>,
-    loc_path: Option<&Path>,
+    loc: Option<&Location>,
     rgb_dims: (usize, usize),
     settings: &Settings,
 ) -> Result<RgbImage> {
@@ -214,7 +226,11 @@ fn encode_raw(
         (true, Some(p)) => Some(open_image(p, "mask")?.to_luma8()),
         (true, None) => bail!("use_mask is set but this dataset has no masks"),
     };
-    let offset = loc_path.map(read_loc).transpose()?.unwrap_or((0.0, 0.0));
+    let offset = match loc {
+        Some(Location::File(path)) => read_loc(path)?,
+        Some(Location::Corner(x, y)) => (x - 1.0, y - 1.0),
+        None => (0.0, 0.0),
+    };
     if rgb_dims != (depth.width, depth.height) {
         bail!(
             "RGB crop is {}×{} but depth crop is {}×{}",
@@ -251,7 +267,7 @@ pub fn encode_pair(raw: &RawSample, settings: &Settings) -> Result<(RgbImage, Rg
     let dims = (rgb.width() as usize, rgb.height() as usize);
     let encoded = match &raw.depth {
         DepthSource::Raw { depth, mask, loc } => {
-            encode_raw(depth, mask.as_deref(), loc.as_deref(), dims, settings)?
+            encode_raw(depth, mask.as_deref(), loc.as_ref(), dims, settings)?
         }
         DepthSource::Encoded(path) => {
             let img = open_image(path, "depth image")?.to_rgb8();
@@ -350,13 +366,7 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
 
     let out = &data.processed;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let settings = Settings {
-        image_size,
-        depth_encoding: data.depth_encoding,
-        intrinsics: data.intrinsics(),
-        use_mask: data.use_mask,
-        square: data.square,
-    };
+    let settings = Settings::new(data, image_size);
     let settings_path = out.join("settings.json");
     let previous: Option<Settings> = std::fs::read_to_string(&settings_path)
         .ok()

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
-use super::dataset::{Dataset, DepthSource, RawSample, Skip, Trial};
+use super::dataset::{Dataset, DepthSource, Location, RawSample, Skip, Trial};
 use super::matfile;
 use crate::config::DataConfig;
 
@@ -119,7 +119,7 @@ pub fn scan(root: &Path, every_nth: usize) -> Result<(Vec<RawSample>, Vec<Skip>)
                     depth: DepthSource::Raw {
                         depth: file(PARTS[1]),
                         mask: Some(file(PARTS[2])),
-                        loc: Some(file(PARTS[3])),
+                        loc: Some(Location::File(file(PARTS[3]))),
                     },
                     id: stem,
                     category: category.clone(),

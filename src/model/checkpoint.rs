@@ -10,9 +10,11 @@ use burn::tensor::Device;
 
 use super::{Network, NetworkConfig};
 use crate::atomic;
+use crate::data::preprocess::Settings;
 
 const CONFIG_KEY: &str = "rcfusion.network";
 const CLASSES_KEY: &str = "rcfusion.classes";
+const PREPROCESSING_KEY: &str = "rcfusion.preprocessing";
 
 /// What travels with the weights.
 #[derive(Debug, Clone, PartialEq)]
@@ -20,6 +22,8 @@ pub struct CheckpointInfo {
     pub network: NetworkConfig,
     /// Class names in class-index order.
     pub classes: Vec<String>,
+    /// How raw depth crops become the network's input, where known (`predict --depth` uses it).
+    pub preprocessing: Option<Settings>,
 }
 
 /// A native checkpoint is a burnpack file (`.bpk`).
@@ -43,12 +47,20 @@ pub fn save(network: &Network, info: &CheckpointInfo, path: &Path) -> Result<()>
     network_config.model.depth_weights = None;
     let config_json = serde_json::to_string(&network_config)?;
     let classes_json = serde_json::to_string(&info.classes)?;
+    let preprocessing_json = info
+        .preprocessing
+        .as_ref()
+        .map(serde_json::to_string)
+        .transpose()?;
     atomic::write_with(path, |tmp| {
         let mut store = BurnpackStore::from_file(tmp)
             .auto_extension(false)
             .overwrite(true)
             .metadata(CONFIG_KEY, config_json)
             .metadata(CLASSES_KEY, classes_json);
+        if let Some(json) = preprocessing_json {
+            store = store.metadata(PREPROCESSING_KEY, json);
+        }
         match network {
             Network::Fusion(net) => net.save_into(&mut store),
             Network::Single { net, .. } => net.save_into(&mut store),
@@ -86,7 +98,16 @@ pub fn read_info(path: &Path) -> Result<CheckpointInfo> {
             network.num_classes
         );
     }
-    Ok(CheckpointInfo { network, classes })
+    let preprocessing = meta
+        .get(PREPROCESSING_KEY)
+        .map(|json| serde_json::from_str(json))
+        .transpose()
+        .with_context(|| format!("{}: unreadable preprocessing settings", path.display()))?;
+    Ok(CheckpointInfo {
+        network,
+        classes,
+        preprocessing,
+    })
 }
 
 /// Fills every weight of `module` from the checkpoint at `path` (parameter identities too, so
