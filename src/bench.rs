@@ -15,10 +15,14 @@ use crate::model::NetworkConfig;
 
 /// What to time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum Mode {
     /// Forward pass in eval mode on random inputs.
     Infer,
+    /// A full training step (forward, backward, RMSprop, max-norm) on random inputs.
+    Train,
+    /// The same with both backbones frozen (the authors' released setup).
+    TrainFrozen,
     /// Depth encoding, squaring and resizing of Washington-sized crops (crops/s).
     Preprocess,
     /// The loader with augmentation over a processed set (pairs/s).
@@ -35,7 +39,7 @@ pub struct Report {
     pub pairs_per_s: f64,
     pub min_pairs_per_s: f64,
     pub max_pairs_per_s: f64,
-    /// From the analytic FLOP count (`infer` only).
+    /// From the analytic FLOP count (`infer` and the train modes).
     pub gflops: Option<f64>,
     pub peak_rss_mb: f64,
 }
@@ -119,6 +123,29 @@ pub fn run(
                 Ok(())
             })?;
             let g = network_config.forward_flops() * rates[rates.len() / 2] / 1e9;
+            (rates, Some(g))
+        }
+        Mode::Train | Mode::TrainFrozen => {
+            let frozen = mode == Mode::TrainFrozen;
+            let mut rates = crate::train::time_steps(config, batch, steps, classes, frozen)?;
+            rates.sort_by(f64::total_cmp);
+            // Backward costs about twice the forward; frozen backbones need no backward.
+            let network = NetworkConfig::new(config.model.clone(), classes);
+            let total = network.forward_flops();
+            let single = NetworkConfig::new(
+                crate::config::ModelConfig {
+                    modality: crate::config::Modality::Rgb,
+                    ..config.model.clone()
+                },
+                classes,
+            );
+            let backbones = 2.0 * single.forward_flops();
+            let per_pair = if frozen {
+                backbones + 3.0 * (total - backbones)
+            } else {
+                3.0 * total
+            };
+            let g = per_pair * rates[rates.len() / 2] / 1e9;
             (rates, Some(g))
         }
         Mode::Preprocess => {

@@ -73,11 +73,11 @@ enum Command {
     /// Run the main job on the built-in synthetic dataset: synth, preprocess, train the three
     /// stages on split 1, evaluate, and print the RGB / Depth / RGB-D table.
     Demo(DemoArgs),
-    /// Time the real code paths: inference, preprocessing, loading.
+    /// Time the real code paths: inference, training steps, preprocessing, loading.
     ///
     /// Reports the median and spread of pairs/s (crops/s for preprocess) after one warm-up
-    /// step, GFLOP/s from the analytic FLOP count, and peak resident memory. infer needs no
-    /// dataset: it runs on random inputs of the configured size.
+    /// step, GFLOP/s from the analytic FLOP count, and peak resident memory. infer, train and
+    /// train-frozen need no dataset: they run on random inputs of the configured size.
     ///
     /// Example: rcfusion bench --config configs/wrgbd.toml --mode infer --batch 8 --steps 5
     Bench(BenchArgs),

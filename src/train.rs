@@ -10,9 +10,9 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::nn::Linear;
-use burn::nn::loss::CrossEntropyLossConfig;
+use burn::nn::loss::{CrossEntropyLoss, CrossEntropyLossConfig};
 use burn::optim::decay::WeightDecayConfig;
-use burn::optim::{GradientsParams, RmsPropConfig};
+use burn::optim::{GradientsParams, ModuleOptimizer, RmsPropConfig};
 use burn::tensor::{Device, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
@@ -286,6 +286,111 @@ fn for_stage(batch: Batch, stage: Stage) -> Batch {
     }
 }
 
+/// One optimisation step — forward, loss, backward, RMSprop, max-norm — shared by training and
+/// `bench`.
+struct Stepper {
+    optim: ModuleOptimizer,
+    loss: CrossEntropyLoss,
+    max_norm: Option<f64>,
+}
+
+impl Stepper {
+    fn new(t: &TrainConfig, device: &Device) -> Self {
+        let optim = RmsPropConfig::new()
+            .with_alpha(t.alpha)
+            .with_momentum(t.momentum)
+            .with_epsilon(t.epsilon)
+            .with_weight_decay(
+                (t.weight_decay > 0.0).then(|| WeightDecayConfig::new(t.weight_decay)),
+            )
+            .init();
+        Self {
+            optim,
+            loss: CrossEntropyLossConfig::new().init(device),
+            max_norm: t.max_norm,
+        }
+    }
+
+    /// Returns the stepped model, the batch loss and how many of the batch were right. A NaN
+    /// or infinite loss is an error, and the step is not taken.
+    fn step<M: Trainable>(&mut self, model: M, batch: &Batch, lr: f64) -> Result<(M, f64, usize)> {
+        let logits = model.logits(batch);
+        let to_vec = |t: Tensor<1, burn::tensor::Int>| -> Result<Vec<i64>> {
+            t.into_data()
+                .convert::<i64>()
+                .try_to_vec()
+                .map_err(|e| anyhow::anyhow!("{e:?}"))
+        };
+        let predicted = to_vec(logits.clone().argmax(1).flatten(0, 1))?;
+        let labels = to_vec(batch.labels.clone())?;
+        let correct = predicted
+            .iter()
+            .zip(&labels)
+            .filter(|(p, l)| p == l)
+            .count();
+        let loss = self.loss.forward(logits, batch.labels.clone());
+        let value = loss.clone().into_scalar::<f32>() as f64;
+        if !value.is_finite() {
+            bail!("the loss became {value}");
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let mut model = self.optim.step(lr, model, grads);
+        if let Some(m) = self.max_norm {
+            model = model.constrain(m);
+        }
+        Ok((model, value, correct))
+    }
+}
+
+/// Median-ready pairs/s of `steps` training steps of the configured fusion network on random
+/// inputs, after one warm-up step: the real step `train` takes (`frozen`: backbones frozen).
+pub fn time_steps(
+    config: &Config,
+    batch: usize,
+    steps: usize,
+    classes: usize,
+    frozen: bool,
+) -> Result<Vec<f64>> {
+    let device = backend::device(config.backend).autodiff();
+    let model_config = crate::config::ModelConfig {
+        modality: Modality::Rgbd,
+        ..config.model.clone()
+    };
+    let Network::Fusion(mut model) = NetworkConfig::new(model_config, classes).init(&device)?
+    else {
+        unreachable!("an rgbd config builds a fusion network")
+    };
+    if frozen {
+        model = model.freeze_backbones();
+    }
+    let size = config.model.image_size;
+    let input = || {
+        Tensor::<4>::random(
+            [batch, 3, size, size],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            &device,
+        )
+    };
+    let labels: Vec<i64> = (0..batch as i64).map(|i| i % classes as i64).collect();
+    let batch_data = Batch {
+        rgb: input(),
+        normals: input(),
+        labels: Tensor::from_data(burn::tensor::TensorData::new(labels, [batch]), &device),
+        indices: (0..batch).collect(),
+    };
+    let mut stepper = Stepper::new(&config.train, &device);
+    let mut rates = Vec::with_capacity(steps);
+    for i in 0..=steps.max(1) {
+        let start = Instant::now();
+        let (m, _, _) = stepper.step(model, &batch_data, config.train.learning_rate)?;
+        model = m;
+        if i > 0 {
+            rates.push(batch as f64 / start.elapsed().as_secs_f64());
+        }
+    }
+    Ok(rates)
+}
+
 /// Accuracy of `network` on `indices`, with no augmentation.
 pub fn accuracy(
     network: &Network,
@@ -352,15 +457,7 @@ impl StageRun<'_> {
         if t.freeze_backbones {
             model = model.freeze_backbones();
         }
-        let mut optim = RmsPropConfig::new()
-            .with_alpha(t.alpha)
-            .with_momentum(t.momentum)
-            .with_epsilon(t.epsilon)
-            .with_weight_decay(
-                (t.weight_decay > 0.0).then(|| WeightDecayConfig::new(t.weight_decay)),
-            )
-            .init();
-        let loss_fn = CrossEntropyLossConfig::new().init(&device);
+        let mut stepper = Stepper::new(t, &device);
         let options = LoaderOptions {
             batch_size: t.batch_size,
             shuffle: true,
@@ -397,7 +494,7 @@ impl StageRun<'_> {
             model = with_param_ids(model, &state.param_ids)
                 .with_context(|| format!("{}", state_path.display()))?;
             let path = dir.join(optimizer);
-            optim = optim.load(&path).map_err(|e| {
+            stepper.optim = stepper.optim.load(&path).map_err(|e| {
                 anyhow::anyhow!("cannot read optimizer state {}: {e:?}", path.display())
             })?;
             if self.progress {
@@ -445,43 +542,19 @@ impl StageRun<'_> {
                     );
                 }
                 let batch = for_stage(batch?, self.stage);
-                let logits = model.logits(&batch);
                 let n = batch.indices.len();
-                let predicted: Vec<i64> = logits
-                    .clone()
-                    .argmax(1)
-                    .into_data()
-                    .convert::<i64>()
-                    .try_to_vec()
-                    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                let labels: Vec<i64> = batch
-                    .labels
-                    .clone()
-                    .into_data()
-                    .convert::<i64>()
-                    .try_to_vec()
-                    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                correct += predicted
-                    .iter()
-                    .zip(&labels)
-                    .filter(|(p, l)| p == l)
-                    .count();
-                let loss = loss_fn.forward(logits, batch.labels);
-                let loss_value: f64 = loss.clone().into_scalar::<f32>() as f64;
-                if !loss_value.is_finite() {
-                    bail!(
-                        "split {} {}: the loss became {loss_value} in epoch {}; the last good checkpoint is {}",
-                        self.split,
-                        self.stage.name(),
-                        epoch + 1,
-                        dir.join("best.bpk").display()
-                    );
-                }
-                let grads = GradientsParams::from_grads(loss.backward(), &model);
-                model = optim.step(lr, model, grads);
-                if let Some(m) = t.max_norm {
-                    model = model.constrain(m);
-                }
+                let (stepped, loss_value, right) =
+                    stepper.step(model, &batch, lr).with_context(|| {
+                        format!(
+                            "split {} {} epoch {}: the last good checkpoint is {}",
+                            self.split,
+                            self.stage.name(),
+                            epoch + 1,
+                            dir.join("best.bpk").display()
+                        )
+                    })?;
+                model = stepped;
+                correct += right;
                 loss_sum += loss_value * n as f64;
                 seen += n;
                 bar.inc(n as u64);
@@ -526,7 +599,7 @@ impl StageRun<'_> {
             let optimizer = format!("epoch_{}.optim.bpk", epoch + 1);
             checkpoint::save(&network, &info, &dir.join(&weights))?;
             atomic::write_with(&dir.join(&optimizer), |tmp| {
-                optim.save(tmp).map_err(|e| {
+                stepper.optim.save(tmp).map_err(|e| {
                     anyhow::anyhow!("cannot write optimizer state {}: {e:?}", tmp.display())
                 })
             })?;

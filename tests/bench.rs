@@ -20,13 +20,17 @@ fn bench(mode: &str) -> serde_json::Value {
 
 #[test]
 fn bench_reports_every_mode_as_json() {
-    for mode in ["infer", "preprocess", "load"] {
+    for mode in ["infer", "train", "train-frozen", "preprocess", "load"] {
         let v = bench(mode);
         assert_eq!(v["mode"], mode);
         assert_eq!(v["backend"], "flex");
         assert_eq!(v["batch"], 2);
         assert!(v["pairs_per_s"].as_f64().unwrap() > 0.0, "{v}");
         assert!(v["peak_rss_mb"].as_f64().unwrap() > 0.0, "{v}");
-        assert_eq!(v["gflops"].is_number(), mode == "infer", "{v}");
+        assert_eq!(
+            v["gflops"].is_number(),
+            !["preprocess", "load"].contains(&mode),
+            "{v}"
+        );
     }
 }
