@@ -83,7 +83,7 @@ pub fn evaluate(config: &Config, splits: &[u32]) -> Result<EvalReport> {
                     set.classes.len()
                 );
             }
-            let (acc, _) = accuracy(&network, &set, &test, config.train.batch_size, &device)?;
+            let acc = accuracy(&network, &set, &test, config.train.batch_size, &device)?;
             accuracy_by_stage.insert(column(stage), acc);
         }
         if accuracy_by_stage.is_empty() {

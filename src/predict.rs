@@ -109,14 +109,6 @@ impl Predictor {
         })
     }
 
-    pub fn info(&self) -> &CheckpointInfo {
-        &self.info
-    }
-
-    pub fn network(&self) -> &Network {
-        &self.network
-    }
-
     pub fn modality(&self) -> Modality {
         self.info.network.model.modality
     }

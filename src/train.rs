@@ -398,7 +398,7 @@ pub fn accuracy(
     indices: &[usize],
     batch_size: usize,
     device: &Device,
-) -> Result<(f64, Vec<(usize, usize)>)> {
+) -> Result<f64> {
     let options = LoaderOptions {
         batch_size,
         shuffle: false,
@@ -406,7 +406,7 @@ pub fn accuracy(
         seed: 0,
         prefetch: 2,
     };
-    let mut pairs = Vec::with_capacity(indices.len());
+    let (mut correct, mut seen) = (0usize, 0usize);
     for batch in Loader::new(set, indices, &options, 0, device) {
         let batch = batch?;
         let predicted = network.forward(batch.rgb, batch.normals).argmax(1);
@@ -416,11 +416,11 @@ pub fn accuracy(
             .try_to_vec()
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         for (p, &i) in predicted.iter().zip(&batch.indices) {
-            pairs.push((set.samples[i].label, *p as usize));
+            correct += (set.samples[i].label == *p as usize) as usize;
+            seen += 1;
         }
     }
-    let correct = pairs.iter().filter(|(t, p)| t == p).count();
-    Ok((correct as f64 / pairs.len().max(1) as f64, pairs))
+    Ok(correct as f64 / seen.max(1) as f64)
 }
 
 struct StageRun<'a> {
@@ -567,7 +567,7 @@ impl StageRun<'_> {
             bar.finish_and_clear();
             let pairs_per_s = seen as f64 / start.elapsed().as_secs_f64();
             let network = model.valid().into_network(self.stage.modality());
-            let (val_acc, _) = accuracy(&network, self.set, &val_ix, t.batch_size, &plain)?;
+            let val_acc = accuracy(&network, self.set, &val_ix, t.batch_size, &plain)?;
             let m = EpochMetrics {
                 epoch: epoch + 1,
                 learning_rate: lr,
