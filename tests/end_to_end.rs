@@ -32,6 +32,13 @@ fn failure(out: Output) -> String {
     err
 }
 
+/// `rcfusion synth --out raw` with the given options.
+fn synth(raw: &Path, options: &[&str]) {
+    let mut args = vec!["synth", "--out", raw.to_str().unwrap()];
+    args.extend_from_slice(options);
+    ok(rcfusion(&args));
+}
+
 fn config(dir: &Path, image_size: usize, train: &str) -> String {
     let path = dir.join("c.toml");
     std::fs::write(
@@ -49,19 +56,19 @@ fn config(dir: &Path, image_size: usize, train: &str) -> String {
 fn fusion_beats_each_modality_and_predict_answers() {
     let dir = tempfile::tempdir().unwrap();
     let raw = dir.path().join("raw");
-    ok(rcfusion(&[
-        "synth",
-        "--out",
-        raw.to_str().unwrap(),
-        "--categories",
-        "4",
-        "--instances",
-        "5",
-        "--frames",
-        "12",
-        "--seed",
-        "2",
-    ]));
+    synth(
+        &raw,
+        &[
+            "--categories",
+            "4",
+            "--instances",
+            "5",
+            "--frames",
+            "12",
+            "--seed",
+            "2",
+        ],
+    );
     let c = config(
         dir.path(),
         64,
@@ -181,17 +188,10 @@ fn fusion_beats_each_modality_and_predict_answers() {
 fn ten_split_eval_gives_ten_rows_with_mean_and_std() {
     let dir = tempfile::tempdir().unwrap();
     let raw = dir.path().join("raw");
-    ok(rcfusion(&[
-        "synth",
-        "--out",
-        raw.to_str().unwrap(),
-        "--categories",
-        "2",
-        "--instances",
-        "2",
-        "--frames",
-        "2",
-    ]));
+    synth(
+        &raw,
+        &["--categories", "2", "--instances", "2", "--frames", "2"],
+    );
     let c = config(
         dir.path(),
         32,
