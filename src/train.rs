@@ -733,6 +733,47 @@ mod tests {
     }
 
     #[test]
+    fn frozen_backbones_stay_put_while_the_heads_learn() {
+        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
+        let cfg = crate::config::ModelConfig {
+            projection_dim: 4,
+            memory: 3,
+            image_size: 32,
+            ..Default::default()
+        };
+        let model = RcFusion::new(&cfg, 2, &device).freeze_backbones();
+        let input = || {
+            Tensor::<4>::random(
+                [2, 3, 32, 32],
+                burn::tensor::Distribution::Normal(0.0, 1.0),
+                &device,
+            )
+        };
+        let batch = Batch {
+            rgb: input(),
+            normals: input(),
+            labels: Tensor::from_data(burn::tensor::TensorData::new(vec![0i64, 1], [2]), &device),
+            indices: vec![0, 1],
+        };
+        let values = |t: Tensor<4>| -> Vec<f32> { t.into_data().try_to_vec().unwrap() };
+        let backbone = values(model.rgb.conv1.weight.val());
+        let head = values(model.proj_rgb[0].spatial.weight.val());
+        let mut stepper = Stepper::new(&TrainConfig::default(), &device);
+        let (model, loss, _) = stepper.step(model, &batch, 1e-2).unwrap();
+        assert!(loss.is_finite());
+        assert_eq!(
+            values(model.rgb.conv1.weight.val()),
+            backbone,
+            "a frozen backbone moved"
+        );
+        assert_ne!(
+            values(model.proj_rgb[0].spatial.weight.val()),
+            head,
+            "the projection did not learn"
+        );
+    }
+
+    #[test]
     fn the_max_norm_constraint_caps_columns_and_keeps_weights_trainable() {
         let device = backend::device(crate::config::BackendKind::Flex).autodiff();
         let weight = Tensor::<2>::from_data([[3.0f32, 0.1], [4.0, 0.2]], &device).require_grad();
