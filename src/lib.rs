@@ -12,4 +12,5 @@ pub mod data;
 pub mod eval;
 pub mod model;
 pub mod predict;
+pub mod progress;
 pub mod train;

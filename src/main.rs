@@ -5,11 +5,12 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 
 use rcfusion::config::{BackendKind, Config};
+use rcfusion::data::dataset::read_classes;
 use rcfusion::data::preprocess;
 use rcfusion::data::synth::{SynthSpec, generate};
 use rcfusion::eval::{self, parse_splits};
 use rcfusion::model::checkpoint;
-use rcfusion::predict::{DepthInput, Predictor, import_network, read_classes};
+use rcfusion::predict::{DepthInput, Predictor, import_network};
 use rcfusion::{backend, bench, train};
 
 /// RCFusion: RGB-D object recognition with recurrent convolutional fusion.

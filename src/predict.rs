@@ -9,26 +9,11 @@ use burn::tensor::{Device, Tensor};
 use serde::Serialize;
 
 use crate::config::{Config, DataConfig, Modality, ModelConfig};
-use crate::data::dataset::{DepthSource, Location, RawSample};
+use crate::data::dataset::{DepthSource, Location, RawSample, read_classes};
 use crate::data::image::{batch, input_from_file, normalised_chw};
 use crate::data::preprocess::{Settings, encode_pair};
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig, import};
-
-/// Reads a class list: one name per line, in class-index order.
-pub fn read_classes(path: &Path) -> Result<Vec<String>> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read class list {}", path.display()))?;
-    let classes: Vec<String> = text
-        .lines()
-        .map(|l| l.trim().to_string())
-        .filter(|l| !l.is_empty())
-        .collect();
-    if classes.is_empty() {
-        bail!("class list {} holds no class names", path.display());
-    }
-    Ok(classes)
-}
 
 /// Builds a network from `model` and fills it from a PyTorch state dict, checking every name.
 pub fn import_network(
@@ -248,13 +233,5 @@ mod tests {
         assert_eq!(p.top[1].label, "c");
         assert_eq!(p.top.len(), 2);
         assert_eq!(p.probabilities, vec![0.2, 0.5, 0.3]);
-    }
-
-    #[test]
-    fn empty_class_list_is_an_error() {
-        let dir = tempfile::tempdir().unwrap();
-        let f = dir.path().join("classes.txt");
-        std::fs::write(&f, "\n\n").unwrap();
-        assert!(format!("{:#}", read_classes(&f).unwrap_err()).contains("classes.txt"));
     }
 }

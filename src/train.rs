@@ -14,15 +14,14 @@ use burn::nn::loss::{CrossEntropyLoss, CrossEntropyLossConfig};
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{GradientsParams, ModuleOptimizer, RmsPropConfig};
 use burn::tensor::{Device, Tensor};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-use crate::atomic;
 use crate::backend;
 use crate::config::{Config, Modality};
 use crate::data::loader::{Batch, Loader, LoaderOptions, ProcessedSet, Subset};
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig, RcFusion, SingleStream};
+use crate::{atomic, progress};
 
 /// One training stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -286,6 +285,14 @@ fn for_stage(batch: Batch, stage: Stage) -> Batch {
     }
 }
 
+/// An integer tensor's values, read back to the host.
+fn int_values(t: Tensor<1, burn::tensor::Int>) -> Result<Vec<i64>> {
+    t.into_data()
+        .convert::<i64>()
+        .try_to_vec()
+        .map_err(|e| anyhow::anyhow!("cannot read back predictions: {e:?}"))
+}
+
 /// One optimisation step — forward, loss, backward, RMSprop, max-norm — shared by training and
 /// `bench`.
 struct Stepper {
@@ -315,14 +322,8 @@ impl Stepper {
     /// or infinite loss is an error, and the step is not taken.
     fn step<M: Trainable>(&mut self, model: M, batch: &Batch, lr: f64) -> Result<(M, f64, usize)> {
         let logits = model.logits(batch);
-        let to_vec = |t: Tensor<1, burn::tensor::Int>| -> Result<Vec<i64>> {
-            t.into_data()
-                .convert::<i64>()
-                .try_to_vec()
-                .map_err(|e| anyhow::anyhow!("{e:?}"))
-        };
-        let predicted = to_vec(logits.clone().argmax(1).flatten(0, 1))?;
-        let labels = to_vec(batch.labels.clone())?;
+        let predicted = int_values(logits.clone().argmax(1).flatten(0, 1))?;
+        let labels = int_values(batch.labels.clone())?;
         let correct = predicted
             .iter()
             .zip(&labels)
@@ -409,12 +410,12 @@ pub fn accuracy(
     let (mut correct, mut seen) = (0usize, 0usize);
     for batch in Loader::new(set, indices, &options, 0, device) {
         let batch = batch?;
-        let predicted = network.forward(batch.rgb, batch.normals).argmax(1);
-        let predicted: Vec<i64> = predicted
-            .into_data()
-            .convert::<i64>()
-            .try_to_vec()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let predicted = int_values(
+            network
+                .forward(batch.rgb, batch.normals)
+                .argmax(1)
+                .flatten(0, 1),
+        )?;
         for (p, &i) in predicted.iter().zip(&batch.indices) {
             correct += (set.samples[i].label == *p as usize) as usize;
             seen += 1;
@@ -513,14 +514,10 @@ impl StageRun<'_> {
             } else {
                 t.learning_rate
             };
-            let bar = if self.progress {
-                ProgressBar::new(train_ix.len() as u64)
-            } else {
-                ProgressBar::hidden()
-            };
-            bar.set_style(
-                ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} {msg} eta {eta}")
-                    .expect("valid template"),
+            let bar = progress::bar(
+                train_ix.len() as u64,
+                self.progress,
+                "{prefix} {bar:30} {pos}/{len} {msg} eta {eta}",
             );
             bar.set_prefix(format!(
                 "split {} {} epoch {}/{}",

@@ -2,7 +2,7 @@
 
 use std::path::{Component, Path, PathBuf};
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
 use super::{lists, wrgbd};
@@ -95,6 +95,21 @@ pub fn read(data: &DataConfig) -> Result<Dataset> {
     }
 }
 
+/// Reads a class list: one name per line, in class-index order.
+pub fn read_classes(path: &Path) -> Result<Vec<String>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read class list {}", path.display()))?;
+    let classes: Vec<String> = text
+        .lines()
+        .map(|l| l.trim().to_string())
+        .filter(|l| !l.is_empty())
+        .collect();
+    if classes.is_empty() {
+        bail!("class list {} holds no class names", path.display());
+    }
+    Ok(classes)
+}
+
 /// `rel` joined to `root`, refusing anything that would leave it (`..` escapes, absolute paths
 /// elsewhere).
 pub fn inside(root: &Path, rel: &str) -> Result<PathBuf> {
@@ -148,6 +163,14 @@ mod tests {
             let e = inside(root, bad).unwrap_err().to_string();
             assert!(e.contains(bad), "{e}");
         }
+    }
+
+    #[test]
+    fn empty_class_list_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("classes.txt");
+        std::fs::write(&f, "\n\n").unwrap();
+        assert!(format!("{:#}", read_classes(&f).unwrap_err()).contains("classes.txt"));
     }
 
     #[test]

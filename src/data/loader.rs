@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::dataset::Trial;
+use super::dataset::{Trial, read_classes};
 use super::image::{batch, normalised_chw};
 use super::preprocess::{Sample, Settings};
 
@@ -136,13 +136,7 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 
 impl ProcessedSet {
     pub fn open(dir: &Path) -> Result<Self> {
-        let classes_path = dir.join("classes.txt");
-        let classes: Vec<String> = std::fs::read_to_string(&classes_path)
-            .with_context(|| format!("cannot read {}", classes_path.display()))?
-            .lines()
-            .filter(|l| !l.trim().is_empty())
-            .map(str::to_string)
-            .collect();
+        let classes = read_classes(&dir.join("classes.txt"))?;
         let samples: Vec<Sample> = read_json(&dir.join("manifest.json"))?;
         if let Some(bad) = samples.iter().find(|s| s.label >= classes.len()) {
             bail!(

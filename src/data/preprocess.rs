@@ -13,14 +13,13 @@ use std::time::SystemTime;
 use anyhow::{Context, Result, anyhow, bail};
 use image::imageops::FilterType;
 use image::{DynamicImage, GrayImage, ImageFormat, RgbImage};
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::dataset::{self, Dataset, DepthSource, Location, RawSample, Skip};
 use super::depth::{DepthEncoding, DepthMap, Intrinsics, encode};
-use crate::atomic;
 use crate::config::{DataConfig, Square};
+use crate::{atomic, progress};
 
 /// Everything that decides the bytes of an output image; a change reprocesses everything.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -375,14 +374,10 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
     // Written first: outputs from here on follow these settings.
     write_json(&settings_path, &settings)?;
 
-    let bar = if options.progress {
-        ProgressBar::new(raw.len() as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} pairs  {per_sec}  eta {eta}")
-            .expect("valid template"),
+    let bar = progress::bar(
+        raw.len() as u64,
+        options.progress,
+        "{bar:40} {pos}/{len} pairs  {per_sec}  eta {eta}",
     );
     let results: Vec<Result<(Sums, bool)>> = raw
         .par_iter()
