@@ -10,7 +10,7 @@ use rcfusion::data::preprocess;
 use rcfusion::data::synth::{SynthSpec, generate};
 use rcfusion::eval::{self, parse_splits};
 use rcfusion::model::checkpoint;
-use rcfusion::predict::{DepthInput, Predictor, import_network};
+use rcfusion::predict::{DepthInput, Pair, Predictor, import_network, pairs_in_dir, pairs_in_list};
 use rcfusion::{backend, bench, train};
 
 /// RCFusion: RGB-D object recognition with recurrent convolutional fusion.
@@ -67,7 +67,11 @@ enum Command {
     Train(TrainArgs),
     /// Test accuracy of every trained stage per split, with mean ± std (the paper's Table I).
     ///
-    /// Prints the table and writes eval.md and eval.json into [train] output.
+    /// Prints the table and writes eval.md and eval.json into [train] output, with figures:
+    /// report/ there holds the per-class accuracy chart (Fig. 4), a confusion matrix per
+    /// stage and confused.md (Table III: each class's most confused class); split_<N>/report/
+    /// holds report.json (per-class accuracy and confusion counts), curves.svg (training
+    /// curves) and tsne_<stage>.svg (Fig. 5: the test features embedded by t-SNE).
     ///
     /// Example: rcfusion eval --config configs/wrgbd.toml --splits 1-10 --json
     Eval(EvalArgs),
@@ -166,6 +170,12 @@ struct EvalArgs {
     /// Print {"splits": [{"split", "rgb", "depth", "rgbd"}], "mean": {...}, "std": {...}}.
     #[arg(long)]
     json: bool,
+    /// Write only the table (eval.md, eval.json), none of the figures.
+    #[arg(long)]
+    no_figures: bool,
+    /// Test samples per stage and split embedded by t-SNE (class-stratified); 0 skips t-SNE.
+    #[arg(long, default_value_t = 2000, value_name = "N")]
+    tsne_points: usize,
 }
 
 #[derive(Args)]
@@ -200,10 +210,22 @@ struct PredictArgs {
     /// _loc.txt beside a _depthcrop.png).
     #[arg(long, value_name = "X,Y", requires = "depth")]
     loc: Option<String>,
+    /// Or every pair in a folder (recursively): X_crop.png + X_depthcrop.png (+ X_loc.txt),
+    /// or X_rgb.png + X_normals.png / X_depth.png. 16-bit depth is taken as raw.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["rgb", "normals", "depth", "list"])]
+    input_dir: Option<PathBuf>,
+    /// Or the pairs of a list file: one `rgb,depth[,x y]` line per pair, paths relative to
+    /// the list (tab-separated works too).
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["rgb", "normals", "depth"])]
+    list: Option<PathBuf>,
+    /// Pairs per forward pass with --input-dir / --list.
+    #[arg(long, default_value_t = 16, value_name = "N")]
+    batch: usize,
     /// How many of the most probable classes to list.
     #[arg(long, default_value_t = 5, value_name = "N")]
     top_k: usize,
-    /// Print one JSON object: {"top": [{"label", "probability"}], "probabilities": [...]}.
+    /// Print JSON: {"top": [{"label", "probability"}], "probabilities": [...]}; with
+    /// --input-dir / --list one line per pair, with "rgb" and "depth" (or "error").
     #[arg(long)]
     json: bool,
     /// Backend, overriding the config's: flex, ndarray or wgpu.
@@ -257,29 +279,73 @@ fn predict(args: PredictArgs) -> Result<()> {
         args.classes.as_deref(),
         backend::device(kind),
     )?;
-    let depth = match (&args.depth, &args.normals) {
-        (Some(d), _) => Some(DepthInput::raw(d, args.loc.as_deref())?),
-        (None, Some(n)) => Some(DepthInput::Encoded(n)),
+    let many = match (&args.input_dir, &args.list) {
+        (Some(dir), _) => Some(pairs_in_dir(dir)?),
+        (None, Some(list)) => Some(pairs_in_list(list)?),
         (None, None) => None,
     };
-    let prediction = predictor.predict(args.rgb.as_deref(), depth, args.top_k)?;
-    if args.json {
-        println!("{}", serde_json::to_string(&prediction)?);
-    } else {
-        let width = prediction
-            .top
-            .iter()
-            .map(|r| r.label.len())
-            .max()
-            .unwrap_or(5);
-        for (i, r) in prediction.top.iter().enumerate() {
-            println!(
-                "{:>2}. {:<width$}  {:6.2}%",
-                i + 1,
-                r.label,
-                100.0 * r.probability
-            );
+    let Some(pairs) = many else {
+        let depth = match (&args.depth, &args.normals) {
+            (Some(d), _) => Some(DepthInput::raw(d, args.loc.as_deref())?),
+            (None, Some(n)) => Some(DepthInput::Encoded(n.clone())),
+            (None, None) => None,
+        };
+        let pair = Pair {
+            rgb: args.rgb.clone(),
+            depth,
+        };
+        let prediction = predictor.predict(&pair, args.top_k)?;
+        if args.json {
+            println!("{}", serde_json::to_string(&prediction)?);
+        } else {
+            let width = prediction
+                .top
+                .iter()
+                .map(|r| r.label.len())
+                .max()
+                .unwrap_or(5);
+            for (i, r) in prediction.top.iter().enumerate() {
+                println!(
+                    "{:>2}. {:<width$}  {:6.2}%",
+                    i + 1,
+                    r.label,
+                    100.0 * r.probability
+                );
+            }
         }
+        return Ok(());
+    };
+    let answers = predictor.predict_many(&pairs, args.top_k, args.batch);
+    let mut failed = 0;
+    for (pair, answer) in pairs.iter().zip(answers) {
+        let (rgb, depth) = pair.describe();
+        let name = |p: Option<&std::path::Path>| p.map(|p| p.display().to_string());
+        match (answer, args.json) {
+            (Ok(p), true) => println!(
+                "{}",
+                serde_json::json!({"rgb": name(rgb), "depth": name(depth), "top": p.top, "probabilities": p.probabilities})
+            ),
+            (Ok(p), false) => println!(
+                "{}: {} ({:.2}%)",
+                name(rgb).unwrap_or_default(),
+                p.top.first().map_or("", |r| r.label.as_str()),
+                100.0 * p.top.first().map_or(0.0, |r| r.probability)
+            ),
+            (Err(e), json) => {
+                failed += 1;
+                if json {
+                    println!(
+                        "{}",
+                        serde_json::json!({"rgb": name(rgb), "depth": name(depth), "error": format!("{e:#}")})
+                    );
+                } else {
+                    eprintln!("skipped {}: {e:#}", name(rgb).unwrap_or_default());
+                }
+            }
+        }
+    }
+    if failed > 0 {
+        anyhow::bail!("{failed} of {} pairs could not be predicted", pairs.len());
     }
     Ok(())
 }
@@ -361,11 +427,21 @@ fn run_train(args: TrainArgs) -> Result<()> {
 
 fn run_eval(args: EvalArgs) -> Result<()> {
     let config = Config::load(&args.config)?;
-    let report = eval::evaluate(&config, &parse_splits(&args.splits)?)?;
+    let figures = eval::Figures {
+        enabled: !args.no_figures,
+        tsne_points: args.tsne_points,
+    };
+    let report = eval::evaluate(&config, &parse_splits(&args.splits)?, &figures)?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         print!("{}", eval::table(&report));
+        if figures.enabled {
+            println!(
+                "\nfigures: {}",
+                config.train.output.join("report").display()
+            );
+        }
     }
     Ok(())
 }
@@ -393,8 +469,13 @@ fn demo(args: DemoArgs) -> Result<()> {
     config.train.output = args.out.join("runs");
     train::install_interrupt_handler()?;
     train::train_split(&config, 1, true, true)?;
-    let report = eval::evaluate(&config, &[1])?;
+    let report = eval::evaluate(&config, &[1], &eval::Figures::default())?;
     println!("\ntest accuracy (%), split 1:\n{}", eval::table(&report));
+    println!(
+        "figures: {} and {}",
+        config.train.output.join("report").display(),
+        config.train.output.join("split_1").join("report").display()
+    );
     Ok(())
 }
 

@@ -1,16 +1,17 @@
 //! Class probabilities for image pairs, from a native checkpoint or an imported PyTorch state
 //! dict.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
 use burn::tensor::activation::softmax;
-use burn::tensor::{Device, Tensor};
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::config::{Config, DataConfig, Modality, ModelConfig};
 use crate::data::dataset::{DepthSource, Location, RawSample, read_classes};
-use crate::data::image::{batch, input_from_file, normalised_chw};
+use crate::data::image::{batch as image_batch, normalised_chw, read_rgb};
 use crate::data::preprocess::{Settings, encode_pair};
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig, import};
@@ -98,21 +99,23 @@ impl Predictor {
         self.info.network.model.modality
     }
 
-    /// The input pair as `[1, 3, S, S]` tensors; a missing image the network does not read is
-    /// left as zeros.
-    fn inputs(
-        &self,
-        rgb: Option<&Path>,
-        depth: Option<DepthInput>,
-    ) -> Result<(Tensor<4>, Tensor<4>)> {
+    /// What the checkpoint says about itself: network config, class names, preprocessing.
+    pub fn info(&self) -> &CheckpointInfo {
+        &self.info
+    }
+
+    /// The pair as normalised CHW vectors at the model's input size; an image the network
+    /// does not read may be absent and is left as zeros.
+    fn inputs(&self, pair: &Pair) -> Result<(Vec<f32>, Vec<f32>)> {
         let size = self.info.network.model.image_size;
         let modality = self.modality();
-        let needs_rgb = modality != Modality::Depth;
-        let needs_depth = modality != Modality::Rgb;
-        let zeros = || Tensor::zeros([1, 3, size, size], &self.device);
-        if let Some(DepthInput::Raw { depth, loc }) = depth {
+        let zeros = || vec![0.0f32; 3 * size * size];
+        if let Some(DepthInput::Raw { depth, loc }) = &pair.depth {
             // Encoded exactly as `preprocess` does, with the checkpoint's settings.
-            let rgb = rgb.context("--depth needs --rgb (both crops are squared together)")?;
+            let rgb = pair
+                .rgb
+                .as_deref()
+                .context("raw depth needs its RGB crop (both crops are squared together)")?;
             let settings = match &self.info.preprocessing {
                 Some(s) => Settings {
                     use_mask: false,
@@ -128,60 +131,124 @@ impl Predictor {
                 frame: None,
                 rgb: rgb.to_path_buf(),
                 depth: DepthSource::Raw {
-                    depth: depth.to_path_buf(),
+                    depth: depth.clone(),
                     mask: None,
-                    loc,
+                    loc: loc.clone(),
                 },
             };
             let (rgb_img, normals_img) = encode_pair(&raw, &settings)?;
-            let tensor = |img| batch(&[normalised_chw(img, size)], size, &self.device);
-            return Ok((tensor(&rgb_img), tensor(&normals_img)));
+            return Ok((
+                normalised_chw(&rgb_img, size),
+                normalised_chw(&normals_img, size),
+            ));
         }
-        let rgb = match rgb {
-            Some(p) => input_from_file(p, size, &self.device)?,
-            None if needs_rgb => bail!("a {} model needs --rgb", modality.name()),
+        let rgb = match &pair.rgb {
+            Some(p) => normalised_chw(&read_rgb(p)?, size),
+            None if modality != Modality::Depth => {
+                bail!("a {} model needs an RGB image", modality.name())
+            }
             None => zeros(),
         };
-        let normals = match depth {
-            Some(DepthInput::Encoded(p)) => input_from_file(p, size, &self.device)?,
-            _ if needs_depth => bail!("a {} model needs --normals or --depth", modality.name()),
+        let normals = match &pair.depth {
+            Some(DepthInput::Encoded(p)) => normalised_chw(&read_rgb(p)?, size),
+            _ if modality != Modality::Rgb => {
+                bail!("a {} model needs a depth image", modality.name())
+            }
             _ => zeros(),
         };
         Ok((rgb, normals))
     }
 
     /// Predicts one pair. A single-modality network needs only its own image.
-    pub fn predict(
+    pub fn predict(&self, pair: &Pair, top_k: usize) -> Result<Prediction> {
+        self.predict_many(std::slice::from_ref(pair), top_k, 1)
+            .pop()
+            .expect("one answer per pair")
+    }
+
+    /// Predicts many pairs, `batch` at a time (images decoded in parallel); a pair that cannot
+    /// be read gets its error and the others still get answers.
+    pub fn predict_many(
         &self,
-        rgb: Option<&Path>,
-        depth: Option<DepthInput>,
+        pairs: &[Pair],
         top_k: usize,
-    ) -> Result<Prediction> {
-        let (rgb, normals) = self.inputs(rgb, depth)?;
-        let logits = self.network.forward(rgb, normals);
-        let probabilities: Vec<f32> = softmax(logits, 1)
-            .into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| anyhow::anyhow!("cannot read probabilities: {e:?}"))?;
-        Ok(rank(&self.info.classes, probabilities, top_k))
+        batch: usize,
+    ) -> Vec<Result<Prediction>> {
+        let size = self.info.network.model.image_size;
+        let mut answers = Vec::with_capacity(pairs.len());
+        for chunk in pairs.chunks(batch.max(1)) {
+            let inputs: Vec<Result<(Vec<f32>, Vec<f32>)>> =
+                chunk.par_iter().map(|pair| self.inputs(pair)).collect();
+            let ready: Vec<&(Vec<f32>, Vec<f32>)> =
+                inputs.iter().filter_map(|r| r.as_ref().ok()).collect();
+            let mut probabilities = if ready.is_empty() {
+                Ok(Vec::new())
+            } else {
+                let rgb: Vec<Vec<f32>> = ready.iter().map(|(r, _)| r.clone()).collect();
+                let normals: Vec<Vec<f32>> = ready.iter().map(|(_, n)| n.clone()).collect();
+                let logits = self.network.forward(
+                    image_batch(&rgb, size, &self.device),
+                    image_batch(&normals, size, &self.device),
+                );
+                softmax(logits, 1)
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .map_err(|e| anyhow::anyhow!("cannot read probabilities: {e:?}"))
+            }
+            .map(|v| {
+                let k = self.info.classes.len();
+                v.chunks(k).map(|row| row.to_vec()).collect::<Vec<_>>()
+            })
+            .map(Vec::into_iter);
+            for input in inputs {
+                answers.push(input.and_then(|_| match &mut probabilities {
+                    Ok(rows) => Ok(rank(
+                        &self.info.classes,
+                        rows.next().expect("one row per ready pair"),
+                        top_k,
+                    )),
+                    Err(e) => Err(anyhow::anyhow!("{e:#}")),
+                }));
+            }
+        }
+        answers
+    }
+}
+
+/// One image pair to classify.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pair {
+    pub rgb: Option<PathBuf>,
+    pub depth: Option<DepthInput>,
+}
+
+impl Pair {
+    /// The files of the pair, for messages and output.
+    pub fn describe(&self) -> (Option<&Path>, Option<&Path>) {
+        let depth = self.depth.as_ref().map(|d| match d {
+            DepthInput::Encoded(p) => p.as_path(),
+            DepthInput::Raw { depth, .. } => depth.as_path(),
+        });
+        (self.rgb.as_deref(), depth)
     }
 }
 
 /// The depth side of a pair.
-pub enum DepthInput<'a> {
+#[derive(Debug, Clone, PartialEq)]
+pub enum DepthInput {
     /// An already encoded image (surface normals, or jet).
-    Encoded(&'a Path),
+    Encoded(PathBuf),
     /// A raw 16-bit millimetre depth crop, and where the crop sits in the frame.
     Raw {
-        depth: &'a Path,
+        depth: PathBuf,
         loc: Option<Location>,
     },
 }
 
-impl<'a> DepthInput<'a> {
+impl DepthInput {
     /// A raw depth crop located by `--loc x,y`, or by the `_loc.txt` beside a
     /// `_depthcrop.png` when there is one.
-    pub fn raw(depth: &'a Path, loc: Option<&str>) -> Result<Self> {
+    pub fn raw(depth: &Path, loc: Option<&str>) -> Result<Self> {
         let loc = match loc {
             Some(text) => {
                 let (x, y) = text
@@ -202,8 +269,130 @@ impl<'a> DepthInput<'a> {
                     .map(Location::File)
             }
         };
-        Ok(DepthInput::Raw { depth, loc })
+        Ok(DepthInput::Raw {
+            depth: depth.to_path_buf(),
+            loc,
+        })
     }
+
+    /// A depth file whose kind is read from the file itself: single-channel 16-bit is raw
+    /// depth (located as [`DepthInput::raw`] does), anything else an encoded image. A file
+    /// whose header cannot be read is taken as encoded: reading it then names the problem.
+    pub fn detect(path: &Path, loc: Option<&str>) -> Result<Self> {
+        let color = image::ImageReader::open(path)
+            .ok()
+            .and_then(|r| r.with_guessed_format().ok())
+            .and_then(|r| r.into_decoder().ok())
+            .map(|d| image::ImageDecoder::color_type(&d));
+        if color == Some(image::ColorType::L16) {
+            Self::raw(path, loc)
+        } else if loc.is_some() {
+            bail!(
+                "{} is an encoded depth image: a crop location applies only to raw 16-bit depth",
+                path.display()
+            )
+        } else {
+            Ok(DepthInput::Encoded(path.to_path_buf()))
+        }
+    }
+}
+
+/// The pairs in a folder (searched recursively, in path order): Washington RGB-D crops
+/// (`X_crop.png` with `X_depthcrop.png` and its `X_loc.txt`), and `X_rgb.png` with
+/// `X_normals.png` or `X_depth.png`. An RGB image with no depth partner is a pair without
+/// depth (enough for an RGB model; an error for the others).
+pub fn pairs_in_dir(dir: &Path) -> Result<Vec<Pair>> {
+    if !dir.is_dir() {
+        bail!("{} is not a folder", dir.display());
+    }
+    let mut files = Vec::new();
+    let mut pending = vec![dir.to_path_buf()];
+    while let Some(d) = pending.pop() {
+        for entry in
+            std::fs::read_dir(&d).with_context(|| format!("cannot list {}", d.display()))?
+        {
+            let path = entry?.path();
+            if path.is_dir() {
+                pending.push(path);
+            } else {
+                files.push(path);
+            }
+        }
+    }
+    files.sort();
+    let mut pairs = Vec::new();
+    for rgb in files {
+        let Some(name) = rgb.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        let partners = if let Some(stem) = name.strip_suffix("_crop.png") {
+            vec![format!("{stem}_depthcrop.png")]
+        } else if let Some(stem) = name.strip_suffix("_rgb.png") {
+            vec![format!("{stem}_normals.png"), format!("{stem}_depth.png")]
+        } else {
+            continue;
+        };
+        let depth = partners
+            .iter()
+            .map(|p| rgb.with_file_name(p))
+            .find(|p| p.is_file())
+            .map(|p| DepthInput::detect(&p, None))
+            .transpose()?;
+        pairs.push(Pair {
+            rgb: Some(rgb),
+            depth,
+        });
+    }
+    if pairs.is_empty() {
+        bail!(
+            "{} holds no image pairs (expected X_crop.png + X_depthcrop.png, or X_rgb.png + X_normals.png / X_depth.png)",
+            dir.display()
+        );
+    }
+    Ok(pairs)
+}
+
+/// The pairs of a list file: one pair per line, `rgb,depth` (comma or tab separated; a third
+/// field `x y` or `x;y` gives a raw crop's corner), paths relative to the list's folder; blank
+/// lines, `#` comments and a header line starting with `rgb` are skipped. An empty depth field
+/// is a pair without depth.
+pub fn pairs_in_list(list: &Path) -> Result<Vec<Pair>> {
+    let text =
+        std::fs::read_to_string(list).with_context(|| format!("cannot read {}", list.display()))?;
+    let base = list.parent().unwrap_or(Path::new("."));
+    let mut pairs = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') || (n == 0 && line.starts_with("rgb")) {
+            continue;
+        }
+        let at = || format!("{} line {}", list.display(), n + 1);
+        let fields: Vec<&str> = line
+            .split(if line.contains('\t') { '\t' } else { ',' })
+            .map(str::trim)
+            .collect();
+        if fields.is_empty() || fields.len() > 3 || fields[0].is_empty() {
+            bail!("{}: expected rgb,depth[,x y], got {line:?}", at());
+        }
+        let loc = fields.get(2).filter(|f| !f.is_empty()).map(|f| {
+            f.split([' ', ';', ','])
+                .filter(|s| !s.is_empty())
+                .collect::<Vec<_>>()
+                .join(",")
+        });
+        let depth = match fields.get(1).filter(|f| !f.is_empty()) {
+            Some(d) => Some(DepthInput::detect(&base.join(d), loc.as_deref()).with_context(at)?),
+            None => None,
+        };
+        pairs.push(Pair {
+            rgb: Some(base.join(fields[0])),
+            depth,
+        });
+    }
+    if pairs.is_empty() {
+        bail!("{} lists no image pairs", list.display());
+    }
+    Ok(pairs)
 }
 
 /// Orders classes by probability (ties keep class-index order).

@@ -69,6 +69,12 @@ pub struct TrainConfig {
     pub lr_decay: f64,
     /// Max-norm weight constraint on the GRU and classifier weights, applied after each step.
     pub max_norm: Option<f64>,
+    /// Rescales the gradients so that their global L2 norm (over all trained parameters) is at
+    /// most this, before each step.
+    pub clip_grad_norm: Option<f64>,
+    /// Initialisations of the non-pretrained parts tried for one epoch each; the best on
+    /// validation goes on (the paper's multi-start). 1 trains a single initialisation.
+    pub multi_start: usize,
     /// Train only the projection blocks, fusion and classifier (the authors' released code).
     pub freeze_backbones: bool,
     /// Run folder: one sub-folder per split and stage.
@@ -89,6 +95,8 @@ impl Default for TrainConfig {
             lr_decay_at: 0.5,
             lr_decay: 0.1,
             max_norm: Some(4.0),
+            clip_grad_norm: None,
+            multi_start: 1,
             freeze_backbones: false,
             output: PathBuf::from("runs/wrgbd"),
         }
@@ -138,6 +146,9 @@ pub struct StageState {
     /// Parameter identities of the model the optimizer state belongs to.
     pub param_ids: Vec<u64>,
     pub finished: bool,
+    /// Validation accuracy after the first epoch of each multi-start initialisation.
+    #[serde(default)]
+    pub starts: Vec<f64>,
 }
 
 fn read_state(path: &Path) -> Result<StageState> {
@@ -151,6 +162,12 @@ fn read_state(path: &Path) -> Result<StageState> {
 /// what an uninterrupted one would.
 fn epoch_seed(seed: u64, stage: Stage, epoch: usize) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((stage as u64) << 32) ^ epoch as u64
+}
+
+/// The generator seed that initialises a stage's network: start `start` of a multi-start.
+fn init_seed(seed: u64, stage: Stage, start: usize) -> u64 {
+    seed.wrapping_add(stage as u64)
+        .wrapping_add((start as u64) << 40)
 }
 
 /// The identities of a module's trainable parameters, in visit order: optimizer state is keyed
@@ -222,6 +239,7 @@ trait Trainable: Module + Sized {
     fn constrain(self, max: f64) -> Self;
     fn freeze_backbones(self) -> Self;
     fn into_network(self, modality: Modality) -> Network;
+    fn from_network(network: Network) -> Result<Self>;
 }
 
 impl Trainable for RcFusion {
@@ -248,6 +266,13 @@ impl Trainable for RcFusion {
     fn into_network(self, _: Modality) -> Network {
         Network::Fusion(self)
     }
+
+    fn from_network(network: Network) -> Result<Self> {
+        match network {
+            Network::Fusion(net) => Ok(net),
+            Network::Single { .. } => bail!("expected a fusion network, got a single stream"),
+        }
+    }
 }
 
 impl Trainable for SingleStream {
@@ -272,6 +297,13 @@ impl Trainable for SingleStream {
             modality,
         }
     }
+
+    fn from_network(network: Network) -> Result<Self> {
+        match network {
+            Network::Single { net, .. } => Ok(net),
+            Network::Fusion(_) => bail!("expected a single stream, got a fusion network"),
+        }
+    }
 }
 
 /// A depth-only batch is fed to the single stream through its `rgb` slot.
@@ -293,12 +325,60 @@ fn int_values(t: Tensor<1, burn::tensor::Int>) -> Result<Vec<i64>> {
         .map_err(|e| anyhow::anyhow!("cannot read back predictions: {e:?}"))
 }
 
-/// One optimisation step — forward, loss, backward, RMSprop, max-norm — shared by training and
-/// `bench`.
+/// Scales `grads` so that their global L2 norm over `module`'s parameters is at most `max`;
+/// returns the norm before scaling.
+fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max: f64) -> Result<f64> {
+    struct SquaredNorm<'a> {
+        grads: &'a GradientsParams,
+        total: Option<Tensor<1>>,
+    }
+    impl ModuleVisitor for SquaredNorm<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                let s = g.powf_scalar(2.0).sum();
+                self.total = Some(match self.total.take() {
+                    Some(t) => t + s,
+                    None => s,
+                });
+            }
+        }
+    }
+    struct Scale<'a> {
+        grads: &'a mut GradientsParams,
+        factor: f64,
+    }
+    impl ModuleVisitor for Scale<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.remove::<D>(param.id) {
+                self.grads.register(param.id, g.mul_scalar(self.factor));
+            }
+        }
+    }
+    let mut squared = SquaredNorm { grads, total: None };
+    module.visit(&mut squared);
+    let Some(total) = squared.total else {
+        return Ok(0.0);
+    };
+    let norm = (total.into_scalar::<f32>() as f64).sqrt();
+    if !norm.is_finite() {
+        bail!("the gradient norm became {norm}");
+    }
+    if norm > max {
+        module.visit(&mut Scale {
+            grads,
+            factor: max / norm,
+        });
+    }
+    Ok(norm)
+}
+
+/// One optimisation step — forward, loss, backward, clipping, RMSprop, max-norm — shared by
+/// training and `bench`.
 struct Stepper {
     optim: ModuleOptimizer,
     loss: CrossEntropyLoss,
     max_norm: Option<f64>,
+    clip_grad_norm: Option<f64>,
 }
 
 impl Stepper {
@@ -315,6 +395,7 @@ impl Stepper {
             optim,
             loss: CrossEntropyLossConfig::new().init(device),
             max_norm: t.max_norm,
+            clip_grad_norm: t.clip_grad_norm,
         }
     }
 
@@ -334,7 +415,10 @@ impl Stepper {
         if !value.is_finite() {
             bail!("the loss became {value}");
         }
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        if let Some(max) = self.clip_grad_norm {
+            clip_global_norm(&model, &mut grads, max)?;
+        }
         let mut model = self.optim.step(lr, model, grads);
         if let Some(m) = self.max_norm {
             model = model.constrain(m);
@@ -392,6 +476,66 @@ pub fn time_steps(
     Ok(rates)
 }
 
+/// What a network says about each sample of a subset, in the subset's order.
+#[derive(Debug, Clone, Default)]
+pub struct Inference {
+    /// Sample indices into the processed set.
+    pub indices: Vec<usize>,
+    pub predicted: Vec<usize>,
+    /// The representation the classifier reads, one row per sample (empty unless asked for).
+    pub features: Vec<Vec<f32>>,
+}
+
+impl Inference {
+    pub fn accuracy(&self, set: &ProcessedSet) -> f64 {
+        let correct = self
+            .indices
+            .iter()
+            .zip(&self.predicted)
+            .filter(|&(&i, &p)| set.samples[i].label == p)
+            .count();
+        correct as f64 / self.indices.len().max(1) as f64
+    }
+}
+
+/// Runs `network` over `indices` with no augmentation; `features` also keeps what the
+/// classifier reads.
+pub fn infer(
+    network: &Network,
+    set: &ProcessedSet,
+    indices: &[usize],
+    batch_size: usize,
+    device: &Device,
+    features: bool,
+) -> Result<Inference> {
+    let options = LoaderOptions {
+        batch_size,
+        shuffle: false,
+        augment: None,
+        seed: 0,
+        prefetch: 2,
+    };
+    let mut out = Inference::default();
+    for batch in Loader::new(set, indices, &options, 0, device) {
+        let batch = batch?;
+        let (feats, logits) = network.outputs(batch.rgb, batch.normals);
+        let predicted = int_values(logits.argmax(1).flatten(0, 1))?;
+        out.predicted.extend(predicted.iter().map(|&p| p as usize));
+        if features {
+            let width = feats.dims()[1];
+            let values: Vec<f32> = feats
+                .into_data()
+                .convert::<f32>()
+                .try_to_vec()
+                .map_err(|e| anyhow::anyhow!("cannot read back features: {e:?}"))?;
+            out.features
+                .extend(values.chunks(width).map(|row| row.to_vec()));
+        }
+        out.indices.extend(batch.indices);
+    }
+    Ok(out)
+}
+
 /// Accuracy of `network` on `indices`, with no augmentation.
 pub fn accuracy(
     network: &Network,
@@ -400,28 +544,7 @@ pub fn accuracy(
     batch_size: usize,
     device: &Device,
 ) -> Result<f64> {
-    let options = LoaderOptions {
-        batch_size,
-        shuffle: false,
-        augment: None,
-        seed: 0,
-        prefetch: 2,
-    };
-    let (mut correct, mut seen) = (0usize, 0usize);
-    for batch in Loader::new(set, indices, &options, 0, device) {
-        let batch = batch?;
-        let predicted = int_values(
-            network
-                .forward(batch.rgb, batch.normals)
-                .argmax(1)
-                .flatten(0, 1),
-        )?;
-        for (p, &i) in predicted.iter().zip(&batch.indices) {
-            correct += (set.samples[i].label == *p as usize) as usize;
-            seen += 1;
-        }
-    }
-    Ok(correct as f64 / seen.max(1) as f64)
+    Ok(infer(network, set, indices, batch_size, device, false)?.accuracy(set))
 }
 
 struct StageRun<'a> {
@@ -433,38 +556,70 @@ struct StageRun<'a> {
     resume: bool,
 }
 
+/// What every epoch of a stage reads.
+struct EpochInputs {
+    dir: PathBuf,
+    train_ix: Vec<usize>,
+    val_ix: Vec<usize>,
+    options: LoaderOptions,
+    /// Training happens on `device`, validation on `plain` (the same device without autodiff).
+    device: Device,
+    plain: Device,
+}
+
+/// One epoch's training figures, before validation.
+struct EpochFigures {
+    loss: f64,
+    accuracy: f64,
+    pairs_per_s: f64,
+}
+
 impl StageRun<'_> {
-    fn train<M: Trainable>(&self, mut model: M) -> Result<f64> {
+    fn label(&self) -> String {
+        format!("split {} {}", self.split, self.stage.name())
+    }
+
+    /// Trains the stage; `init(start)` builds start `start`'s network (start 0 unless
+    /// multi-start tries several). Returns the best validation accuracy.
+    fn train<M: Trainable>(&self, init: impl Fn(usize) -> Result<M>) -> Result<f64> {
         let t = &self.config.train;
         let dir = stage_dir(&t.output, self.split, self.stage);
         std::fs::create_dir_all(&dir)
             .with_context(|| format!("cannot create {}", dir.display()))?;
         let plain = backend::device(self.config.backend);
-        let device = plain.clone().autodiff();
-        let train_ix = self
-            .set
-            .subset(self.split, Subset::Train, self.config.seed)?;
-        let val_ix = self
-            .set
-            .subset(self.split, Subset::Validation, self.config.seed)?;
-        if train_ix.is_empty() || val_ix.is_empty() {
+        let inputs = EpochInputs {
+            train_ix: self
+                .set
+                .subset(self.split, Subset::Train, self.config.seed)?,
+            val_ix: self
+                .set
+                .subset(self.split, Subset::Validation, self.config.seed)?,
+            options: LoaderOptions {
+                batch_size: t.batch_size,
+                shuffle: true,
+                augment: Some(self.config.data.augment.clone()),
+                seed: self.config.seed,
+                prefetch: 2,
+            },
+            device: plain.clone().autodiff(),
+            plain,
+            dir,
+        };
+        if inputs.train_ix.is_empty() || inputs.val_ix.is_empty() {
             bail!(
                 "split {}: {} training and {} validation samples; both must be non-empty",
                 self.split,
-                train_ix.len(),
-                val_ix.len()
+                inputs.train_ix.len(),
+                inputs.val_ix.len()
             );
         }
-        if t.freeze_backbones {
-            model = model.freeze_backbones();
-        }
-        let mut stepper = Stepper::new(t, &device);
-        let options = LoaderOptions {
-            batch_size: t.batch_size,
-            shuffle: true,
-            augment: Some(self.config.data.augment.clone()),
-            seed: self.config.seed,
-            prefetch: 2,
+        let fresh = |start: usize| -> Result<M> {
+            let model = init(start)?;
+            Ok(if t.freeze_backbones {
+                model.freeze_backbones()
+            } else {
+                model
+            })
         };
         let info = CheckpointInfo {
             network: NetworkConfig::new(
@@ -477,6 +632,7 @@ impl StageRun<'_> {
             classes: self.set.classes.clone(),
             preprocessing: Some(self.set.settings.clone()),
         };
+        let dir = &inputs.dir;
         let decay_epoch = (t.epochs as f64 * t.lr_decay_at).round() as usize;
         let state_path = dir.join("state.json");
         let mut state = if self.resume && state_path.is_file() {
@@ -490,102 +646,74 @@ impl StageRun<'_> {
         if state.finished {
             return Ok(state.best_validation);
         }
+        let mut stepper = Stepper::new(t, &inputs.device);
+        let mut model = None;
         if let (Some(weights), Some(optimizer)) = (&state.weights, &state.optimizer) {
-            checkpoint::fill(&mut model, &dir.join(weights))?;
-            model = with_param_ids(model, &state.param_ids)
+            let mut resumed = fresh(0)?;
+            checkpoint::fill(&mut resumed, &dir.join(weights))?;
+            let resumed = with_param_ids(resumed, &state.param_ids)
                 .with_context(|| format!("{}", state_path.display()))?;
             let path = dir.join(optimizer);
             stepper.optim = stepper.optim.load(&path).map_err(|e| {
                 anyhow::anyhow!("cannot read optimizer state {}: {e:?}", path.display())
             })?;
+            model = Some(resumed);
             if self.progress {
                 eprintln!(
-                    "split {} {}: resuming after epoch {}",
-                    self.split,
-                    self.stage.name(),
+                    "{}: resuming after epoch {}",
+                    self.label(),
                     state.epochs_done
                 );
             }
         }
         for epoch in state.epochs_done..t.epochs {
-            device.seed(epoch_seed(self.config.seed, self.stage, epoch));
             let lr = if epoch >= decay_epoch {
                 t.learning_rate * t.lr_decay
             } else {
                 t.learning_rate
             };
-            let bar = progress::bar(
-                train_ix.len() as u64,
-                self.progress,
-                "{prefix} {bar:30} {pos}/{len} {msg} eta {eta}",
-            );
-            bar.set_prefix(format!(
-                "split {} {} epoch {}/{}",
-                self.split,
-                self.stage.name(),
-                epoch + 1,
-                t.epochs
-            ));
-            let start = Instant::now();
-            let (mut loss_sum, mut correct, mut seen) = (0.0, 0usize, 0usize);
-            for batch in Loader::new(self.set, &train_ix, &options, epoch as u64, &device) {
-                if INTERRUPTED.load(Ordering::SeqCst) {
-                    bail!(
-                        "interrupted in epoch {} of split {} {}; `rcfusion train --resume` continues after epoch {}",
-                        epoch + 1,
-                        self.split,
-                        self.stage.name(),
-                        state.epochs_done
-                    );
-                }
-                let batch = for_stage(batch?, self.stage);
-                let n = batch.indices.len();
-                let (stepped, loss_value, right) =
-                    stepper.step(model, &batch, lr).with_context(|| {
-                        format!(
-                            "split {} {} epoch {}: the last good checkpoint is {}",
-                            self.split,
-                            self.stage.name(),
-                            epoch + 1,
-                            dir.join("best.bpk").display()
-                        )
-                    })?;
-                model = stepped;
-                correct += right;
-                loss_sum += loss_value * n as f64;
-                seen += n;
-                bar.inc(n as u64);
-                bar.set_message(format!(
-                    "loss {:.3} acc {:.1}%",
-                    loss_sum / seen as f64,
-                    100.0 * correct as f64 / seen as f64
-                ));
-            }
-            bar.finish_and_clear();
-            let pairs_per_s = seen as f64 / start.elapsed().as_secs_f64();
-            let network = model.valid().into_network(self.stage.modality());
-            let val_acc = accuracy(&network, self.set, &val_ix, t.batch_size, &plain)?;
+            let (trained, figures, val_acc, network) = if model.is_none() && t.multi_start > 1 {
+                let (trained, figures, val_acc, network, starts, chosen) =
+                    self.multi_start(&fresh, &inputs, lr)?;
+                stepper = chosen;
+                state.starts = starts;
+                (trained, figures, val_acc, network)
+            } else {
+                let start = match model.take() {
+                    Some(m) => m,
+                    None => fresh(0)?,
+                };
+                let (trained, figures) = self.epoch(start, &mut stepper, &inputs, epoch, lr, "")?;
+                let network = trained.valid().into_network(self.stage.modality());
+                let val_acc = accuracy(
+                    &network,
+                    self.set,
+                    &inputs.val_ix,
+                    t.batch_size,
+                    &inputs.plain,
+                )?;
+                (trained, figures, val_acc, network)
+            };
             let m = EpochMetrics {
                 epoch: epoch + 1,
                 learning_rate: lr,
-                train_loss: loss_sum / seen.max(1) as f64,
-                train_accuracy: correct as f64 / seen.max(1) as f64,
+                train_loss: figures.loss,
+                train_accuracy: figures.accuracy,
                 validation_accuracy: val_acc,
-                pairs_per_s,
+                pairs_per_s: figures.pairs_per_s,
             };
             state.history.push(m.clone());
-            write_metrics(&dir, &state.history)?;
+            write_metrics(dir, &state.history)?;
             if self.progress {
                 eprintln!(
-                    "split {} {} epoch {}/{}: loss {:.3}, train {:.1}%, validation {:.1}%, {:.1} pairs/s",
-                    self.split,
-                    self.stage.name(),
+                    "{} epoch {}/{}: loss {:.3}, train {:.1}%, validation {:.1}%, {:.1} pairs/s",
+                    self.label(),
                     m.epoch,
                     t.epochs,
                     m.train_loss,
                     100.0 * m.train_accuracy,
                     100.0 * val_acc,
-                    pairs_per_s
+                    m.pairs_per_s
                 );
             }
             if val_acc > state.best_validation {
@@ -605,7 +733,7 @@ impl StageRun<'_> {
                 state.optimizer.replace(optimizer),
             ];
             state.epochs_done = epoch + 1;
-            state.param_ids = param_ids(&model);
+            state.param_ids = param_ids(&trained);
             state.finished = state.epochs_done == t.epochs;
             atomic::write(
                 &state_path,
@@ -614,8 +742,130 @@ impl StageRun<'_> {
             for old in previous.into_iter().flatten() {
                 let _ = std::fs::remove_file(dir.join(old));
             }
+            model = Some(trained);
         }
         Ok(state.best_validation)
+    }
+
+    /// The paper's multi-start: each initialisation trains for the first epoch with its own
+    /// optimizer, and the best on validation goes on. Returns the winner, its figures, its
+    /// validation accuracy and network, every start's validation accuracy, and its optimizer.
+    #[allow(clippy::type_complexity)]
+    fn multi_start<M: Trainable>(
+        &self,
+        fresh: &impl Fn(usize) -> Result<M>,
+        inputs: &EpochInputs,
+        lr: f64,
+    ) -> Result<(M, EpochFigures, f64, Network, Vec<f64>, Stepper)> {
+        let t = &self.config.train;
+        let mut starts = Vec::with_capacity(t.multi_start);
+        let mut best: Option<(M, EpochFigures, f64, Network, Stepper)> = None;
+        for start in 0..t.multi_start {
+            let mut stepper = Stepper::new(t, &inputs.device);
+            let tag = format!(" start {}/{}", start + 1, t.multi_start);
+            let (trained, figures) =
+                self.epoch(fresh(start)?, &mut stepper, inputs, 0, lr, &tag)?;
+            let network = trained.valid().into_network(self.stage.modality());
+            let val_acc = accuracy(
+                &network,
+                self.set,
+                &inputs.val_ix,
+                t.batch_size,
+                &inputs.plain,
+            )?;
+            if self.progress {
+                eprintln!(
+                    "{}{tag}: validation {:.1}% after one epoch",
+                    self.label(),
+                    100.0 * val_acc
+                );
+            }
+            starts.push(val_acc);
+            if best.as_ref().is_none_or(|b| val_acc > b.2) {
+                best = Some((trained, figures, val_acc, network, stepper));
+            }
+        }
+        let (trained, figures, val_acc, network, stepper) =
+            best.context("multi_start must be at least 1")?;
+        if self.progress {
+            let chosen = starts.iter().position(|&v| v == val_acc).unwrap_or(0);
+            eprintln!("{}: start {} goes on", self.label(), chosen + 1);
+        }
+        Ok((trained, figures, val_acc, network, starts, stepper))
+    }
+
+    /// Trains `model` for one epoch (epoch index `epoch`, 0-based).
+    fn epoch<M: Trainable>(
+        &self,
+        mut model: M,
+        stepper: &mut Stepper,
+        inputs: &EpochInputs,
+        epoch: usize,
+        lr: f64,
+        tag: &str,
+    ) -> Result<(M, EpochFigures)> {
+        let t = &self.config.train;
+        inputs
+            .device
+            .seed(epoch_seed(self.config.seed, self.stage, epoch));
+        let bar = progress::bar(
+            inputs.train_ix.len() as u64,
+            self.progress,
+            "{prefix} {bar:30} {pos}/{len} {msg} eta {eta}",
+        );
+        bar.set_prefix(format!(
+            "{}{tag} epoch {}/{}",
+            self.label(),
+            epoch + 1,
+            t.epochs
+        ));
+        let start = Instant::now();
+        let (mut loss_sum, mut correct, mut seen) = (0.0, 0usize, 0usize);
+        let batches = Loader::new(
+            self.set,
+            &inputs.train_ix,
+            &inputs.options,
+            epoch as u64,
+            &inputs.device,
+        );
+        for batch in batches {
+            if INTERRUPTED.load(Ordering::SeqCst) {
+                bail!(
+                    "interrupted in epoch {} of {}; `rcfusion train --resume` continues after the last finished epoch",
+                    epoch + 1,
+                    self.label()
+                );
+            }
+            let batch = for_stage(batch?, self.stage);
+            let n = batch.indices.len();
+            let (stepped, loss_value, right) =
+                stepper.step(model, &batch, lr).with_context(|| {
+                    format!(
+                        "{} epoch {}: the last good checkpoint is {}",
+                        self.label(),
+                        epoch + 1,
+                        inputs.dir.join("best.bpk").display()
+                    )
+                })?;
+            model = stepped;
+            correct += right;
+            loss_sum += loss_value * n as f64;
+            seen += n;
+            bar.inc(n as u64);
+            bar.set_message(format!(
+                "loss {:.3} acc {:.1}% {:.1} pairs/s",
+                loss_sum / seen as f64,
+                100.0 * correct as f64 / seen as f64,
+                seen as f64 / start.elapsed().as_secs_f64()
+            ));
+        }
+        bar.finish_and_clear();
+        let figures = EpochFigures {
+            loss: loss_sum / seen.max(1) as f64,
+            accuracy: correct as f64 / seen.max(1) as f64,
+            pairs_per_s: seen as f64 / start.elapsed().as_secs_f64(),
+        };
+        Ok((model, figures))
     }
 }
 
@@ -673,16 +923,19 @@ pub fn train_split(
             progress,
             resume,
         };
-        // Initialisation and dropout draw from the device's generator.
-        device.seed(config.seed.wrapping_add(stage as u64));
-        let model_config = crate::config::ModelConfig {
-            modality: stage.modality(),
-            ..config.model.clone()
-        };
-        let network =
-            NetworkConfig::new(model_config, set.classes.len()).init_with_backbones(&device)?;
-        let best = match network {
-            Network::Fusion(mut net) => {
+        let network_config = NetworkConfig::new(
+            crate::config::ModelConfig {
+                modality: stage.modality(),
+                ..config.model.clone()
+            },
+            set.classes.len(),
+        );
+        // Start `start`'s network: fresh non-pretrained parts (initialisation draws from the
+        // device's generator), streams from their weights or their stage's checkpoint.
+        let build = |start: usize| -> Result<Network> {
+            device.seed(init_seed(config.seed, stage, start));
+            let mut network = network_config.init_with_backbones(&device)?;
+            if let Network::Fusion(net) = &mut network {
                 for (which, stream) in [(Stage::Rgb, &mut net.rgb), (Stage::Depth, &mut net.depth)]
                 {
                     let path = best_checkpoint(&config.train.output, split, which);
@@ -690,9 +943,12 @@ pub fn train_split(
                         *stream = stream_from_stage(&path, &device)?;
                     }
                 }
-                run.train(net)?
             }
-            Network::Single { net, .. } => run.train(net)?,
+            Ok(network)
+        };
+        let best = match stage {
+            Stage::Fusion => run.train(|start| RcFusion::from_network(build(start)?))?,
+            _ => run.train(|start| SingleStream::from_network(build(start)?))?,
         };
         results.push((stage, best));
     }

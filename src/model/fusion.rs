@@ -25,6 +25,8 @@ pub struct FusionTrace {
     pub depth: Vec<Tensor<2>>,
     /// GRU states `[B, L, M]` (absent for fc fusion).
     pub states: Option<Tensor<3>>,
+    /// The fused representation the classifier reads `[B, M]` (the last GRU state).
+    pub features: Tensor<2>,
     /// Class scores before softmax `[B, K]`.
     pub logits: Tensor<2>,
 }
@@ -112,11 +114,12 @@ impl RcFusion {
             (None, Some(fc)) => (None, relu(fc.forward(sequence.flatten(1, 2)))),
             (None, None) => unreachable!("RcFusion is built with a GRU or an fc fusion layer"),
         };
-        let logits = self.classifier.forward(self.dropout.forward(fused));
+        let logits = self.classifier.forward(self.dropout.forward(fused.clone()));
         FusionTrace {
             rgb: p_rgb,
             depth: p_depth,
             states,
+            features: fused,
             logits,
         }
     }
@@ -145,7 +148,15 @@ impl SingleStream {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
-        self.classifier
-            .forward(self.dropout.forward(self.backbone.pooled(x)))
+        self.outputs(x).1
+    }
+
+    /// The pooled features the classifier reads `[B, 512]`, and the class scores.
+    pub fn outputs(&self, x: Tensor<4>) -> (Tensor<2>, Tensor<2>) {
+        let features = self.backbone.pooled(x);
+        let logits = self
+            .classifier
+            .forward(self.dropout.forward(features.clone()));
+        (features, logits)
     }
 }

@@ -131,11 +131,20 @@ impl Network {
     /// Class scores `[B, K]`. `rgb` and `normals` are normalised `[B, 3, S, S]` batches; a
     /// single-modality network reads only its own.
     pub fn forward(&self, rgb: Tensor<4>, normals: Tensor<4>) -> Tensor<2> {
+        self.outputs(rgb, normals).1
+    }
+
+    /// The representation the classifier reads (the fusion network's last GRU state, or a
+    /// stream's pooled features) and the class scores.
+    pub fn outputs(&self, rgb: Tensor<4>, normals: Tensor<4>) -> (Tensor<2>, Tensor<2>) {
         match self {
-            Network::Fusion(net) => net.forward(rgb, normals),
+            Network::Fusion(net) => {
+                let trace = net.trace(rgb, normals);
+                (trace.features, trace.logits)
+            }
             Network::Single { net, modality } => match modality {
-                Modality::Depth => net.forward(normals),
-                _ => net.forward(rgb),
+                Modality::Depth => net.outputs(normals),
+                _ => net.outputs(rgb),
             },
         }
     }

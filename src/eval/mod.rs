@@ -1,0 +1,485 @@
+//! `rcfusion eval`: test accuracy of every trained stage on each split, and mean ± std over the
+//! splits — the paper's Table I — with the per-class figures, confusions, training curves and
+//! feature embeddings beside it.
+
+pub mod charts;
+pub mod embedding;
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use serde::Serialize;
+
+use crate::atomic;
+use crate::backend;
+use crate::config::Config;
+use crate::data::loader::{ProcessedSet, Subset};
+use crate::model::checkpoint;
+use crate::train::{EpochMetrics, Stage, best_checkpoint, infer, stage_dir};
+
+/// Column names of the table, per stage.
+fn column(stage: Stage) -> &'static str {
+    match stage {
+        Stage::Rgb => "rgb",
+        Stage::Depth => "depth",
+        Stage::Fusion => "rgbd",
+    }
+}
+
+/// The table heading of a column.
+fn heading(column: &str) -> &'static str {
+    match column {
+        "rgb" => "RGB",
+        "depth" => "Depth",
+        _ => "RGB-D",
+    }
+}
+
+/// What `evaluate` draws beside the table.
+#[derive(Debug, Clone)]
+pub struct Figures {
+    /// Write the per-class, confusion, curve and embedding figures.
+    pub enabled: bool,
+    /// Test samples embedded by t-SNE per stage (a class-stratified sample); 0 skips it.
+    pub tsne_points: usize,
+}
+
+impl Default for Figures {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            tsne_points: 2000,
+        }
+    }
+}
+
+/// `matrix[true][predicted]` counts.
+pub fn confusion(set: &ProcessedSet, inference: &crate::train::Inference) -> Vec<Vec<usize>> {
+    let k = set.classes.len();
+    let mut matrix = vec![vec![0usize; k]; k];
+    for (&i, &p) in inference.indices.iter().zip(&inference.predicted) {
+        matrix[set.samples[i].label][p.min(k - 1)] += 1;
+    }
+    matrix
+}
+
+/// Each class's accuracy; `None` for a class with no test samples.
+pub fn per_class(matrix: &[Vec<usize>]) -> Vec<Option<f64>> {
+    matrix
+        .iter()
+        .enumerate()
+        .map(|(i, row)| {
+            let total: usize = row.iter().sum();
+            (total > 0).then(|| row[i] as f64 / total as f64)
+        })
+        .collect()
+}
+
+/// For each class, the other class its samples were most often taken for, and the fraction of
+/// its samples that went there (`None` when none were misclassified). Ties go to the lower index.
+pub fn most_confused(matrix: &[Vec<usize>]) -> Vec<Option<(usize, f64)>> {
+    matrix
+        .iter()
+        .enumerate()
+        .map(|(i, row)| {
+            let total: usize = row.iter().sum();
+            row.iter()
+                .enumerate()
+                .filter(|&(j, &c)| j != i && c > 0)
+                .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(&a.0)))
+                .map(|(j, &c)| (j, c as f64 / total as f64))
+        })
+        .collect()
+}
+
+/// The paper's Table III: per class, the class it is most confused with in each column.
+pub fn confused_table(classes: &[String], columns: &[(&str, &[Vec<usize>])]) -> String {
+    let mut s = format!(
+        "| class | {} |\n|---|{}\n",
+        columns
+            .iter()
+            .map(|(c, _)| heading(c))
+            .collect::<Vec<_>>()
+            .join(" | "),
+        "---|".repeat(columns.len())
+    );
+    let confused: Vec<Vec<Option<(usize, f64)>>> =
+        columns.iter().map(|(_, m)| most_confused(m)).collect();
+    for (i, class) in classes.iter().enumerate() {
+        let cells: Vec<String> = confused
+            .iter()
+            .map(|c| match c[i] {
+                Some((j, f)) => format!("{} ({:.1}%)", classes[j], 100.0 * f),
+                None => "–".into(),
+            })
+            .collect();
+        let _ = writeln!(s, "| {class} | {} |", cells.join(" | "));
+    }
+    s
+}
+
+/// One stage's test results on one split, as written to the split's `report.json`.
+#[derive(Debug, Clone, Serialize)]
+struct StageReport {
+    accuracy: f64,
+    per_class: Vec<Option<f64>>,
+    confusion: Vec<Vec<usize>>,
+}
+
+/// One split's test accuracies; a stage that was not trained is absent.
+#[derive(Debug, Clone, Serialize)]
+pub struct SplitResult {
+    pub split: u32,
+    #[serde(flatten)]
+    pub accuracy: BTreeMap<&'static str, f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub splits: Vec<SplitResult>,
+    pub mean: BTreeMap<&'static str, f64>,
+    pub std: BTreeMap<&'static str, f64>,
+}
+
+/// Parses `1-10`, `3` or `1,4,7`.
+pub fn parse_splits(text: &str) -> Result<Vec<u32>> {
+    let mut out = Vec::new();
+    for part in text.split(',') {
+        let part = part.trim();
+        let bad = || anyhow::anyhow!("cannot read split list {text:?} (expected 1-10, 3 or 1,4,7)");
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b): (u32, u32) = (
+                    a.trim().parse().map_err(|_| bad())?,
+                    b.trim().parse().map_err(|_| bad())?,
+                );
+                if a == 0 || b < a {
+                    return Err(bad());
+                }
+                out.extend(a..=b);
+            }
+            None => out.push(part.parse().ok().filter(|&n| n > 0).ok_or_else(bad)?),
+        }
+    }
+    Ok(out)
+}
+
+/// Evaluates every stage checkpoint found for `splits`: writes `eval.json` and `eval.md` to the
+/// run folder, and with `figures` each split's `report/` (report.json, training curves, t-SNE)
+/// and the run's `report/` (per-class accuracy, confusion matrices and Table III over the
+/// evaluated splits).
+pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<EvalReport> {
+    let set = ProcessedSet::open(&config.data.processed)?;
+    let device = backend::device(config.backend);
+    let k = set.classes.len();
+    let mut results = Vec::new();
+    let mut summed: BTreeMap<&'static str, Vec<Vec<usize>>> = BTreeMap::new();
+    for &split in splits {
+        let test = set.subset(split, Subset::Test, config.seed)?;
+        let mut accuracy_by_stage = BTreeMap::new();
+        let mut stage_reports = BTreeMap::new();
+        let report_dir = config
+            .train
+            .output
+            .join(format!("split_{split}"))
+            .join("report");
+        for stage in Stage::ALL {
+            let path = best_checkpoint(&config.train.output, split, stage);
+            if !path.is_file() {
+                continue;
+            }
+            let (network, info) = checkpoint::load(&path, &device)?;
+            if info.classes != set.classes {
+                bail!(
+                    "{} was trained on {} classes, the processed set has {}: retrain or point [data] processed at its set",
+                    path.display(),
+                    info.classes.len(),
+                    set.classes.len()
+                );
+            }
+            let embed = figures.enabled && figures.tsne_points > 0;
+            let inference = infer(
+                &network,
+                &set,
+                &test,
+                config.train.batch_size,
+                &device,
+                embed,
+            )?;
+            let acc = inference.accuracy(&set);
+            accuracy_by_stage.insert(column(stage), acc);
+            if !figures.enabled {
+                continue;
+            }
+            let matrix = confusion(&set, &inference);
+            let total = summed
+                .entry(column(stage))
+                .or_insert_with(|| vec![vec![0; k]; k]);
+            for (t, row) in total.iter_mut().zip(&matrix) {
+                for (a, b) in t.iter_mut().zip(row) {
+                    *a += b;
+                }
+            }
+            if embed {
+                std::fs::create_dir_all(&report_dir)
+                    .with_context(|| format!("cannot create {}", report_dir.display()))?;
+                let labels: Vec<usize> = inference
+                    .indices
+                    .iter()
+                    .map(|&i| set.samples[i].label)
+                    .collect();
+                if let Some(e) = embedding::tsne(
+                    &inference.features,
+                    &labels,
+                    figures.tsne_points,
+                    config.seed,
+                ) {
+                    let labels: Vec<usize> = e.rows.iter().map(|&r| labels[r]).collect();
+                    charts::embedding(
+                        &report_dir.join(format!("tsne_{}.svg", column(stage))),
+                        &format!(
+                            "t-SNE of the {} test features, split {split}",
+                            heading(column(stage))
+                        ),
+                        &set.classes,
+                        &e.points,
+                        &labels,
+                    )?;
+                }
+            }
+            stage_reports.insert(
+                column(stage),
+                StageReport {
+                    accuracy: acc,
+                    per_class: per_class(&matrix),
+                    confusion: matrix,
+                },
+            );
+        }
+        if accuracy_by_stage.is_empty() {
+            bail!(
+                "split {split}: no trained stage under {}",
+                config.train.output.display()
+            );
+        }
+        if figures.enabled {
+            write_split_report(config, split, &set.classes, &stage_reports, &report_dir)?;
+        }
+        results.push(SplitResult {
+            split,
+            accuracy: accuracy_by_stage,
+        });
+    }
+    let mut mean = BTreeMap::new();
+    let mut std = BTreeMap::new();
+    for stage in Stage::ALL {
+        let values: Vec<f64> = results
+            .iter()
+            .filter_map(|r| r.accuracy.get(column(stage)).copied())
+            .collect();
+        if values.is_empty() {
+            continue;
+        }
+        let m = values.iter().sum::<f64>() / values.len() as f64;
+        let var = values.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / values.len() as f64;
+        mean.insert(column(stage), m);
+        std.insert(column(stage), var.sqrt());
+    }
+    let report = EvalReport {
+        splits: results,
+        mean,
+        std,
+    };
+    let out = &config.train.output;
+    std::fs::create_dir_all(out)?;
+    atomic::write(
+        &out.join("eval.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    atomic::write(&out.join("eval.md"), table(&report).as_bytes())?;
+    if figures.enabled {
+        write_run_report(&out.join("report"), &set.classes, &summed, splits)?;
+    }
+    Ok(report)
+}
+
+/// The split's `report.json` and training curves.
+fn write_split_report(
+    config: &Config,
+    split: u32,
+    classes: &[String],
+    stages: &BTreeMap<&'static str, StageReport>,
+    dir: &Path,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    #[derive(Serialize)]
+    struct SplitReport<'a> {
+        split: u32,
+        classes: &'a [String],
+        stages: &'a BTreeMap<&'static str, StageReport>,
+    }
+    atomic::write(
+        &dir.join("report.json"),
+        serde_json::to_string(&SplitReport {
+            split,
+            classes,
+            stages,
+        })?
+        .as_bytes(),
+    )?;
+    let mut curves = Vec::new();
+    for stage in Stage::ALL {
+        let path = stage_dir(&config.train.output, split, stage).join("metrics.jsonl");
+        if let Some(history) = read_metrics(&path)? {
+            curves.push((heading(column(stage)), history));
+        }
+    }
+    if !curves.is_empty() {
+        charts::training_curves(
+            &dir.join("curves.svg"),
+            &format!("training, split {split}"),
+            &curves,
+        )?;
+    }
+    Ok(())
+}
+
+/// A stage's `metrics.jsonl`, or `None` when it has none.
+fn read_metrics(path: &Path) -> Result<Option<Vec<EpochMetrics>>> {
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(n, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("{} line {}: not an epoch record", path.display(), n + 1))
+        })
+        .collect::<Result<Vec<_>>>()
+        .map(Some)
+}
+
+/// Per-class accuracy, confusion matrices and Table III over the evaluated splits.
+fn write_run_report(
+    dir: &Path,
+    classes: &[String],
+    summed: &BTreeMap<&'static str, Vec<Vec<usize>>>,
+    splits: &[u32],
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let over = match splits {
+        [one] => format!("split {one}"),
+        _ => format!("{} splits", splits.len()),
+    };
+    let columns: Vec<(&str, &[Vec<usize>])> = Stage::ALL
+        .iter()
+        .filter_map(|&s| summed.get(column(s)).map(|m| (column(s), m.as_slice())))
+        .collect();
+    let series: Vec<(&str, Vec<Option<f64>>)> = columns
+        .iter()
+        .map(|(c, m)| (heading(c), per_class(m)))
+        .collect();
+    charts::per_class_accuracy(
+        &dir.join("per_class.svg"),
+        &format!("per-class test accuracy, {over}"),
+        classes,
+        &series,
+    )?;
+    for (c, m) in &columns {
+        charts::confusion_matrix(
+            &dir.join(format!("confusion_{c}.svg")),
+            &format!("{} confusion, {over}", heading(c)),
+            classes,
+            m,
+        )?;
+    }
+    atomic::write(
+        &dir.join("confused.md"),
+        format!(
+            "Most confused class per class ({over}; share of the class's test samples)\n\n{}",
+            confused_table(classes, &columns)
+        )
+        .as_bytes(),
+    )
+}
+
+/// The report as a Markdown table, accuracies in percent.
+pub fn table(report: &EvalReport) -> String {
+    let columns: Vec<&str> = Stage::ALL
+        .iter()
+        .map(|&s| column(s))
+        .filter(|c| report.mean.contains_key(c))
+        .collect();
+    let mut s = format!(
+        "| split | {} |\n|---|{}\n",
+        columns
+            .iter()
+            .map(|c| heading(c))
+            .collect::<Vec<_>>()
+            .join(" | "),
+        "---|".repeat(columns.len())
+    );
+    for r in &report.splits {
+        let cells: Vec<String> = columns
+            .iter()
+            .map(|c| {
+                r.accuracy
+                    .get(c)
+                    .map_or("–".into(), |a| format!("{:.1}", 100.0 * a))
+            })
+            .collect();
+        let _ = writeln!(s, "| {} | {} |", r.split, cells.join(" | "));
+    }
+    let cells: Vec<String> = columns
+        .iter()
+        .map(|c| {
+            format!(
+                "{:.1} ± {:.1}",
+                100.0 * report.mean[c],
+                100.0 * report.std[c]
+            )
+        })
+        .collect();
+    let _ = writeln!(s, "| mean ± std | {} |", cells.join(" | "));
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_lists_parse_and_bad_ones_are_refused() {
+        assert_eq!(parse_splits("1-3").unwrap(), vec![1, 2, 3]);
+        assert_eq!(parse_splits("2, 5").unwrap(), vec![2, 5]);
+        for bad in ["0", "3-1", "a", "1-", ""] {
+            assert!(parse_splits(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn per_class_accuracy_and_most_confused_read_the_matrix_by_rows() {
+        // Class 0: 6 right, 3 taken for 2, 1 for 1. Class 1: all right. Class 2: no samples.
+        let matrix = vec![vec![6, 1, 3], vec![0, 4, 0], vec![0, 0, 0]];
+        assert_eq!(per_class(&matrix), vec![Some(0.6), Some(1.0), None]);
+        assert_eq!(most_confused(&matrix), vec![Some((2, 0.3)), None, None]);
+        // Ties go to the lower class index.
+        assert_eq!(
+            most_confused(&[vec![0, 2, 2], vec![0; 3], vec![0; 3]])[0],
+            Some((1, 0.5))
+        );
+        let classes: Vec<String> = ["mug", "bowl", "cap"].map(String::from).to_vec();
+        let table = confused_table(&classes, &[("rgb", &matrix), ("rgbd", &matrix)]);
+        assert!(table.starts_with("| class | RGB | RGB-D |"), "{table}");
+        assert!(
+            table.contains("| mug | cap (30.0%) | cap (30.0%) |"),
+            "{table}"
+        );
+        assert!(table.contains("| bowl | – | – |"), "{table}");
+    }
+}
