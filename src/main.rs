@@ -315,16 +315,29 @@ fn predict(args: PredictArgs) -> Result<()> {
         }
         return Ok(());
     };
+    /// One line of `--input-dir`/`--list` JSON output.
+    #[derive(serde::Serialize)]
+    struct Line<'a> {
+        rgb: Option<String>,
+        depth: Option<String>,
+        #[serde(flatten)]
+        prediction: Option<&'a rcfusion::predict::Prediction>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        error: Option<String>,
+    }
     let answers = predictor.predict_many(&pairs, args.top_k, args.batch);
     let mut failed = 0;
     for (pair, answer) in pairs.iter().zip(answers) {
         let (rgb, depth) = pair.describe();
         let name = |p: Option<&std::path::Path>| p.map(|p| p.display().to_string());
+        let line = |prediction, error| Line {
+            rgb: name(rgb),
+            depth: name(depth),
+            prediction,
+            error,
+        };
         match (answer, args.json) {
-            (Ok(p), true) => println!(
-                "{}",
-                serde_json::json!({"rgb": name(rgb), "depth": name(depth), "top": p.top, "probabilities": p.probabilities})
-            ),
+            (Ok(p), true) => println!("{}", serde_json::to_string(&line(Some(&p), None))?),
             (Ok(p), false) => println!(
                 "{}: {} ({:.2}%)",
                 name(rgb).unwrap_or_default(),
@@ -336,7 +349,7 @@ fn predict(args: PredictArgs) -> Result<()> {
                 if json {
                     println!(
                         "{}",
-                        serde_json::json!({"rgb": name(rgb), "depth": name(depth), "error": format!("{e:#}")})
+                        serde_json::to_string(&line(None, Some(format!("{e:#}"))))?
                     );
                 } else {
                     eprintln!("skipped {}: {e:#}", name(rgb).unwrap_or_default());
@@ -470,11 +483,47 @@ fn demo(args: DemoArgs) -> Result<()> {
     train::install_interrupt_handler()?;
     train::train_split(&config, 1, true, true)?;
     let report = eval::evaluate(&config, &[1], &eval::Figures::default())?;
-    println!("\ntest accuracy (%), split 1:\n{}", eval::table(&report));
+    demo_predict(&config)?;
     println!(
         "figures: {} and {}",
         config.train.output.join("report").display(),
         config.train.output.join("split_1").join("report").display()
+    );
+    println!("\ntest accuracy (%), split 1:\n{}", eval::table(&report));
+    Ok(())
+}
+
+/// `predict` on the raw crops of the first test pair of split 1, as a user would call it.
+fn demo_predict(config: &Config) -> Result<()> {
+    use rcfusion::data::dataset::{self, DepthSource};
+    use rcfusion::data::loader::{ProcessedSet, Subset};
+    let set = ProcessedSet::open(&config.data.processed)?;
+    let Some(&first) = set.subset(1, Subset::Test, config.seed)?.first() else {
+        return Ok(());
+    };
+    let sample = &set.samples[first];
+    let raw = dataset::read(&config.data)?;
+    let Some(crops) = raw.samples.iter().find(|r| r.id == sample.id) else {
+        return Ok(());
+    };
+    let DepthSource::Raw { depth, .. } = &crops.depth else {
+        return Ok(());
+    };
+    let checkpoint = train::best_checkpoint(&config.train.output, 1, train::Stage::Fusion);
+    let predictor = Predictor::open(&checkpoint, None, None, backend::device(config.backend))?;
+    let pair = Pair {
+        rgb: Some(crops.rgb.clone()),
+        depth: Some(DepthInput::raw(depth, None)?),
+    };
+    let answer = predictor.predict(&pair, 1)?;
+    println!(
+        "predict: rcfusion predict --checkpoint {} --rgb {} --depth {}\n  → {} ({:.1}%; the pair is a {})",
+        checkpoint.display(),
+        crops.rgb.display(),
+        depth.display(),
+        answer.top[0].label,
+        100.0 * answer.top[0].probability,
+        sample.category
     );
     Ok(())
 }

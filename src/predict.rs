@@ -69,7 +69,22 @@ impl Predictor {
         device: Device,
     ) -> Result<Self> {
         let (network, info) = if checkpoint::is_native(weights) {
-            checkpoint::load(weights, &device)?
+            let (network, info) = checkpoint::load(weights, &device)?;
+            // The checkpoint carries its class names; a list given anyway must agree with it.
+            if let Some(list) = classes {
+                let given = read_classes(list)?;
+                if given != info.classes {
+                    bail!(
+                        "{} lists {} classes, but {} was trained on {} ({}): leave --classes out for a native checkpoint",
+                        list.display(),
+                        given.len(),
+                        weights.display(),
+                        info.classes.len(),
+                        info.classes.join(", ")
+                    );
+                }
+            }
+            (network, info)
         } else {
             let config = config.with_context(|| {
                 format!(

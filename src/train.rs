@@ -233,8 +233,8 @@ fn constrain_linear(mut l: Linear, max: f64) -> Linear {
     l
 }
 
-/// What the loop needs from a trainable network.
-trait Trainable: Module + Sized {
+/// What the training loop needs from a network.
+pub trait Trainable: Module + Sized {
     fn logits(&self, batch: &Batch) -> Tensor<2>;
     fn constrain(self, max: f64) -> Self;
     fn freeze_backbones(self) -> Self;
@@ -373,8 +373,8 @@ fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max: f64
 }
 
 /// One optimisation step — forward, loss, backward, clipping, RMSprop, max-norm — shared by
-/// training and `bench`.
-struct Stepper {
+/// training, `bench` and the backend checks.
+pub struct Stepper {
     optim: ModuleOptimizer,
     loss: CrossEntropyLoss,
     max_norm: Option<f64>,
@@ -382,7 +382,7 @@ struct Stepper {
 }
 
 impl Stepper {
-    fn new(t: &TrainConfig, device: &Device) -> Self {
+    pub fn new(t: &TrainConfig, device: &Device) -> Self {
         let optim = RmsPropConfig::new()
             .with_alpha(t.alpha)
             .with_momentum(t.momentum)
@@ -401,7 +401,12 @@ impl Stepper {
 
     /// Returns the stepped model, the batch loss and how many of the batch were right. A NaN
     /// or infinite loss is an error, and the step is not taken.
-    fn step<M: Trainable>(&mut self, model: M, batch: &Batch, lr: f64) -> Result<(M, f64, usize)> {
+    pub fn step<M: Trainable>(
+        &mut self,
+        model: M,
+        batch: &Batch,
+        lr: f64,
+    ) -> Result<(M, f64, usize)> {
         let logits = model.logits(batch);
         let predicted = int_values(logits.clone().argmax(1).flatten(0, 1))?;
         let labels = int_values(batch.labels.clone())?;
@@ -643,6 +648,26 @@ impl StageRun<'_> {
                 ..StageState::default()
             }
         };
+        // A resumed stage, finished or not, must be the network the config describes now.
+        if let Some(weights) = &state.weights {
+            let path = dir.join(weights);
+            let saved = checkpoint::read_info(&path)?;
+            let changed = saved.network.differences(&info.network);
+            if !changed.is_empty() {
+                bail!(
+                    "cannot resume {}: {} was trained with other [model] settings ({}, checkpoint → config); restore them, or train without --resume",
+                    self.label(),
+                    path.display(),
+                    changed.join(", ")
+                );
+            }
+            if saved.classes != info.classes {
+                bail!(
+                    "{} was trained on other classes than the processed set's: train without --resume",
+                    path.display()
+                );
+            }
+        }
         if state.finished {
             return Ok(state.best_validation);
         }
@@ -912,6 +937,14 @@ pub fn train_split(
     resume: bool,
 ) -> Result<Vec<(Stage, f64)>> {
     let set = ProcessedSet::open(&config.data.processed)?;
+    if set.settings.image_size != config.model.image_size {
+        bail!(
+            "{} holds {}² images but [model] image_size is {}: rerun `rcfusion preprocess` with this config",
+            set.dir.display(),
+            set.settings.image_size,
+            config.model.image_size
+        );
+    }
     let device = backend::device(config.backend).autodiff();
     let mut results = Vec::new();
     for &stage in &config.train.stages {
@@ -1024,6 +1057,41 @@ mod tests {
             head,
             "the projection did not learn"
         );
+    }
+
+    #[test]
+    fn gradient_clipping_bounds_the_global_norm_and_keeps_the_direction() {
+        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
+        let cfg = crate::config::ModelConfig {
+            modality: Modality::Rgb,
+            image_size: 32,
+            ..Default::default()
+        };
+        let model = SingleStream::new(&cfg, 3, &device);
+        let x = Tensor::<4>::random(
+            [2, 3, 32, 32],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let loss = model.forward(x).powf_scalar(2.0).sum();
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        let id = model.classifier.weight.id;
+        let before: Vec<f32> = grads.get::<2>(id).unwrap().into_data().to_vec().unwrap();
+        let norm = clip_global_norm(&model, &mut grads, f64::INFINITY).unwrap();
+        assert!(norm > 0.0);
+        assert_eq!(
+            clip_global_norm(&model, &mut grads, norm / 4.0).unwrap(),
+            norm
+        );
+        let clipped = clip_global_norm(&model, &mut grads, f64::INFINITY).unwrap();
+        assert!(
+            (clipped - norm / 4.0).abs() < 1e-3 * norm,
+            "{clipped} vs {norm}"
+        );
+        let after: Vec<f32> = grads.get::<2>(id).unwrap().into_data().to_vec().unwrap();
+        for (a, b) in after.iter().zip(&before) {
+            assert!((a - b / 4.0).abs() <= 1e-5 * b.abs().max(1.0), "{a} vs {b}");
+        }
     }
 
     #[test]

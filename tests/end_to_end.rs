@@ -104,6 +104,59 @@ fn fusion_beats_each_modality_and_predict_answers() {
     assert!(report["mean"]["rgbd"].is_number() && report["std"]["rgbd"].is_number());
     assert!(dir.path().join("runs/eval.md").is_file());
 
+    // The figures and reports beside the table.
+    let runs = dir.path().join("runs");
+    let classes: Vec<String> = std::fs::read_to_string(dir.path().join("processed/classes.txt"))
+        .unwrap()
+        .lines()
+        .map(String::from)
+        .collect();
+    for file in [
+        "report/per_class.svg",
+        "report/confusion_rgb.svg",
+        "report/confusion_depth.svg",
+        "report/confusion_rgbd.svg",
+        "split_1/report/curves.svg",
+        "split_1/report/tsne_rgb.svg",
+        "split_1/report/tsne_depth.svg",
+        "split_1/report/tsne_rgbd.svg",
+    ] {
+        let svg = std::fs::read_to_string(runs.join(file)).unwrap();
+        assert!(
+            svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"),
+            "{file}"
+        );
+        if !file.contains("curves") {
+            for class in &classes {
+                assert!(svg.contains(class.as_str()), "{file} lacks {class}");
+            }
+        }
+    }
+    let confused = std::fs::read_to_string(runs.join("report/confused.md")).unwrap();
+    assert!(
+        confused.contains("| class | RGB | Depth | RGB-D |"),
+        "{confused}"
+    );
+    for class in &classes {
+        assert!(confused.contains(&format!("| {class} |")), "{confused}");
+    }
+    let split_report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(runs.join("split_1/report/report.json")).unwrap(),
+    )
+    .unwrap();
+    for (column, accuracy) in [("rgb", rgb), ("depth", depth), ("rgbd", rgbd)] {
+        let stage = &split_report["stages"][column];
+        assert_eq!(stage["accuracy"].as_f64().unwrap(), accuracy);
+        let rows: Vec<Vec<u64>> = serde_json::from_value(stage["confusion"].clone()).unwrap();
+        let total: u64 = rows.iter().flatten().sum();
+        let right: u64 = (0..rows.len()).map(|i| rows[i][i]).sum();
+        assert!(
+            (right as f64 / total as f64 - accuracy).abs() < 1e-12,
+            "{column}"
+        );
+        assert_eq!(stage["per_class"].as_array().unwrap().len(), classes.len());
+    }
+
     // predict on a processed test pair with the fusion checkpoint: nothing else needed.
     let manifest: Vec<serde_json::Value> = serde_json::from_str(
         &std::fs::read_to_string(dir.path().join("processed/manifest.json")).unwrap(),
@@ -169,6 +222,120 @@ fn fusion_beats_each_modality_and_predict_answers() {
     with_loc.extend(["--loc", loc.trim()]);
     let located: serde_json::Value = serde_json::from_str(&ok(rcfusion(&with_loc))).unwrap();
     assert_eq!(located["probabilities"], answer["probabilities"]);
+
+    // Many pairs at once: every Washington-style pair of the sample's folder, one JSON line
+    // each, the sample's own line answering as the single-pair call did.
+    let folder = raw.join(category).join(instance);
+    let out = ok(rcfusion(&[
+        "predict",
+        "--checkpoint",
+        fusion.to_str().unwrap(),
+        "--input-dir",
+        folder.to_str().unwrap(),
+        "--json",
+        "--batch",
+        "5",
+    ]));
+    let lines: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let crops = std::fs::read_dir(&folder)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .ends_with("_crop.png")
+        })
+        .count();
+    assert_eq!(lines.len(), crops);
+    let own = lines
+        .iter()
+        .find(|l| {
+            l["rgb"]
+                .as_str()
+                .unwrap()
+                .ends_with(&format!("{id}_crop.png"))
+        })
+        .unwrap();
+    let close = |a: &serde_json::Value, b: &serde_json::Value| {
+        let (a, b) = (a.as_array().unwrap(), b.as_array().unwrap());
+        a.len() == b.len()
+            && a.iter()
+                .zip(b)
+                .all(|(x, y)| (x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-5)
+    };
+    assert!(
+        close(&own["probabilities"], &from_raw["probabilities"]),
+        "{own}"
+    );
+    // A list with one good and one missing pair: an answer, an error line, a failing exit.
+    let list = dir.path().join("pairs.csv");
+    std::fs::write(
+        &list,
+        format!(
+            "rgb,depth,loc\n{},{},{}\nmissing_crop.png,missing_depthcrop.png,\n",
+            crop.display(),
+            depthcrop.display(),
+            loc.trim().replace(',', " ")
+        ),
+    )
+    .unwrap();
+    let out = rcfusion(&[
+        "predict",
+        "--checkpoint",
+        fusion.to_str().unwrap(),
+        "--list",
+        list.to_str().unwrap(),
+        "--json",
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    let err = failure(out);
+    assert!(err.contains("1 of 2 pairs"), "{err}");
+    let lines: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines[0]["probabilities"], from_raw["probabilities"]);
+    assert!(
+        lines[1]["error"]
+            .as_str()
+            .unwrap()
+            .contains("missing_crop.png"),
+        "{stdout}"
+    );
+
+    // A class list that disagrees with the checkpoint's is refused.
+    let three = dir.path().join("three.txt");
+    std::fs::write(&three, "a\nb\nc\n").unwrap();
+    let err = failure(rcfusion(&[
+        "predict",
+        "--checkpoint",
+        fusion.to_str().unwrap(),
+        "--classes",
+        three.to_str().unwrap(),
+        "--rgb",
+        crop.to_str().unwrap(),
+        "--depth",
+        depthcrop.to_str().unwrap(),
+    ]));
+    assert!(
+        err.contains("3 classes") && err.contains("trained on 4"),
+        "{err}"
+    );
+
+    // A checkpoint of another network in a stage's place is named as such.
+    let depth_ckpt = dir.path().join("runs/split_1/depth/best.bpk");
+    let depth_bytes = std::fs::read(&depth_ckpt).unwrap();
+    std::fs::copy(&fusion, &depth_ckpt).unwrap();
+    let err = failure(rcfusion(&["eval", "--config", &c, "--no-figures"]));
+    assert!(
+        err.contains("depth/best.bpk") && err.contains("`rgbd` checkpoint"),
+        "{err}"
+    );
+    std::fs::write(&depth_ckpt, depth_bytes).unwrap();
 
     // A corrupt checkpoint is a clear error naming it.
     let rgb_ckpt = dir.path().join("runs/split_1/rgb/best.bpk");

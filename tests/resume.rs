@@ -1,4 +1,5 @@
-//! A training run killed mid-way and resumed ends where an uninterrupted run ends.
+//! A training run killed mid-way and resumed ends where an uninterrupted run ends (with
+//! multi-start and gradient clipping on), and a resume refuses a changed model.
 
 use std::path::Path;
 use std::process::Command;
@@ -30,7 +31,8 @@ fn prepare(dir: &Path) -> String {
         &config,
         "seed = 5\n[model]\nimage_size = 64\nprojection_dim = 8\nmemory = 4\n\
          [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
-         [train]\nstages = [\"rgb\"]\nepochs = 4\nbatch_size = 8\noutput = \"runs\"\n",
+         [train]\nstages = [\"rgb\"]\nepochs = 4\nbatch_size = 8\noutput = \"runs\"\n\
+         multi_start = 2\nclip_grad_norm = 5.0\n",
     )
     .unwrap();
     let c = config.to_str().unwrap().to_string();
@@ -129,4 +131,38 @@ fn resume_after_a_kill_reaches_the_uninterrupted_result() {
         String::from_utf8(out.stdout).unwrap()
     };
     assert_eq!(answer(killed.path()), answer(straight.path()));
+
+    // Multi-start tried two initialisations for one epoch each and went on with the better.
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(straight.path().join("runs/split_1/rgb/state.json")).unwrap(),
+    )
+    .unwrap();
+    let starts: Vec<f64> = state["starts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(starts.len(), 2, "{state}");
+    let first = metrics(straight.path())[0]["validation_accuracy"]
+        .as_f64()
+        .unwrap();
+    assert_eq!(first, starts.iter().cloned().fold(f64::MIN, f64::max));
+
+    // Resuming with other [model] settings is refused, naming what changed.
+    let changed = std::fs::read_to_string(&c)
+        .unwrap()
+        .replace("memory = 4\n", "memory = 4\ndropout = 0.1\n");
+    std::fs::write(&c, changed).unwrap();
+    let out = rcfusion()
+        .args(["train", "--config", &c, "--resume"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("dropout: 0.4 → 0.1") && err.contains("epoch_4.bpk"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
 }

@@ -191,6 +191,24 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
                 continue;
             }
             let (network, info) = checkpoint::load(&path, &device)?;
+            if info.network.model.image_size != set.settings.image_size {
+                bail!(
+                    "{} takes {}² inputs, the processed set holds {}²",
+                    path.display(),
+                    info.network.model.image_size,
+                    set.settings.image_size
+                );
+            }
+            let holds = info.network.model.modality;
+            if holds != stage.modality() {
+                bail!(
+                    "{} is a `{}` checkpoint, not the {} stage's `{}`: a checkpoint of another network was put in its place",
+                    path.display(),
+                    holds.name(),
+                    stage.name(),
+                    stage.modality().name()
+                );
+            }
             if info.classes != set.classes {
                 bail!(
                     "{} was trained on {} classes, the processed set has {}: retrain or point [data] processed at its set",

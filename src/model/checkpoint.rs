@@ -41,11 +41,8 @@ pub fn save(network: &Network, info: &CheckpointInfo, path: &Path) -> Result<()>
             info.network.num_classes
         );
     }
-    let mut network_config = info.network.clone();
     // Weight paths were consumed at init; the checkpoint holds the weights themselves.
-    network_config.model.rgb_weights = None;
-    network_config.model.depth_weights = None;
-    let config_json = serde_json::to_string(&network_config)?;
+    let config_json = serde_json::to_string(&info.network.architecture())?;
     let classes_json = serde_json::to_string(&info.classes)?;
     let preprocessing_json = info
         .preprocessing
@@ -125,7 +122,7 @@ pub fn fill<M: ModuleSnapshot>(module: &mut M, path: &Path) -> Result<()> {
     problems.extend(result.unused.iter().map(|p| format!("unexpected: {p}")));
     if !problems.is_empty() {
         bail!(
-            "{} does not match the network it describes:\n  {}",
+            "the weights in {} do not fit the network:\n  {}",
             path.display(),
             problems.join("\n  ")
         );

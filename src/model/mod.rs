@@ -72,6 +72,49 @@ impl NetworkConfig {
 }
 
 impl NetworkConfig {
+    /// The config without the paths of the weights it was started from: what a checkpoint
+    /// records, and what two networks must share to be the same network.
+    pub fn architecture(&self) -> NetworkConfig {
+        let mut config = self.clone();
+        config.model.rgb_weights = None;
+        config.model.depth_weights = None;
+        config
+    }
+
+    /// What differs between two configs in what the network is (`name: this → other`);
+    /// fusion settings count only for the fusion network, weight paths never.
+    pub fn differences(&self, other: &NetworkConfig) -> Vec<String> {
+        let fields = |c: &NetworkConfig| {
+            let mut v = serde_json::to_value(&c.model).unwrap_or_default();
+            if let Some(map) = v.as_object_mut() {
+                map.remove("rgb_weights");
+                map.remove("depth_weights");
+                if c.model.modality != Modality::Rgbd {
+                    for key in ["projection_dim", "memory", "fusion", "levels"] {
+                        map.remove(key);
+                    }
+                }
+                map.insert("num_classes".into(), c.num_classes.into());
+            }
+            v
+        };
+        let (a, b) = (fields(self), fields(other));
+        let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+            return Vec::new();
+        };
+        let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+        keys.sort();
+        keys.dedup();
+        keys.into_iter()
+            .filter(|k| a.get(*k) != b.get(*k))
+            .map(|k| {
+                let show =
+                    |v: Option<&serde_json::Value>| v.map_or("–".into(), |v| v.to_string());
+                format!("{k}: {} → {}", show(a.get(k)), show(b.get(k)))
+            })
+            .collect()
+    }
+
     /// Multiply-adds ×2 of one forward pass for one pair (convolutions, projections, fusion and
     /// classifier; BN, pooling and activations are negligible and left out).
     pub fn forward_flops(&self) -> f64 {

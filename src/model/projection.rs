@@ -43,9 +43,31 @@ impl ProjectionBlock {
     }
 
     /// `[B, C, H, W]` → `[B, D]`.
+    ///
+    /// The k×k stride-k convolution reads non-overlapping patches, so it is computed as one
+    /// matrix product of the patches (a reshape and one permute of the map, no im2col) with the
+    /// kernel, and the rest of the block stays in `[positions, D]` matrix form: batch norm over
+    /// rows is batch norm over batch and space, the 1×1 convolution is a matrix product, and the
+    /// global max pool a max over each sample's positions. The weights keep the convolution
+    /// layout (`[D, C, k, k]`, `[D, D, 1, 1]`), so PyTorch state dicts map on unchanged.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
-        let x = relu(self.spatial_bn.forward(self.spatial.forward(x)));
-        let x = relu(self.point_bn.forward(self.point.forward(x)));
-        x.max_dims(&[2, 3]).flatten(1, 3)
+        let [b, c, h, w] = x.dims();
+        let [d, _, k, _] = self.spatial.weight.dims();
+        let (oh, ow) = (h / k, w / k);
+        // A stride-k window never reaches the last h mod k rows and w mod k columns.
+        let x = if oh * k != h || ow * k != w {
+            x.slice([0..b, 0..c, 0..oh * k, 0..ow * k])
+        } else {
+            x
+        };
+        let patches: Tensor<2> = x
+            .reshape([b, c, oh, k, ow, k])
+            .permute([0, 2, 4, 1, 3, 5])
+            .reshape([b * oh * ow, c * k * k]);
+        let spatial = self.spatial.weight.val().reshape([d, c * k * k]).transpose();
+        let x = relu(self.spatial_bn.forward(patches.matmul(spatial)));
+        let point = self.point.weight.val().reshape([d, d]).transpose();
+        let x = relu(self.point_bn.forward(x.matmul(point)));
+        x.reshape([b, oh * ow, d]).max_dim(1).reshape([b, d])
     }
 }
