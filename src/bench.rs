@@ -122,7 +122,7 @@ pub fn run(
                 logits.into_data();
                 Ok(())
             })?;
-            let g = network_config.forward_flops() * rates[rates.len() / 2] / 1e9;
+            let g = network_config.forward_flops() * median(&rates) / 1e9;
             (rates, Some(g))
         }
         Mode::Train | Mode::TrainFrozen => {
@@ -145,7 +145,7 @@ pub fn run(
             } else {
                 3.0 * total
             };
-            let g = per_pair * rates[rates.len() / 2] / 1e9;
+            let g = per_pair * median(&rates) / 1e9;
             (rates, Some(g))
         }
         Mode::Preprocess => {
@@ -188,7 +188,7 @@ pub fn run(
         mode,
         backend: config.backend,
         batch,
-        pairs_per_s: rates[rates.len() / 2],
+        pairs_per_s: median(&rates),
         min_pairs_per_s: rates[0],
         max_pairs_per_s: rates[rates.len() - 1],
         gflops,
@@ -202,4 +202,13 @@ fn tempfile_dir() -> Result<std::path::PathBuf> {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;
     Ok(dir)
+}
+
+/// The median of sorted rates (the mean of the middle two for an even count).
+fn median(sorted: &[f64]) -> f64 {
+    match sorted.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => sorted[n / 2],
+        n => (sorted[n / 2 - 1] + sorted[n / 2]) / 2.0,
+    }
 }

@@ -385,3 +385,85 @@ fn ten_split_eval_gives_ten_rows_with_mean_and_std() {
     let err = failure(rcfusion(&["eval", "--config", &c]));
     assert!(err.contains("classes"), "{err}");
 }
+
+#[test]
+fn a_list_dataset_with_one_split_trains_and_evaluates() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw");
+    synth(
+        &raw,
+        &["--categories", "2", "--instances", "3", "--frames", "6"],
+    );
+    // Every synthetic crop, instance 3 of each category held out for testing.
+    let mut list = String::from("rgb,depth,label,split\n");
+    let mut crops: Vec<_> = walk(&raw)
+        .into_iter()
+        .filter(|p| p.to_string_lossy().ends_with("_crop.png"))
+        .collect();
+    crops.sort();
+    for crop in crops {
+        let rel = crop.strip_prefix(dir.path()).unwrap().to_str().unwrap();
+        let instance = crop
+            .parent()
+            .unwrap()
+            .file_name()
+            .unwrap()
+            .to_str()
+            .unwrap();
+        let category = crop
+            .parent()
+            .unwrap()
+            .parent()
+            .unwrap()
+            .file_name()
+            .unwrap()
+            .to_str()
+            .unwrap();
+        let split = if instance.ends_with("_3") {
+            "test"
+        } else {
+            "train"
+        };
+        let depth = rel.replace("_crop.png", "_depthcrop.png");
+        list.push_str(&format!("{rel},{depth},{category},{split}\n"));
+    }
+    std::fs::write(dir.path().join("list.csv"), list).unwrap();
+    let path = dir.path().join("c.toml");
+    std::fs::write(
+        &path,
+        "seed = 1\n[model]\nimage_size = 32\n\
+         [data]\nformat = \"list\"\nroot = \".\"\nlist = \"list.csv\"\nprocessed = \"processed\"\n\
+         [train]\nstages = [\"rgb\", \"depth\"]\nepochs = 1\nbatch_size = 8\noutput = \"runs\"\n",
+    )
+    .unwrap();
+    let c = path.to_str().unwrap();
+    ok(rcfusion(&["preprocess", "--config", c]));
+    ok(rcfusion(&["train", "--config", c]));
+    let report: serde_json::Value =
+        serde_json::from_str(&ok(rcfusion(&["eval", "--config", c, "--json"]))).unwrap();
+    let splits = report["splits"].as_array().unwrap();
+    assert_eq!(splits.len(), 1, "{report}");
+    assert!(splits[0]["rgb"].is_number() && splits[0]["depth"].is_number());
+    assert!(splits[0].get("rgbd").is_none());
+    for file in [
+        "report/per_class.svg",
+        "report/confused.md",
+        "split_1/report/tsne_rgb.svg",
+    ] {
+        assert!(dir.path().join("runs").join(file).is_file(), "{file}");
+    }
+}
+
+/// Every file under `dir`.
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            out.extend(walk(&path));
+        } else {
+            out.push(path);
+        }
+    }
+    out
+}

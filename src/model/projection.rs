@@ -64,7 +64,12 @@ impl ProjectionBlock {
             .reshape([b, c, oh, k, ow, k])
             .permute([0, 2, 4, 1, 3, 5])
             .reshape([b * oh * ow, c * k * k]);
-        let spatial = self.spatial.weight.val().reshape([d, c * k * k]).transpose();
+        let spatial = self
+            .spatial
+            .weight
+            .val()
+            .reshape([d, c * k * k])
+            .transpose();
         let x = relu(self.spatial_bn.forward(patches.matmul(spatial)));
         let point = self.point.weight.val().reshape([d, d]).transpose();
         let x = relu(self.point_bn.forward(x.matmul(point)));
