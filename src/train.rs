@@ -992,15 +992,21 @@ pub fn train_split(
 mod tests {
     use super::*;
 
-    #[test]
-    fn a_module_refilled_from_a_checkpoint_gets_its_parameter_identities_back() {
+    /// A small RGB model on a flex autodiff device.
+    fn rgb_stream() -> (crate::config::ModelConfig, SingleStream, Device) {
         let device = backend::device(crate::config::BackendKind::Flex).autodiff();
         let cfg = crate::config::ModelConfig {
             modality: Modality::Rgb,
             image_size: 32,
             ..Default::default()
         };
-        let original = SingleStream::new(&cfg, 3, &device);
+        let model = SingleStream::new(&cfg, 3, &device);
+        (cfg, model, device)
+    }
+
+    #[test]
+    fn a_module_refilled_from_a_checkpoint_gets_its_parameter_identities_back() {
+        let (cfg, original, device) = rgb_stream();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("x.bpk");
         let info = CheckpointInfo {
@@ -1061,13 +1067,7 @@ mod tests {
 
     #[test]
     fn gradient_clipping_bounds_the_global_norm_and_keeps_the_direction() {
-        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
-        let cfg = crate::config::ModelConfig {
-            modality: Modality::Rgb,
-            image_size: 32,
-            ..Default::default()
-        };
-        let model = SingleStream::new(&cfg, 3, &device);
+        let (_, model, device) = rgb_stream();
         let x = Tensor::<4>::random(
             [2, 3, 32, 32],
             burn::tensor::Distribution::Normal(0.0, 1.0),

@@ -32,6 +32,13 @@ fn failure(out: Output) -> String {
     err
 }
 
+/// `rcfusion predict --checkpoint <checkpoint>` with the given arguments.
+fn predict(checkpoint: &Path, args: &[&str]) -> Output {
+    let mut all = vec!["predict", "--checkpoint", checkpoint.to_str().unwrap()];
+    all.extend_from_slice(args);
+    rcfusion(&all)
+}
+
 /// `rcfusion synth --out raw` with the given options.
 fn synth(raw: &Path, options: &[&str]) {
     let mut args = vec!["synth", "--out", raw.to_str().unwrap()];
@@ -172,16 +179,10 @@ fn fusion_beats_each_modality_and_predict_answers() {
             .to_string()
     };
     let fusion = dir.path().join("runs/split_1/fusion/best.bpk");
-    let answer: serde_json::Value = serde_json::from_str(&ok(rcfusion(&[
-        "predict",
-        "--checkpoint",
-        fusion.to_str().unwrap(),
-        "--rgb",
-        &p("rgb"),
-        "--normals",
-        &p("normals"),
-        "--json",
-    ])))
+    let answer: serde_json::Value = serde_json::from_str(&ok(predict(
+        &fusion,
+        &["--rgb", &p("rgb"), "--normals", &p("normals"), "--json"],
+    )))
     .unwrap();
     let probs: Vec<f64> = answer["probabilities"]
         .as_array()
@@ -206,36 +207,35 @@ fn fusion_beats_each_modality_and_predict_answers() {
     };
     let (crop, depthcrop) = (raw_file("crop.png"), raw_file("depthcrop.png"));
     let raw_args = [
-        "predict",
-        "--checkpoint",
-        fusion.to_str().unwrap(),
         "--rgb",
         crop.to_str().unwrap(),
         "--depth",
         depthcrop.to_str().unwrap(),
         "--json",
     ];
-    let from_raw: serde_json::Value = serde_json::from_str(&ok(rcfusion(&raw_args))).unwrap();
+    let from_raw: serde_json::Value =
+        serde_json::from_str(&ok(predict(&fusion, &raw_args))).unwrap();
     assert_eq!(from_raw["probabilities"], answer["probabilities"]);
     let loc = std::fs::read_to_string(raw_file("loc.txt")).unwrap();
     let mut with_loc = raw_args.to_vec();
     with_loc.extend(["--loc", loc.trim()]);
-    let located: serde_json::Value = serde_json::from_str(&ok(rcfusion(&with_loc))).unwrap();
+    let located: serde_json::Value =
+        serde_json::from_str(&ok(predict(&fusion, &with_loc))).unwrap();
     assert_eq!(located["probabilities"], answer["probabilities"]);
 
     // Many pairs at once: every Washington-style pair of the sample's folder, one JSON line
     // each, the sample's own line answering as the single-pair call did.
     let folder = raw.join(category).join(instance);
-    let out = ok(rcfusion(&[
-        "predict",
-        "--checkpoint",
-        fusion.to_str().unwrap(),
-        "--input-dir",
-        folder.to_str().unwrap(),
-        "--json",
-        "--batch",
-        "5",
-    ]));
+    let out = ok(predict(
+        &fusion,
+        &[
+            "--input-dir",
+            folder.to_str().unwrap(),
+            "--json",
+            "--batch",
+            "5",
+        ],
+    ));
     let lines: Vec<serde_json::Value> = out
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
@@ -283,14 +283,7 @@ fn fusion_beats_each_modality_and_predict_answers() {
         ),
     )
     .unwrap();
-    let out = rcfusion(&[
-        "predict",
-        "--checkpoint",
-        fusion.to_str().unwrap(),
-        "--list",
-        list.to_str().unwrap(),
-        "--json",
-    ]);
+    let out = predict(&fusion, &["--list", list.to_str().unwrap(), "--json"]);
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     let err = failure(out);
     assert!(err.contains("1 of 2 pairs"), "{err}");
@@ -310,17 +303,17 @@ fn fusion_beats_each_modality_and_predict_answers() {
     // A class list that disagrees with the checkpoint's is refused.
     let three = dir.path().join("three.txt");
     std::fs::write(&three, "a\nb\nc\n").unwrap();
-    let err = failure(rcfusion(&[
-        "predict",
-        "--checkpoint",
-        fusion.to_str().unwrap(),
-        "--classes",
-        three.to_str().unwrap(),
-        "--rgb",
-        crop.to_str().unwrap(),
-        "--depth",
-        depthcrop.to_str().unwrap(),
-    ]));
+    let err = failure(predict(
+        &fusion,
+        &[
+            "--classes",
+            three.to_str().unwrap(),
+            "--rgb",
+            crop.to_str().unwrap(),
+            "--depth",
+            depthcrop.to_str().unwrap(),
+        ],
+    ));
     assert!(
         err.contains("3 classes") && err.contains("trained on 4"),
         "{err}"

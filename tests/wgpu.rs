@@ -31,23 +31,27 @@ fn logits(kind: BackendKind, weights: &Path, case: &common::Case) -> Vec<f32> {
     out.into_data().try_to_vec().unwrap()
 }
 
-#[test]
-fn wgpu_forward_matches_flex() {
+/// The fixture model and its weights, or `None` (with the reason said) without a driver.
+fn fixture() -> Option<(common::Case, tempfile::TempDir, std::path::PathBuf)> {
     if !vulkan_driver_present() {
         eprintln!("skipping: no Vulkan driver (apt-get install mesa-vulkan-drivers libvulkan1)");
-        return;
+        return None;
     }
     let case = common::case("gru_all_64");
     let dir = tempfile::tempdir().unwrap();
     let weights = dir.path().join("w.safetensors");
     case.write_safetensors(&weights);
+    Some((case, dir, weights))
+}
+
+#[test]
+fn wgpu_forward_matches_flex() {
+    let Some((case, _dir, weights)) = fixture() else {
+        return;
+    };
     let on_flex = logits(BackendKind::Flex, &weights, &case);
     let on_wgpu = logits(BackendKind::Wgpu, &weights, &case);
-    let worst = on_flex
-        .iter()
-        .zip(&on_wgpu)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
+    let worst = worst_difference(&on_flex, &on_wgpu);
     assert!(
         worst < 1e-3,
         "wgpu differs from flex by {worst:e}: {on_wgpu:?} vs {on_flex:?}"
@@ -104,14 +108,9 @@ fn worst_difference(a: &[f32], b: &[f32]) -> f32 {
 
 #[test]
 fn wgpu_training_step_matches_flex() {
-    if !vulkan_driver_present() {
-        eprintln!("skipping: no Vulkan driver (apt-get install mesa-vulkan-drivers libvulkan1)");
+    let Some((case, _dir, weights)) = fixture() else {
         return;
-    }
-    let case = common::case("gru_all_64");
-    let dir = tempfile::tempdir().unwrap();
-    let weights = dir.path().join("w.safetensors");
-    case.write_safetensors(&weights);
+    };
     let (flex_loss, flex_before, flex_after) = one_step(BackendKind::Flex, &weights, &case);
     let (wgpu_loss, _, wgpu_after) = one_step(BackendKind::Wgpu, &weights, &case);
     assert!(
