@@ -75,7 +75,8 @@ pub struct TrainConfig {
     /// Initialisations of the non-pretrained parts tried for one epoch each; the best on
     /// validation goes on (the paper's multi-start). 1 trains a single initialisation.
     pub multi_start: usize,
-    /// Train only the projection blocks, fusion and classifier (the authors' released code).
+    /// In the fusion stage, train only the projection blocks, fusion and classifier, keeping
+    /// the streams the rgb and depth stages fine-tuned (the authors' released code).
     pub freeze_backbones: bool,
     /// Run folder: one sub-folder per split and stage.
     pub output: PathBuf,
@@ -237,6 +238,7 @@ fn constrain_linear(mut l: Linear, max: f64) -> Linear {
 pub trait Trainable: Module + Sized {
     fn logits(&self, batch: &Batch) -> Tensor<2>;
     fn constrain(self, max: f64) -> Self;
+    /// Keeps the streams fixed (`freeze_backbones`).
     fn freeze_backbones(self) -> Self;
     fn into_network(self, modality: Modality) -> Network;
     fn from_network(network: Network) -> Result<Self>;
@@ -286,8 +288,9 @@ impl Trainable for SingleStream {
         self
     }
 
-    fn freeze_backbones(mut self) -> Self {
-        self.backbone = self.backbone.freeze();
+    /// A single-modality stage always fine-tunes its stream: that stream is what the fusion
+    /// stage then keeps fixed, as in the authors' code.
+    fn freeze_backbones(self) -> Self {
         self
     }
 

@@ -424,9 +424,9 @@ fn a_list_dataset_with_one_split_trains_and_evaluates() {
     let path = dir.path().join("c.toml");
     std::fs::write(
         &path,
-        "seed = 1\n[model]\nimage_size = 32\n\
+        "seed = 1\n[model]\nimage_size = 32\nprojection_dim = 8\nmemory = 4\n\
          [data]\nformat = \"list\"\nroot = \".\"\nlist = \"list.csv\"\nprocessed = \"processed\"\n\
-         [train]\nstages = [\"rgb\", \"depth\"]\nepochs = 1\nbatch_size = 8\noutput = \"runs\"\n",
+         [train]\nepochs = 1\nbatch_size = 8\nfreeze_backbones = true\noutput = \"runs\"\n",
     )
     .unwrap();
     let c = path.to_str().unwrap();
@@ -436,8 +436,41 @@ fn a_list_dataset_with_one_split_trains_and_evaluates() {
         serde_json::from_str(&ok(rcfusion(&["eval", "--config", c, "--json"]))).unwrap();
     let splits = report["splits"].as_array().unwrap();
     assert_eq!(splits.len(), 1, "{report}");
-    assert!(splits[0]["rgb"].is_number() && splits[0]["depth"].is_number());
-    assert!(splits[0].get("rgbd").is_none());
+    for column in ["rgb", "depth", "rgbd"] {
+        assert!(splits[0][column].is_number(), "{report}");
+    }
+    // With freeze_backbones the fusion network's streams are the single stages', unchanged.
+    use rcfusion::model::{Network, checkpoint};
+    let device = rcfusion::backend::device(rcfusion::config::BackendKind::Flex);
+    let load = |stage: &str| {
+        checkpoint::load(
+            &dir.path().join(format!("runs/split_1/{stage}/best.bpk")),
+            &device,
+        )
+        .unwrap()
+        .0
+    };
+    let values = |t: burn::tensor::Tensor<4>| -> Vec<f32> { t.into_data().to_vec().unwrap() };
+    let means = |t: burn::tensor::Tensor<1>| -> Vec<f32> { t.into_data().to_vec().unwrap() };
+    let Network::Fusion(fusion) = load("fusion") else {
+        panic!("the fusion stage holds a fusion network")
+    };
+    for (stage, stream) in [("rgb", &fusion.rgb), ("depth", &fusion.depth)] {
+        let Network::Single { net, .. } = load(stage) else {
+            panic!("the {stage} stage holds a single stream")
+        };
+        let (a, b) = (&stream.layer4[1], &net.backbone.layer4[1]);
+        assert_eq!(
+            values(a.conv2.weight.val()),
+            values(b.conv2.weight.val()),
+            "{stage}"
+        );
+        assert_eq!(
+            means(a.bn2.running_mean.value()),
+            means(b.bn2.running_mean.value()),
+            "{stage}: frozen batch norm statistics moved"
+        );
+    }
     for file in [
         "report/per_class.svg",
         "report/confused.md",

@@ -166,3 +166,50 @@ fn resume_after_a_kill_reaches_the_uninterrupted_result() {
     );
     assert!(!err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn ctrl_c_stops_cleanly_and_the_run_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = prepare(dir.path());
+    let child = rcfusion()
+        .args(["train", "--config", &c])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let state = dir.path().join("runs/split_1/rgb/state.json");
+    let start = Instant::now();
+    while !state.is_file() {
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "no epoch finished"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let sent = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "an interrupted run must not report success"
+    );
+    assert!(
+        err.contains("interrupted") && err.contains("--resume") && !err.contains("panicked"),
+        "{err}"
+    );
+    let out = rcfusion()
+        .args(["train", "--config", &c, "--resume"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+    assert_eq!(state["finished"], true);
+}
