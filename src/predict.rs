@@ -4,14 +4,14 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use burn::tensor::Device;
 use burn::tensor::activation::softmax;
+use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::config::{Config, DataConfig, Modality, ModelConfig};
 use crate::data::dataset::{DepthSource, Location, RawSample, read_classes};
-use crate::data::image::{batch as image_batch, normalised_chw, read_rgb};
+use crate::data::image::{normalised_chw, read_rgb};
 use crate::data::preprocess::{Settings, encode_pair};
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig, import};
@@ -189,37 +189,18 @@ impl Predictor {
         top_k: usize,
         batch: usize,
     ) -> Vec<Result<Prediction>> {
-        let size = self.info.network.model.image_size;
         let mut answers = Vec::with_capacity(pairs.len());
         for chunk in pairs.chunks(batch.max(1)) {
             let inputs: Vec<Result<(Vec<f32>, Vec<f32>)>> =
                 chunk.par_iter().map(|pair| self.inputs(pair)).collect();
             let ready: Vec<&(Vec<f32>, Vec<f32>)> =
                 inputs.iter().filter_map(|r| r.as_ref().ok()).collect();
-            let mut probabilities = if ready.is_empty() {
-                Ok(Vec::new())
-            } else {
-                let rgb: Vec<Vec<f32>> = ready.iter().map(|(r, _)| r.clone()).collect();
-                let normals: Vec<Vec<f32>> = ready.iter().map(|(_, n)| n.clone()).collect();
-                let logits = self.network.forward(
-                    image_batch(&rgb, size, &self.device),
-                    image_batch(&normals, size, &self.device),
-                );
-                softmax(logits, 1)
-                    .into_data()
-                    .try_to_vec::<f32>()
-                    .map_err(|e| anyhow::anyhow!("cannot read probabilities: {e:?}"))
-            }
-            .map(|v| {
-                let k = self.info.classes.len();
-                v.chunks(k).map(|row| row.to_vec()).collect::<Vec<_>>()
-            })
-            .map(Vec::into_iter);
+            let mut rows = self.probabilities(&ready).map(Vec::into_iter);
             for input in inputs {
-                answers.push(input.and_then(|_| match &mut probabilities {
+                answers.push(input.and_then(|_| match &mut rows {
                     Ok(rows) => Ok(rank(
                         &self.info.classes,
-                        rows.next().expect("one row per ready pair"),
+                        rows.next().expect("one row per readable pair"),
                         top_k,
                     )),
                     Err(e) => Err(anyhow::anyhow!("{e:#}")),
@@ -227,6 +208,29 @@ impl Predictor {
             }
         }
         answers
+    }
+
+    /// Class probabilities for normalised input pairs, one forward pass, one row per pair.
+    fn probabilities(&self, pairs: &[&(Vec<f32>, Vec<f32>)]) -> Result<Vec<Vec<f32>>> {
+        if pairs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let size = self.info.network.model.image_size;
+        let rgb: Vec<f32> = pairs.iter().flat_map(|(r, _)| r.iter().copied()).collect();
+        let normals: Vec<f32> = pairs.iter().flat_map(|(_, n)| n.iter().copied()).collect();
+        let shape = [pairs.len(), 3, size, size];
+        let logits = self.network.forward(
+            Tensor::from_data(TensorData::new(rgb, shape), &self.device),
+            Tensor::from_data(TensorData::new(normals, shape), &self.device),
+        );
+        let values = softmax(logits, 1)
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| anyhow::anyhow!("cannot read probabilities: {e:?}"))?;
+        Ok(values
+            .chunks(self.info.classes.len())
+            .map(<[f32]>::to_vec)
+            .collect())
     }
 }
 
