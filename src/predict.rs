@@ -4,14 +4,14 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
 use burn::tensor::activation::softmax;
-use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::config::{Config, DataConfig, Modality, ModelConfig};
 use crate::data::dataset::{DepthSource, Location, RawSample, read_classes};
-use crate::data::image::{normalised_chw, read_rgb};
+use crate::data::image::{batch, normalised_chw, read_rgb};
 use crate::data::preprocess::{Settings, encode_pair};
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig, import};
@@ -216,12 +216,11 @@ impl Predictor {
             return Ok(Vec::new());
         }
         let size = self.info.network.model.image_size;
-        let rgb: Vec<f32> = pairs.iter().flat_map(|(r, _)| r.iter().copied()).collect();
-        let normals: Vec<f32> = pairs.iter().flat_map(|(_, n)| n.iter().copied()).collect();
-        let shape = [pairs.len(), 3, size, size];
+        let rgb: Vec<&[f32]> = pairs.iter().map(|(r, _)| r.as_slice()).collect();
+        let normals: Vec<&[f32]> = pairs.iter().map(|(_, n)| n.as_slice()).collect();
         let logits = self.network.forward(
-            Tensor::from_data(TensorData::new(rgb, shape), &self.device),
-            Tensor::from_data(TensorData::new(normals, shape), &self.device),
+            batch(&rgb, size, &self.device),
+            batch(&normals, size, &self.device),
         );
         let values = softmax(logits, 1)
             .into_data()

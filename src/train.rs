@@ -711,16 +711,7 @@ impl StageRun<'_> {
                     Some(m) => m,
                     None => fresh(0)?,
                 };
-                let (trained, figures) = self.epoch(start, &mut stepper, &inputs, epoch, lr, "")?;
-                let network = trained.valid().into_network(self.stage.modality());
-                let val_acc = accuracy(
-                    &network,
-                    self.set,
-                    &inputs.val_ix,
-                    t.batch_size,
-                    &inputs.plain,
-                )?;
-                (trained, figures, val_acc, network)
+                self.epoch(start, &mut stepper, &inputs, epoch, lr, "")?
             };
             let m = EpochMetrics {
                 epoch: epoch + 1,
@@ -791,16 +782,8 @@ impl StageRun<'_> {
         for start in 0..t.multi_start {
             let mut stepper = Stepper::new(t, &inputs.device);
             let tag = format!(" start {}/{}", start + 1, t.multi_start);
-            let (trained, figures) =
+            let (trained, figures, val_acc, network) =
                 self.epoch(fresh(start)?, &mut stepper, inputs, 0, lr, &tag)?;
-            let network = trained.valid().into_network(self.stage.modality());
-            let val_acc = accuracy(
-                &network,
-                self.set,
-                &inputs.val_ix,
-                t.batch_size,
-                &inputs.plain,
-            )?;
             if self.progress {
                 eprintln!(
                     "{}{tag}: validation {:.1}% after one epoch",
@@ -822,7 +805,8 @@ impl StageRun<'_> {
         Ok((trained, figures, val_acc, network, starts, stepper))
     }
 
-    /// Trains `model` for one epoch (epoch index `epoch`, 0-based).
+    /// Trains `model` for one epoch (epoch index `epoch`, 0-based); returns it with the
+    /// epoch's figures, its validation accuracy and its inference network.
     fn epoch<M: Trainable>(
         &self,
         mut model: M,
@@ -831,7 +815,7 @@ impl StageRun<'_> {
         epoch: usize,
         lr: f64,
         tag: &str,
-    ) -> Result<(M, EpochFigures)> {
+    ) -> Result<(M, EpochFigures, f64, Network)> {
         let t = &self.config.train;
         inputs
             .device
@@ -893,7 +877,15 @@ impl StageRun<'_> {
             accuracy: correct as f64 / seen.max(1) as f64,
             pairs_per_s: seen as f64 / start.elapsed().as_secs_f64(),
         };
-        Ok((model, figures))
+        let network = model.valid().into_network(self.stage.modality());
+        let val_acc = accuracy(
+            &network,
+            self.set,
+            &inputs.val_ix,
+            t.batch_size,
+            &inputs.plain,
+        )?;
+        Ok((model, figures, val_acc, network))
     }
 }
 

@@ -46,6 +46,31 @@ fn prepare(dir: &Path) -> String {
     c
 }
 
+/// Waits until the first epoch of the rgb stage under `dir` has been committed.
+fn wait_for_first_epoch(dir: &Path) -> std::path::PathBuf {
+    let state = dir.join("runs/split_1/rgb/state.json");
+    let start = Instant::now();
+    while !state.is_file() {
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "no epoch finished"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    state
+}
+
+/// `rcfusion train --config c --resume`, which must succeed; returns its stderr.
+fn resume(c: &str) -> String {
+    let out = rcfusion()
+        .args(["train", "--config", c, "--resume"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{err}");
+    err
+}
+
 /// Everything in the metrics but the timing.
 fn metrics(dir: &Path) -> Vec<serde_json::Value> {
     let text = std::fs::read_to_string(dir.join("runs/split_1/rgb/metrics.jsonl")).unwrap();
@@ -73,15 +98,7 @@ fn resume_after_a_kill_reaches_the_uninterrupted_result() {
     let killed = tempfile::tempdir().unwrap();
     let c2 = prepare(killed.path());
     let mut child = rcfusion().args(["train", "--config", &c2]).spawn().unwrap();
-    let state = killed.path().join("runs/split_1/rgb/state.json");
-    let start = Instant::now();
-    while !state.is_file() {
-        assert!(
-            start.elapsed() < Duration::from_secs(300),
-            "no epoch finished"
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let state = wait_for_first_epoch(killed.path());
     child.kill().unwrap();
     child.wait().unwrap();
     let saved: serde_json::Value =
@@ -91,16 +108,7 @@ fn resume_after_a_kill_reaches_the_uninterrupted_result() {
         "the run finished before it could be killed"
     );
 
-    let out = rcfusion()
-        .args(["train", "--config", &c2, "--resume"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(String::from_utf8_lossy(&out.stderr).contains("resuming after epoch"));
+    assert!(resume(&c2).contains("resuming after epoch"));
     assert_eq!(metrics(killed.path()), metrics(straight.path()));
     // The selected checkpoints compute the same thing (their files differ only in parameter ids).
     let answer = |d: &Path| {
@@ -176,15 +184,7 @@ fn ctrl_c_stops_cleanly_and_the_run_resumes() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let state = dir.path().join("runs/split_1/rgb/state.json");
-    let start = Instant::now();
-    while !state.is_file() {
-        assert!(
-            start.elapsed() < Duration::from_secs(300),
-            "no epoch finished"
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let state = wait_for_first_epoch(dir.path());
     let sent = Command::new("kill")
         .args(["-INT", &child.id().to_string()])
         .status()
@@ -200,15 +200,7 @@ fn ctrl_c_stops_cleanly_and_the_run_resumes() {
         err.contains("interrupted") && err.contains("--resume") && !err.contains("panicked"),
         "{err}"
     );
-    let out = rcfusion()
-        .args(["train", "--config", &c, "--resume"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    resume(&c);
     let state: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
     assert_eq!(state["finished"], true);

@@ -47,8 +47,11 @@ pub fn normalised_chw(img: &RgbImage, size: usize) -> Vec<f32> {
 }
 
 /// Stacks normalised CHW images into a `[B, 3, S, S]` tensor.
-pub fn batch(images: &[Vec<f32>], size: usize, device: &Device) -> Tensor<4> {
-    let data: Vec<f32> = images.concat();
+pub fn batch<I: AsRef<[f32]>>(images: &[I], size: usize, device: &Device) -> Tensor<4> {
+    let data: Vec<f32> = images
+        .iter()
+        .flat_map(|i| i.as_ref().iter().copied())
+        .collect();
     Tensor::from_data(TensorData::new(data, [images.len(), 3, size, size]), device)
 }
 
