@@ -114,11 +114,6 @@ impl Predictor {
         self.info.network.model.modality
     }
 
-    /// What the checkpoint says about itself: network config, class names, preprocessing.
-    pub fn info(&self) -> &CheckpointInfo {
-        &self.info
-    }
-
     /// The pair as normalised CHW vectors at the model's input size; an image the network
     /// does not read may be absent and is left as zeros.
     fn inputs(&self, pair: &Pair) -> Result<(Vec<f32>, Vec<f32>)> {
