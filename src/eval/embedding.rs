@@ -15,7 +15,8 @@ pub const MIN_POINTS: usize = 10;
 
 /// Embeds at most `max_points` of `features` (a class-stratified sample when there are more),
 /// seeded so that the same features give the same picture. `None` when there are fewer than
-/// [`MIN_POINTS`] rows.
+/// [`MIN_POINTS`] rows, or when the features or the embedding are not all finite (a diverged
+/// network): no picture rather than a wrong one.
 pub fn tsne(
     features: &[Vec<f32>],
     labels: &[usize],
@@ -23,7 +24,11 @@ pub fn tsne(
     seed: u64,
 ) -> Option<Embedding> {
     let rows = stratified_sample(labels, max_points, seed);
-    if rows.len() < MIN_POINTS {
+    if rows.len() < MIN_POINTS
+        || rows
+            .iter()
+            .any(|&r| features[r].iter().any(|v| !v.is_finite()))
+    {
         return None;
     }
     let n = rows.len();
@@ -48,12 +53,16 @@ pub fn tsne(
                 .sum::<f32>()
                 .sqrt()
         });
-    let points = tsne
+    let points: Vec<[f64; 2]> = tsne
         .embedding()
         .chunks(2)
         .map(|p| [p[0] as f64, p[1] as f64])
         .collect();
-    Some(Embedding { points, rows })
+    points
+        .iter()
+        .flatten()
+        .all(|v| v.is_finite())
+        .then_some(Embedding { points, rows })
 }
 
 /// Up to `max` row indices, every class keeping its share (at least one row each), in
@@ -94,6 +103,18 @@ mod tests {
         assert!(rows.iter().any(|&r| labels[r] == 1));
         assert_eq!(rows, stratified_sample(&labels, 100, 3));
         assert_eq!(stratified_sample(&labels[..50], 100, 3).len(), 50);
+    }
+
+    #[test]
+    fn identical_or_non_finite_features_give_no_embedding_rather_than_garbage() {
+        let labels: Vec<usize> = (0..30).map(|i| i % 3).collect();
+        let same = vec![vec![1.0f32; 4]; 30];
+        if let Some(e) = tsne(&same, &labels, 100, 1) {
+            assert!(e.points.iter().flatten().all(|v| v.is_finite()));
+        }
+        let mut bad = same.clone();
+        bad[3][1] = f32::NAN;
+        assert!(tsne(&bad, &labels, 100, 1).is_none());
     }
 
     #[test]
