@@ -60,7 +60,7 @@ pub fn confusion(set: &ProcessedSet, inference: &crate::train::Inference) -> Vec
     let k = set.classes.len();
     let mut matrix = vec![vec![0usize; k]; k];
     for (&i, &p) in inference.indices.iter().zip(&inference.predicted) {
-        matrix[set.samples[i].label][p.min(k - 1)] += 1;
+        matrix[set.samples[i].label][p] += 1;
     }
     matrix
 }
