@@ -60,15 +60,22 @@ fn wait_for_first_epoch(dir: &Path) -> std::path::PathBuf {
     state
 }
 
-/// `rcfusion train --config c --resume`, which must succeed; returns its stderr.
-fn resume(c: &str) -> String {
-    let out = rcfusion()
-        .args(["train", "--config", c, "--resume"])
-        .output()
-        .unwrap();
+/// A finished command that must have succeeded; returns its stdout and stderr.
+fn succeeded(out: std::process::Output) -> (String, String) {
     let err = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{err}");
-    err
+    (String::from_utf8(out.stdout).unwrap(), err)
+}
+
+/// `rcfusion train --config c --resume`, which must succeed; returns its stderr.
+fn resume(c: &str) -> String {
+    succeeded(
+        rcfusion()
+            .args(["train", "--config", c, "--resume"])
+            .output()
+            .unwrap(),
+    )
+    .1
 }
 
 /// Everything in the metrics but the timing.
@@ -131,12 +138,7 @@ fn resume_after_a_kill_reaches_the_uninterrupted_result() {
             ])
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8(out.stdout).unwrap()
+        succeeded(out).0
     };
     assert_eq!(answer(killed.path()), answer(straight.path()));
 
