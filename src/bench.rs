@@ -7,7 +7,7 @@ use burn::tensor::{Distribution, Tensor};
 use serde::Serialize;
 
 use crate::backend;
-use crate::config::{BackendKind, Config, DataConfig, DataFormat};
+use crate::config::{BackendKind, Config, DataConfig, DataFormat, DeviceSpec};
 use crate::data::loader::{Loader, LoaderOptions, ProcessedSet, Subset};
 use crate::data::preprocess::{self, Options};
 use crate::data::synth::{SynthSpec, generate};
@@ -34,6 +34,8 @@ pub enum Mode {
 pub struct Report {
     pub mode: Mode,
     pub backend: BackendKind,
+    /// What ran it: the training devices for the train modes, else the backend's device.
+    pub devices: Vec<String>,
     pub batch: usize,
     /// Median over the timed steps (pairs, or crops for `preprocess`, per second).
     pub pairs_per_s: f64,
@@ -184,9 +186,14 @@ pub fn run(
             (rates, None)
         }
     };
+    let devices = match mode {
+        Mode::Train | Mode::TrainFrozen => config.training_devices(),
+        _ => vec![DeviceSpec::of(config.backend)],
+    };
     Ok(Report {
         mode,
         backend: config.backend,
+        devices: devices.iter().map(|d| d.to_string()).collect(),
         batch,
         pairs_per_s: median(&rates),
         min_pairs_per_s: rates[0],

@@ -24,6 +24,92 @@ pub enum BackendKind {
     Wgpu,
 }
 
+impl BackendKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendKind::Flex => "flex",
+            BackendKind::Ndarray => "ndarray",
+            BackendKind::Wgpu => "wgpu",
+        }
+    }
+}
+
+/// Which wgpu adapter a device names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Adapter {
+    /// The one wgpu picks (a high-power GPU where there is one).
+    Default,
+    /// The n-th discrete GPU.
+    Discrete(usize),
+    /// The n-th integrated GPU.
+    Integrated(usize),
+    /// A software (CPU) adapter.
+    Cpu,
+}
+
+/// One entry of `devices`: `flex`, `ndarray`, `wgpu` (the default adapter), `wgpu:N` (the N-th
+/// discrete GPU), `wgpu:integrated:N` or `wgpu:cpu`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct DeviceSpec {
+    pub backend: BackendKind,
+    /// Always `Default` for the CPU backends.
+    pub adapter: Adapter,
+}
+
+impl DeviceSpec {
+    /// The backend's default device.
+    pub fn of(backend: BackendKind) -> Self {
+        Self {
+            backend,
+            adapter: Adapter::Default,
+        }
+    }
+}
+
+impl TryFrom<String> for DeviceSpec {
+    type Error = String;
+
+    fn try_from(text: String) -> std::result::Result<Self, String> {
+        let index = |n: &str| {
+            n.parse::<usize>()
+                .map_err(|_| format!("device `{text}`: `{n}` is not an adapter index"))
+        };
+        let (backend, adapter) = match text.split(':').collect::<Vec<_>>()[..] {
+            ["flex"] => (BackendKind::Flex, Adapter::Default),
+            ["ndarray"] => (BackendKind::Ndarray, Adapter::Default),
+            ["wgpu"] => (BackendKind::Wgpu, Adapter::Default),
+            ["wgpu", "cpu"] => (BackendKind::Wgpu, Adapter::Cpu),
+            ["wgpu", "integrated", n] => (BackendKind::Wgpu, Adapter::Integrated(index(n)?)),
+            ["wgpu", n] => (BackendKind::Wgpu, Adapter::Discrete(index(n)?)),
+            _ => {
+                return Err(format!(
+                    "unknown device `{text}`: expected flex, ndarray, wgpu, wgpu:N, wgpu:integrated:N or wgpu:cpu"
+                ));
+            }
+        };
+        Ok(Self { backend, adapter })
+    }
+}
+
+impl From<DeviceSpec> for String {
+    fn from(d: DeviceSpec) -> String {
+        d.to_string()
+    }
+}
+
+impl std::fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let name = self.backend.name();
+        match self.adapter {
+            Adapter::Default => write!(f, "{name}"),
+            Adapter::Discrete(n) => write!(f, "{name}:{n}"),
+            Adapter::Integrated(n) => write!(f, "{name}:integrated:{n}"),
+            Adapter::Cpu => write!(f, "{name}:cpu"),
+        }
+    }
+}
+
 /// How the per-level vectors of the two streams are fused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -232,6 +318,10 @@ impl DataConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     pub backend: BackendKind,
+    /// Training devices, data-parallel: each takes an even share of every batch, and the
+    /// gradients are summed on the first, which keeps the model and the optimizer and runs
+    /// validation. Empty: the `backend`'s default device alone.
+    pub devices: Vec<DeviceSpec>,
     pub seed: u64,
     pub model: ModelConfig,
     pub data: DataConfig,
@@ -242,6 +332,7 @@ impl Default for Config {
     fn default() -> Self {
         Self {
             backend: BackendKind::Flex,
+            devices: Vec::new(),
             seed: 42,
             model: ModelConfig::default(),
             data: DataConfig::default(),
@@ -260,6 +351,7 @@ impl Config {
             .model
             .validate()
             .with_context(|| origin.to_string())?;
+        config.check_devices().with_context(|| origin.to_string())?;
         if config.data.every_nth == 0 {
             bail!("{origin}: data.every_nth must be at least 1");
         }
@@ -281,6 +373,32 @@ impl Config {
             }
         }
         Ok(config)
+    }
+
+    fn check_devices(&self) -> Result<()> {
+        if let Some(first) = self.devices.first()
+            && first.backend != self.backend
+        {
+            bail!(
+                "devices: the first device ({first}) keeps the model, so it must be of backend {}",
+                self.backend.name()
+            );
+        }
+        for (i, d) in self.devices.iter().enumerate() {
+            if self.devices[..i].contains(d) {
+                bail!("devices: {d} is listed twice");
+            }
+        }
+        Ok(())
+    }
+
+    /// The training devices: `devices`, or the backend's default device.
+    pub fn training_devices(&self) -> Vec<DeviceSpec> {
+        if self.devices.is_empty() {
+            vec![DeviceSpec::of(self.backend)]
+        } else {
+            self.devices.clone()
+        }
     }
 
     /// Reads a configuration file.
@@ -336,6 +454,39 @@ mod tests {
             assert!(format!("{err:#}").contains("multiple of 32"), "{bad}");
         }
         Config::parse("[model]\nimage_size = 64\n", "x", Path::new(".")).unwrap();
+    }
+
+    #[test]
+    fn devices_are_read_checked_and_default_to_the_backend() {
+        let c = Config::parse("", "x", Path::new(".")).unwrap();
+        assert_eq!(
+            c.training_devices(),
+            vec![DeviceSpec::of(BackendKind::Flex)]
+        );
+        let text = "backend = \"wgpu\"\ndevices = [\"wgpu:0\", \"wgpu:integrated:1\", \"wgpu:cpu\", \"flex\"]\n";
+        let c = Config::parse(text, "x", Path::new(".")).unwrap();
+        let names: Vec<String> = c.training_devices().iter().map(|d| d.to_string()).collect();
+        assert_eq!(names, ["wgpu:0", "wgpu:integrated:1", "wgpu:cpu", "flex"]);
+        assert_eq!(c.devices[0].adapter, Adapter::Discrete(0));
+        for (text, expected) in [
+            ("devices = [\"flex\", \"flex\"]", "listed twice"),
+            (
+                "devices = [\"ndarray\", \"flex\"]",
+                "must be of backend flex",
+            ),
+            ("devices = [\"flex\", \"cuda\"]", "unknown device `cuda`"),
+            (
+                "devices = [\"flex\", \"wgpu:x\"]",
+                "`x` is not an adapter index",
+            ),
+        ] {
+            let err = Config::parse(text, "x.toml", Path::new(".")).unwrap_err();
+            let msg = format!("{err:#}");
+            assert!(
+                msg.contains(expected) && msg.contains("x.toml"),
+                "{text}: {msg}"
+            );
+        }
     }
 
     #[test]

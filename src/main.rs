@@ -540,9 +540,9 @@ fn run_bench(args: BenchArgs) -> Result<()> {
             "pairs/s"
         };
         println!(
-            "{:?} on {:?}, batch {}: {:.2} {unit} (min {:.2}, max {:.2}){}, peak RSS {:.0} MB",
+            "{:?} on {}, batch {}: {:.2} {unit} (min {:.2}, max {:.2}){}, peak RSS {:.0} MB",
             report.mode,
-            report.backend,
+            report.devices.join(" + "),
             report.batch,
             report.pairs_per_s,
             report.min_pairs_per_s,

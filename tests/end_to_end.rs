@@ -379,6 +379,7 @@ fn ten_split_eval_gives_ten_rows_with_mean_and_std() {
     assert!(err.contains("classes"), "{err}");
 }
 
+/// Also trains data-parallel over two CPU devices (flex and ndarray).
 #[test]
 fn a_list_dataset_with_one_split_trains_and_evaluates() {
     let dir = tempfile::tempdir().unwrap();
@@ -424,7 +425,8 @@ fn a_list_dataset_with_one_split_trains_and_evaluates() {
     let path = dir.path().join("c.toml");
     std::fs::write(
         &path,
-        "seed = 1\n[model]\nimage_size = 32\nprojection_dim = 8\nmemory = 4\n\
+        "seed = 1\ndevices = [\"flex\", \"ndarray\"]\n\
+         [model]\nimage_size = 32\nprojection_dim = 8\nmemory = 4\n\
          [data]\nformat = \"list\"\nroot = \".\"\nlist = \"list.csv\"\nprocessed = \"processed\"\n\
          [train]\nepochs = 1\nbatch_size = 8\nfreeze_backbones = true\noutput = \"runs\"\n",
     )
@@ -450,8 +452,8 @@ fn a_list_dataset_with_one_split_trains_and_evaluates() {
         .unwrap()
         .0
     };
-    let values = |t: burn::tensor::Tensor<4>| -> Vec<f32> { t.into_data().to_vec().unwrap() };
-    let means = |t: burn::tensor::Tensor<1>| -> Vec<f32> { t.into_data().to_vec().unwrap() };
+    let values = |t: burn::tensor::Tensor<4>| -> Vec<f32> { t.into_data().try_to_vec().unwrap() };
+    let means = |t: burn::tensor::Tensor<1>| -> Vec<f32> { t.into_data().try_to_vec().unwrap() };
     let Network::Fusion(fusion) = load("fusion") else {
         panic!("the fusion stage holds a fusion network")
     };

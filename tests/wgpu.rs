@@ -92,7 +92,7 @@ fn one_step(kind: BackendKind, weights: &Path, case: &common::Case) -> (f64, Vec
     };
     let values = |t: Tensor<2>| -> Vec<f32> { t.into_data().try_to_vec().unwrap() };
     let before = values(net.forward(batch.rgb.clone(), batch.normals.clone()));
-    let mut stepper = Stepper::new(&TrainConfig::default(), &device);
+    let mut stepper = Stepper::new(&TrainConfig::default(), vec![device.clone()]);
     let (net, loss, _) = stepper.step(net, &batch, 1e-3).unwrap();
     let after = values(net.forward(batch.rgb, batch.normals));
     (loss, before, after)

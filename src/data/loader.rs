@@ -243,6 +243,7 @@ struct HostBatch {
 }
 
 /// A batch on the device.
+#[derive(Clone)]
 pub struct Batch {
     pub rgb: Tensor<4>,
     pub normals: Tensor<4>,

@@ -9,10 +9,6 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
-use burn::nn::Linear;
-use burn::nn::loss::{CrossEntropyLoss, CrossEntropyLossConfig};
-use burn::optim::decay::WeightDecayConfig;
-use burn::optim::{GradientsParams, ModuleOptimizer, RmsPropConfig};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -22,6 +18,9 @@ use crate::data::loader::{Batch, Loader, LoaderOptions, ProcessedSet, Subset};
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig, RcFusion, SingleStream};
 use crate::{atomic, progress};
+
+mod step;
+pub use step::{Stepper, Trainable, time_steps, training_devices};
 
 /// One training stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -215,100 +214,6 @@ fn with_param_ids<M: Module>(module: M, ids: &[u64]) -> Result<M> {
     Ok(module.map(&mut assign))
 }
 
-/// Rescales each column (one output unit's incoming weights) to norm at most `max`.
-fn max_norm(weight: Param<Tensor<2>>, max: f64) -> Param<Tensor<2>> {
-    weight.map(|w| {
-        let w = w.detach();
-        let norms = w.clone().powf_scalar(2.0).sum_dim(0).sqrt();
-        let scale = norms
-            .add_scalar(1e-7)
-            .recip()
-            .mul_scalar(max)
-            .clamp_max(1.0);
-        (w * scale).detach().require_grad()
-    })
-}
-
-fn constrain_linear(mut l: Linear, max: f64) -> Linear {
-    l.weight = max_norm(l.weight, max);
-    l
-}
-
-/// What the training loop needs from a network.
-pub trait Trainable: Module + Sized {
-    fn logits(&self, batch: &Batch) -> Tensor<2>;
-    fn constrain(self, max: f64) -> Self;
-    /// Keeps the streams fixed (`freeze_backbones`).
-    fn freeze_backbones(self) -> Self;
-    fn into_network(self, modality: Modality) -> Network;
-    fn from_network(network: Network) -> Result<Self>;
-}
-
-impl Trainable for RcFusion {
-    fn logits(&self, batch: &Batch) -> Tensor<2> {
-        self.forward(batch.rgb.clone(), batch.normals.clone())
-    }
-
-    fn constrain(mut self, max: f64) -> Self {
-        if let Some(mut gru) = self.gru.take() {
-            gru.input = constrain_linear(gru.input, max);
-            gru.hidden = constrain_linear(gru.hidden, max);
-            self.gru = Some(gru);
-        }
-        self.classifier = constrain_linear(self.classifier, max);
-        self
-    }
-
-    fn freeze_backbones(mut self) -> Self {
-        self.rgb = self.rgb.freeze();
-        self.depth = self.depth.freeze();
-        self
-    }
-
-    fn into_network(self, _: Modality) -> Network {
-        Network::Fusion(self)
-    }
-
-    fn from_network(network: Network) -> Result<Self> {
-        match network {
-            Network::Fusion(net) => Ok(net),
-            Network::Single { .. } => bail!("expected a fusion network, got a single stream"),
-        }
-    }
-}
-
-impl Trainable for SingleStream {
-    fn logits(&self, batch: &Batch) -> Tensor<2> {
-        // Which image a single stream reads is decided by the loader's caller (see `reads`).
-        self.forward(batch.rgb.clone())
-    }
-
-    fn constrain(mut self, max: f64) -> Self {
-        self.classifier = constrain_linear(self.classifier, max);
-        self
-    }
-
-    /// A single-modality stage always fine-tunes its stream: that stream is what the fusion
-    /// stage then keeps fixed, as in the authors' code.
-    fn freeze_backbones(self) -> Self {
-        self
-    }
-
-    fn into_network(self, modality: Modality) -> Network {
-        Network::Single {
-            net: self,
-            modality,
-        }
-    }
-
-    fn from_network(network: Network) -> Result<Self> {
-        match network {
-            Network::Single { net, .. } => Ok(net),
-            Network::Fusion(_) => bail!("expected a single stream, got a fusion network"),
-        }
-    }
-}
-
 /// A depth-only batch is fed to the single stream through its `rgb` slot.
 fn for_stage(batch: Batch, stage: Stage) -> Batch {
     match stage {
@@ -326,162 +231,6 @@ fn int_values(t: Tensor<1, burn::tensor::Int>) -> Result<Vec<i64>> {
         .convert::<i64>()
         .try_to_vec()
         .map_err(|e| anyhow::anyhow!("cannot read back predictions: {e:?}"))
-}
-
-/// Scales `grads` so that their global L2 norm over `module`'s parameters is at most `max`;
-/// returns the norm before scaling.
-fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max: f64) -> Result<f64> {
-    struct SquaredNorm<'a> {
-        grads: &'a GradientsParams,
-        total: Option<Tensor<1>>,
-    }
-    impl ModuleVisitor for SquaredNorm<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if let Some(g) = self.grads.get::<D>(param.id) {
-                let s = g.powf_scalar(2.0).sum();
-                self.total = Some(match self.total.take() {
-                    Some(t) => t + s,
-                    None => s,
-                });
-            }
-        }
-    }
-    struct Scale<'a> {
-        grads: &'a mut GradientsParams,
-        factor: f64,
-    }
-    impl ModuleVisitor for Scale<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if let Some(g) = self.grads.remove::<D>(param.id) {
-                self.grads.register(param.id, g.mul_scalar(self.factor));
-            }
-        }
-    }
-    let mut squared = SquaredNorm { grads, total: None };
-    module.visit(&mut squared);
-    let Some(total) = squared.total else {
-        return Ok(0.0);
-    };
-    let norm = (total.into_scalar::<f32>() as f64).sqrt();
-    if !norm.is_finite() {
-        bail!("the gradient norm became {norm}");
-    }
-    if norm > max {
-        module.visit(&mut Scale {
-            grads,
-            factor: max / norm,
-        });
-    }
-    Ok(norm)
-}
-
-/// One optimisation step — forward, loss, backward, clipping, RMSprop, max-norm — shared by
-/// training, `bench` and the backend checks.
-pub struct Stepper {
-    optim: ModuleOptimizer,
-    loss: CrossEntropyLoss,
-    max_norm: Option<f64>,
-    clip_grad_norm: Option<f64>,
-}
-
-impl Stepper {
-    pub fn new(t: &TrainConfig, device: &Device) -> Self {
-        let optim = RmsPropConfig::new()
-            .with_alpha(t.alpha)
-            .with_momentum(t.momentum)
-            .with_epsilon(t.epsilon)
-            .with_weight_decay(
-                (t.weight_decay > 0.0).then(|| WeightDecayConfig::new(t.weight_decay)),
-            )
-            .init();
-        Self {
-            optim,
-            loss: CrossEntropyLossConfig::new().init(device),
-            max_norm: t.max_norm,
-            clip_grad_norm: t.clip_grad_norm,
-        }
-    }
-
-    /// Returns the stepped model, the batch loss and how many of the batch were right. A NaN
-    /// or infinite loss is an error, and the step is not taken.
-    pub fn step<M: Trainable>(
-        &mut self,
-        model: M,
-        batch: &Batch,
-        lr: f64,
-    ) -> Result<(M, f64, usize)> {
-        let logits = model.logits(batch);
-        let predicted = int_values(logits.clone().argmax(1).flatten(0, 1))?;
-        let labels = int_values(batch.labels.clone())?;
-        let correct = predicted
-            .iter()
-            .zip(&labels)
-            .filter(|(p, l)| p == l)
-            .count();
-        let loss = self.loss.forward(logits, batch.labels.clone());
-        let value = loss.clone().into_scalar::<f32>() as f64;
-        if !value.is_finite() {
-            bail!("the loss became {value}");
-        }
-        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
-        if let Some(max) = self.clip_grad_norm {
-            clip_global_norm(&model, &mut grads, max)?;
-        }
-        let mut model = self.optim.step(lr, model, grads);
-        if let Some(m) = self.max_norm {
-            model = model.constrain(m);
-        }
-        Ok((model, value, correct))
-    }
-}
-
-/// Median-ready pairs/s of `steps` training steps of the configured fusion network on random
-/// inputs, after one warm-up step: the real step `train` takes (`frozen`: backbones frozen).
-pub fn time_steps(
-    config: &Config,
-    batch: usize,
-    steps: usize,
-    classes: usize,
-    frozen: bool,
-) -> Result<Vec<f64>> {
-    let device = backend::device(config.backend).autodiff();
-    let model_config = crate::config::ModelConfig {
-        modality: Modality::Rgbd,
-        ..config.model.clone()
-    };
-    let Network::Fusion(mut model) = NetworkConfig::new(model_config, classes).init(&device)?
-    else {
-        unreachable!("an rgbd config builds a fusion network")
-    };
-    if frozen {
-        model = model.freeze_backbones();
-    }
-    let size = config.model.image_size;
-    let input = || {
-        Tensor::<4>::random(
-            [batch, 3, size, size],
-            burn::tensor::Distribution::Normal(0.0, 1.0),
-            &device,
-        )
-    };
-    let labels: Vec<i64> = (0..batch as i64).map(|i| i % classes as i64).collect();
-    let batch_data = Batch {
-        rgb: input(),
-        normals: input(),
-        labels: Tensor::from_data(burn::tensor::TensorData::new(labels, [batch]), &device),
-        indices: (0..batch).collect(),
-    };
-    let mut stepper = Stepper::new(&config.train, &device);
-    let mut rates = Vec::with_capacity(steps);
-    for i in 0..=steps.max(1) {
-        let start = Instant::now();
-        let (m, _, _) = stepper.step(model, &batch_data, config.train.learning_rate)?;
-        model = m;
-        if i > 0 {
-            rates.push(batch as f64 / start.elapsed().as_secs_f64());
-        }
-    }
-    Ok(rates)
 }
 
 /// What a network says about each sample of a subset, in the subset's order.
@@ -570,8 +319,9 @@ struct EpochInputs {
     train_ix: Vec<usize>,
     val_ix: Vec<usize>,
     options: LoaderOptions,
-    /// Training happens on `device`, validation on `plain` (the same device without autodiff).
-    device: Device,
+    /// Training happens on `devices` (autodiff, the main one first), validation on `plain`
+    /// (the main device without autodiff).
+    devices: Vec<Device>,
     plain: Device,
 }
 
@@ -594,7 +344,7 @@ impl StageRun<'_> {
         let dir = stage_dir(&t.output, self.split, self.stage);
         std::fs::create_dir_all(&dir)
             .with_context(|| format!("cannot create {}", dir.display()))?;
-        let plain = backend::device(self.config.backend);
+        let plain = backend::of(self.config.training_devices()[0]);
         let inputs = EpochInputs {
             train_ix: self
                 .set
@@ -609,7 +359,7 @@ impl StageRun<'_> {
                 seed: self.config.seed,
                 prefetch: 2,
             },
-            device: plain.clone().autodiff(),
+            devices: training_devices(self.config),
             plain,
             dir,
         };
@@ -674,7 +424,7 @@ impl StageRun<'_> {
         if state.finished {
             return Ok(state.best_validation);
         }
-        let mut stepper = Stepper::new(t, &inputs.device);
+        let mut stepper = Stepper::new(t, inputs.devices.clone());
         let mut model = None;
         if let (Some(weights), Some(optimizer)) = (&state.weights, &state.optimizer) {
             let mut resumed = fresh(0)?;
@@ -780,7 +530,7 @@ impl StageRun<'_> {
         let mut starts = Vec::with_capacity(t.multi_start);
         let mut best: Option<(M, EpochFigures, f64, Network, Stepper)> = None;
         for start in 0..t.multi_start {
-            let mut stepper = Stepper::new(t, &inputs.device);
+            let mut stepper = Stepper::new(t, inputs.devices.clone());
             let tag = format!(" start {}/{}", start + 1, t.multi_start);
             let (trained, figures, val_acc, network) =
                 self.epoch(fresh(start)?, &mut stepper, inputs, 0, lr, &tag)?;
@@ -817,9 +567,11 @@ impl StageRun<'_> {
         tag: &str,
     ) -> Result<(M, EpochFigures, f64, Network)> {
         let t = &self.config.train;
-        inputs
-            .device
-            .seed(epoch_seed(self.config.seed, self.stage, epoch));
+        let seed = epoch_seed(self.config.seed, self.stage, epoch);
+        for (i, device) in inputs.devices.iter().enumerate() {
+            // Each device draws its own dropout masks; the main one as a single device would.
+            device.seed(seed.wrapping_add((i as u64) << 56));
+        }
         let bar = progress::bar(
             inputs.train_ix.len() as u64,
             self.progress,
@@ -838,7 +590,7 @@ impl StageRun<'_> {
             &inputs.train_ix,
             &inputs.options,
             epoch as u64,
-            &inputs.device,
+            &inputs.devices[0],
         );
         for batch in batches {
             if INTERRUPTED.load(Ordering::SeqCst) {
@@ -940,7 +692,7 @@ pub fn train_split(
             config.model.image_size
         );
     }
-    let device = backend::device(config.backend).autodiff();
+    let device = training_devices(config).swap_remove(0);
     let mut results = Vec::new();
     for &stage in &config.train.stages {
         let run = StageRun {
@@ -986,18 +738,7 @@ pub fn train_split(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// A small RGB model on a flex autodiff device.
-    fn rgb_stream() -> (crate::config::ModelConfig, SingleStream, Device) {
-        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
-        let cfg = crate::config::ModelConfig {
-            modality: Modality::Rgb,
-            image_size: 32,
-            ..Default::default()
-        };
-        let model = SingleStream::new(&cfg, 3, &device);
-        (cfg, model, device)
-    }
+    use step::tests::rgb_stream;
 
     #[test]
     fn a_module_refilled_from_a_checkpoint_gets_its_parameter_identities_back() {
@@ -1017,89 +758,5 @@ mod tests {
         assert_eq!(param_ids(&refilled), param_ids(&original));
         assert!(refilled.classifier.weight.val().is_require_grad());
         assert!(with_param_ids(refilled, &[1, 2]).is_err());
-    }
-
-    #[test]
-    fn frozen_backbones_stay_put_while_the_heads_learn() {
-        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
-        let cfg = crate::config::ModelConfig {
-            projection_dim: 4,
-            memory: 3,
-            image_size: 32,
-            ..Default::default()
-        };
-        let model = RcFusion::new(&cfg, 2, &device).freeze_backbones();
-        let input = || {
-            Tensor::<4>::random(
-                [2, 3, 32, 32],
-                burn::tensor::Distribution::Normal(0.0, 1.0),
-                &device,
-            )
-        };
-        let batch = Batch {
-            rgb: input(),
-            normals: input(),
-            labels: Tensor::from_data(burn::tensor::TensorData::new(vec![0i64, 1], [2]), &device),
-            indices: vec![0, 1],
-        };
-        let values = |t: Tensor<4>| -> Vec<f32> { t.into_data().try_to_vec().unwrap() };
-        let backbone = values(model.rgb.conv1.weight.val());
-        let head = values(model.proj_rgb[0].spatial.weight.val());
-        let mut stepper = Stepper::new(&TrainConfig::default(), &device);
-        let (model, loss, _) = stepper.step(model, &batch, 1e-2).unwrap();
-        assert!(loss.is_finite());
-        assert_eq!(
-            values(model.rgb.conv1.weight.val()),
-            backbone,
-            "a frozen backbone moved"
-        );
-        assert_ne!(
-            values(model.proj_rgb[0].spatial.weight.val()),
-            head,
-            "the projection did not learn"
-        );
-    }
-
-    #[test]
-    fn gradient_clipping_bounds_the_global_norm_and_keeps_the_direction() {
-        let (_, model, device) = rgb_stream();
-        let x = Tensor::<4>::random(
-            [2, 3, 32, 32],
-            burn::tensor::Distribution::Normal(0.0, 1.0),
-            &device,
-        );
-        let loss = model.forward(x).powf_scalar(2.0).sum();
-        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
-        let id = model.classifier.weight.id;
-        let before: Vec<f32> = grads.get::<2>(id).unwrap().into_data().to_vec().unwrap();
-        let norm = clip_global_norm(&model, &mut grads, f64::INFINITY).unwrap();
-        assert!(norm > 0.0);
-        assert_eq!(
-            clip_global_norm(&model, &mut grads, norm / 4.0).unwrap(),
-            norm
-        );
-        let clipped = clip_global_norm(&model, &mut grads, f64::INFINITY).unwrap();
-        assert!(
-            (clipped - norm / 4.0).abs() < 1e-3 * norm,
-            "{clipped} vs {norm}"
-        );
-        let after: Vec<f32> = grads.get::<2>(id).unwrap().into_data().to_vec().unwrap();
-        for (a, b) in after.iter().zip(&before) {
-            assert!((a - b / 4.0).abs() <= 1e-5 * b.abs().max(1.0), "{a} vs {b}");
-        }
-    }
-
-    #[test]
-    fn the_max_norm_constraint_caps_columns_and_keeps_weights_trainable() {
-        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
-        let weight = Tensor::<2>::from_data([[3.0f32, 0.1], [4.0, 0.2]], &device).require_grad();
-        let constrained = max_norm(Param::from_tensor(weight), 2.0).val();
-        assert!(constrained.is_require_grad());
-        let v: Vec<f32> = constrained.into_data().try_to_vec().unwrap();
-        // Column 0 had norm 5 → scaled to 2; column 1 is within the bound.
-        let expected = [1.2f32, 0.1, 1.6, 0.2];
-        for (a, b) in v.iter().zip(expected) {
-            assert!((a - b).abs() < 1e-5, "{v:?}");
-        }
     }
 }
