@@ -19,6 +19,7 @@ use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig, RcFusion, SingleStream};
 use crate::{atomic, progress};
 
+mod rmsprop;
 mod step;
 pub use step::{Stepper, Trainable, time_steps, training_devices};
 

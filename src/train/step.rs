@@ -8,10 +8,10 @@ use anyhow::{Result, bail};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::Linear;
 use burn::nn::loss::{CrossEntropyLoss, CrossEntropyLossConfig};
-use burn::optim::decay::WeightDecayConfig;
-use burn::optim::{GradientsAccumulator, GradientsParams, ModuleOptimizer, RmsPropConfig};
+use burn::optim::{GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 
+use super::rmsprop::RmsProp;
 use super::{TrainConfig, int_values};
 use crate::backend;
 use crate::config::{Config, Modality};
@@ -180,14 +180,12 @@ impl Stepper {
     /// `devices`: the autodiff devices a batch is shared over, the model's own first.
     pub fn new(t: &TrainConfig, devices: Vec<Device>) -> Self {
         assert!(!devices.is_empty(), "a stepper needs a device");
-        let optim = RmsPropConfig::new()
-            .with_alpha(t.alpha)
-            .with_momentum(t.momentum)
-            .with_epsilon(t.epsilon)
-            .with_weight_decay(
-                (t.weight_decay > 0.0).then(|| WeightDecayConfig::new(t.weight_decay)),
-            )
-            .init();
+        let optim = ModuleOptimizer::from(RmsProp {
+            alpha: t.alpha,
+            epsilon: t.epsilon,
+            momentum: t.momentum,
+            weight_decay: t.weight_decay.max(0.0),
+        });
         Self {
             optim,
             loss: CrossEntropyLossConfig::new().init(&devices[0]),
