@@ -455,12 +455,10 @@ pub(super) mod tests {
         let loss = model.forward(x).powf_scalar(2.0).sum();
         let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         let id = model.classifier.weight.id;
-        let before: Vec<f32> = grads
-            .get::<2>(id)
-            .unwrap()
-            .into_data()
-            .try_to_vec()
-            .unwrap();
+        let read = |g: &GradientsParams| -> Vec<f32> {
+            g.get::<2>(id).unwrap().into_data().try_to_vec().unwrap()
+        };
+        let before = read(&grads);
         let norm = clip_global_norm(&model, &mut grads, f64::INFINITY).unwrap();
         assert!(norm > 0.0);
         assert_eq!(
@@ -472,12 +470,7 @@ pub(super) mod tests {
             (clipped - norm / 4.0).abs() < 1e-3 * norm,
             "{clipped} vs {norm}"
         );
-        let after: Vec<f32> = grads
-            .get::<2>(id)
-            .unwrap()
-            .into_data()
-            .try_to_vec()
-            .unwrap();
+        let after = read(&grads);
         for (a, b) in after.iter().zip(&before) {
             assert!((a - b / 4.0).abs() <= 1e-5 * b.abs().max(1.0), "{a} vs {b}");
         }
