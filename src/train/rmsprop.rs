@@ -2,7 +2,7 @@
 //! gradient; ε added after the square root; heavy-ball momentum), in one pass over each
 //! parameter on the CPU backends. burn's version chains about a dozen whole-tensor operations per
 //! parameter, each reading and writing the whole tensor; over the hundred million projection
-//! weights that was a sixth of a frozen-backbone step. Other devices (wgpu) run the same update as
+//! weights that was a tenth of a frozen-backbone step (0.53 s of 5.5 at batch 32; 0.22 s now). Other devices (wgpu) run the same update as
 //! tensor operations, so that the data stays on the GPU.
 
 use burn::optim::{LearningRate, Optimizer, RecordState, StateSink, StateSource, join_path};
@@ -33,14 +33,10 @@ pub struct RmsPropState<const D: usize> {
 /// paths inside burn-optim, so it cannot be used here.)
 impl<const D: usize> RecordState for RmsPropState<D> {
     fn state_flatten(&self, prefix: &str, out: &mut StateSink) {
-        let data = |t: &Tensor<D>| t.to_data();
-        out.push_tensor(
-            &join_path(prefix, "square_avg"),
-            "square_avg",
-            data(&self.square_avg),
-        );
+        let square_avg = self.square_avg.to_data();
+        out.push_tensor(&join_path(prefix, "square_avg"), "square_avg", square_avg);
         if let Some(buf) = &self.momentum {
-            out.push_tensor(&join_path(prefix, "momentum"), "buf", data(buf));
+            out.push_tensor(&join_path(prefix, "momentum"), "buf", buf.to_data());
         }
     }
 
@@ -74,14 +70,14 @@ impl Optimizer for RmsProp {
         grad: Tensor<D>,
         state: Option<Self::State<D>>,
     ) -> (Tensor<D>, Option<Self::State<D>>) {
-        let f32s = [
-            Some(&tensor),
-            Some(&grad),
-            state.as_ref().map(|s| &s.square_avg),
-        ]
-        .into_iter()
-        .flatten()
-        .all(|t| t.dtype() == DType::F32);
+        let saved = state
+            .iter()
+            .flat_map(|s| [Some(&s.square_avg), s.momentum.as_ref()]);
+        let f32s = [Some(&tensor), Some(&grad)]
+            .into_iter()
+            .chain(saved)
+            .flatten()
+            .all(|t| t.dtype() == DType::F32);
         if f32s && tensor.shape().num_elements() >= HOST_MIN && on_host(&tensor.device()) {
             self.step_host(lr, tensor, grad, state)
         } else {
