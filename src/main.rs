@@ -61,7 +61,9 @@ enum Command {
     /// Train the configured stages (rgb, depth, fusion) on one or more splits.
     ///
     /// Each stage keeps its validation-selected checkpoint and its per-epoch metrics
-    /// (metrics.jsonl, metrics.csv) in [train] output/split_<N>/<stage>/.
+    /// (metrics.jsonl, metrics.csv) in [train] output/split_<N>/<stage>/. With
+    /// `devices = ["wgpu:0", "wgpu:1"]` (top level of the config) every batch is shared over the
+    /// listed devices, data-parallel; the first keeps the model.
     ///
     /// Example: rcfusion train --config configs/wrgbd.toml --splits 1-10
     Train(TrainArgs),
