@@ -1,7 +1,7 @@
 //! The whole job through the binary on a small synthetic set: synth, preprocess, train all
 //! stages, eval, predict — and the errors a user meets on the way.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn rcfusion(args: &[&str]) -> Output {
@@ -39,11 +39,13 @@ fn predict(checkpoint: &Path, args: &[&str]) -> Output {
     rcfusion(&all)
 }
 
-/// `rcfusion synth --out raw` with the given options.
-fn synth(raw: &Path, options: &[&str]) {
+/// A synthetic raw set in `dir/raw`; returns its path.
+fn synth(dir: &Path, options: &[&str]) -> PathBuf {
+    let raw = dir.join("raw");
     let mut args = vec!["synth", "--out", raw.to_str().unwrap()];
     args.extend_from_slice(options);
     ok(rcfusion(&args));
+    raw
 }
 
 fn config(dir: &Path, image_size: usize, train: &str) -> String {
@@ -62,9 +64,8 @@ fn config(dir: &Path, image_size: usize, train: &str) -> String {
 #[test]
 fn fusion_beats_each_modality_and_predict_answers() {
     let dir = tempfile::tempdir().unwrap();
-    let raw = dir.path().join("raw");
-    synth(
-        &raw,
+    let raw = synth(
+        dir.path(),
         &[
             "--categories",
             "4",
@@ -347,9 +348,8 @@ fn fusion_beats_each_modality_and_predict_answers() {
 #[test]
 fn ten_split_eval_gives_ten_rows_with_mean_and_std() {
     let dir = tempfile::tempdir().unwrap();
-    let raw = dir.path().join("raw");
     synth(
-        &raw,
+        dir.path(),
         &["--categories", "2", "--instances", "2", "--frames", "2"],
     );
     let c = config(
@@ -383,9 +383,8 @@ fn ten_split_eval_gives_ten_rows_with_mean_and_std() {
 #[test]
 fn a_list_dataset_with_one_split_trains_and_evaluates() {
     let dir = tempfile::tempdir().unwrap();
-    let raw = dir.path().join("raw");
-    synth(
-        &raw,
+    let raw = synth(
+        dir.path(),
         &["--categories", "2", "--instances", "3", "--frames", "6"],
     );
     // Every synthetic crop, instance 3 of each category held out for testing.
