@@ -23,3 +23,19 @@ pub fn of(spec: DeviceSpec) -> Device {
         }),
     }
 }
+
+/// Tensors of tens to hundreds of megabytes are allocated and freed many times a step. glibc
+/// serves those above its mmap threshold (32 MB at most by default) with fresh mappings and
+/// returns them to the kernel when freed, so every step faults their pages in again (about a
+/// tenth of a CPU step went to page faults). Raising the threshold and never trimming the heap
+/// keeps freed memory for the next allocation: frozen-backbone training at batch 32 went from
+/// 5.1–5.9 to 6.2–6.6 pairs/s, with peak memory within 1%.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; it is called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}

@@ -560,6 +560,7 @@ fn run_bench(args: BenchArgs) -> Result<()> {
 }
 
 fn main() -> ExitCode {
+    backend::keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Predict(args) => predict(args),
