@@ -396,22 +396,9 @@ fn a_list_dataset_with_one_split_trains_and_evaluates() {
     crops.sort();
     for crop in crops {
         let rel = crop.strip_prefix(dir.path()).unwrap().to_str().unwrap();
-        let instance = crop
-            .parent()
-            .unwrap()
-            .file_name()
-            .unwrap()
-            .to_str()
-            .unwrap();
-        let category = crop
-            .parent()
-            .unwrap()
-            .parent()
-            .unwrap()
-            .file_name()
-            .unwrap()
-            .to_str()
-            .unwrap();
+        let name = |p: &Path| p.file_name().unwrap().to_str().unwrap().to_string();
+        let instance = name(crop.parent().unwrap());
+        let category = name(crop.parent().unwrap().parent().unwrap());
         let split = if instance.ends_with("_3") {
             "test"
         } else {
