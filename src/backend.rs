@@ -29,7 +29,7 @@ pub fn of(spec: DeviceSpec) -> Device {
 /// returns them to the kernel when freed, so every step faults their pages in again (about a
 /// tenth of a CPU step went to page faults). Raising the threshold and never trimming the heap
 /// keeps freed memory for the next allocation: frozen-backbone training at batch 32 went from
-/// 5.1–5.9 to 6.2–6.6 pairs/s, with peak memory within 1%.
+/// 5.5–5.8 to 6.2 pairs/s and end-to-end training from 2.0 to 2.25, for 1–3% more peak memory.
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; it is called before any thread starts.

@@ -75,18 +75,22 @@ impl TryFrom<String> for DeviceSpec {
             n.parse::<usize>()
                 .map_err(|_| format!("device `{text}`: `{n}` is not an adapter index"))
         };
-        let (backend, adapter) = match text.split(':').collect::<Vec<_>>()[..] {
-            ["flex"] => (BackendKind::Flex, Adapter::Default),
-            ["ndarray"] => (BackendKind::Ndarray, Adapter::Default),
-            ["wgpu"] => (BackendKind::Wgpu, Adapter::Default),
-            ["wgpu", "cpu"] => (BackendKind::Wgpu, Adapter::Cpu),
-            ["wgpu", "integrated", n] => (BackendKind::Wgpu, Adapter::Integrated(index(n)?)),
-            ["wgpu", n] => (BackendKind::Wgpu, Adapter::Discrete(index(n)?)),
-            _ => {
-                return Err(format!(
-                    "unknown device `{text}`: expected flex, ndarray, wgpu, wgpu:N, wgpu:integrated:N or wgpu:cpu"
-                ));
-            }
+        let unknown = || {
+            format!(
+                "unknown device `{text}`: expected flex, ndarray, wgpu, wgpu:N, wgpu:integrated:N or wgpu:cpu"
+            )
+        };
+        let parts: Vec<&str> = text.split(':').collect();
+        let backend = [BackendKind::Flex, BackendKind::Ndarray, BackendKind::Wgpu]
+            .into_iter()
+            .find(|b| b.name() == parts[0])
+            .ok_or_else(unknown)?;
+        let adapter = match (backend, &parts[1..]) {
+            (_, []) => Adapter::Default,
+            (BackendKind::Wgpu, ["cpu"]) => Adapter::Cpu,
+            (BackendKind::Wgpu, ["integrated", n]) => Adapter::Integrated(index(n)?),
+            (BackendKind::Wgpu, [n]) => Adapter::Discrete(index(n)?),
+            _ => return Err(unknown()),
         };
         Ok(Self { backend, adapter })
     }

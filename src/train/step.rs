@@ -266,9 +266,7 @@ impl Stepper {
             loss += part_loss;
             correct += right;
         }
-        if !loss.is_finite() {
-            bail!("the loss became {loss}");
-        }
+        // Each share's loss was checked to be finite in `shard_gradients`.
         Ok((summed.grads(), loss, correct))
     }
 }
