@@ -3,6 +3,7 @@
 pub mod checkpoint;
 pub mod fusion;
 pub mod gru;
+pub mod host;
 pub mod import;
 pub mod projection;
 pub mod resnet;

@@ -8,6 +8,8 @@ use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use super::host;
+
 /// Channels of the nine levels, shallow to deep: conv1 then layer1.0 … layer4.1.
 pub const LEVEL_CHANNELS: [usize; 9] = [64, 64, 64, 128, 128, 256, 256, 512, 512];
 /// Downsampling factor of each level relative to the input.
@@ -61,11 +63,11 @@ impl BasicBlock {
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some(d) => d.bn.forward(d.conv.forward(x.clone())),
+            Some(d) => host::batch_norm(&d.bn, host::conv2d(&d.conv, x.clone())),
             None => x.clone(),
         };
-        let out = relu(self.bn1.forward(self.conv1.forward(x)));
-        let out = self.bn2.forward(self.conv2.forward(out));
+        let out = relu(host::batch_norm(&self.bn1, host::conv2d(&self.conv1, x)));
+        let out = host::batch_norm(&self.bn2, host::conv2d(&self.conv2, out));
         relu(out + identity)
     }
 }
@@ -114,7 +116,7 @@ impl ResNet18 {
 
     /// The nine levels: the ReLU after bn1 (before maxpool), then each BasicBlock's output.
     pub fn levels(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
-        let stem = relu(self.bn1.forward(self.conv1.forward(x)));
+        let stem = relu(host::batch_norm(&self.bn1, host::conv2d(&self.conv1, x)));
         let mut levels = Vec::with_capacity(9);
         let mut x = self.maxpool.forward(stem.clone());
         levels.push(stem);
@@ -127,7 +129,7 @@ impl ResNet18 {
 
     /// The last level, global-average pooled: `[B, 512]`, torchvision's input to `fc`.
     pub fn pooled(&self, x: Tensor<4>) -> Tensor<2> {
-        let stem = relu(self.bn1.forward(self.conv1.forward(x)));
+        let stem = relu(host::batch_norm(&self.bn1, host::conv2d(&self.conv1, x)));
         let last = self
             .blocks()
             .fold(self.maxpool.forward(stem), |x, block| block.forward(x));

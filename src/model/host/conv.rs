@@ -1,0 +1,629 @@
+//! 2-D convolution on host memory (NCHW, f32, one group, no dilation) as im2col and one matrix
+//! product per chunk of output positions, with its two gradients built the same way.
+//!
+//! flex runs one matrix product per image and tile, so the deep stages (7×7 and 14×14 maps)
+//! repack their whole weight matrix for every image, and it computes the weight gradient as a
+//! convolution whose kernel is the output gradient, which leaves the matrix products a few
+//! columns wide. Here a chunk gathers the columns (image, output position) of several images
+//! when the maps are small, or a band of output rows of one image when they are large, so
+//! every product is wide; the weight gradient is one product over all chunks.
+
+use std::ops::Range;
+
+use rayon::prelude::*;
+
+/// The shape of one convolution: input `[batch, channels, height, width]`, weight
+/// `[out_channels, channels, kernel[0], kernel[1]]`, symmetric zero padding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Geometry {
+    pub batch: usize,
+    pub channels: usize,
+    pub height: usize,
+    pub width: usize,
+    pub out_channels: usize,
+    pub kernel: [usize; 2],
+    pub stride: [usize; 2],
+    pub padding: [usize; 2],
+}
+
+impl Geometry {
+    pub fn out_height(&self) -> usize {
+        (self.height + 2 * self.padding[0] - self.kernel[0]) / self.stride[0] + 1
+    }
+
+    pub fn out_width(&self) -> usize {
+        (self.width + 2 * self.padding[1] - self.kernel[1]) / self.stride[1] + 1
+    }
+
+    fn positions(&self) -> usize {
+        self.out_height() * self.out_width()
+    }
+
+    /// Rows of the im2col matrix: one per (input channel, kernel row, kernel column).
+    fn patch_len(&self) -> usize {
+        self.channels * self.kernel[0] * self.kernel[1]
+    }
+
+    fn input_len(&self) -> usize {
+        self.channels * self.height * self.width
+    }
+
+    pub fn output_shape(&self) -> [usize; 4] {
+        [
+            self.batch,
+            self.out_channels,
+            self.out_height(),
+            self.out_width(),
+        ]
+    }
+}
+
+/// Output columns handled by one matrix product: `images` whole images from `image`, or the
+/// output rows `rows` of the single image `image`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Chunk {
+    image: usize,
+    images: usize,
+    rows: Range<usize>,
+}
+
+impl Chunk {
+    fn columns(&self, out_width: usize) -> usize {
+        self.images * self.rows.len() * out_width
+    }
+}
+
+/// How the output columns are cut: units of whole images (what the input gradient may write
+/// without overlapping another unit), each a list of chunks.
+#[derive(Debug, Clone)]
+struct Plan {
+    images_per_unit: usize,
+    units: Vec<Vec<Chunk>>,
+}
+
+/// Columns a chunk aims at: about 4 MB of im2col matrix, at least 512 columns so the weight's
+/// packing is spread over many of them.
+fn target_columns(g: &Geometry) -> usize {
+    ((1 << 20) / g.patch_len().max(1)).clamp(512, 8192)
+}
+
+fn plan(g: &Geometry, target: usize, threads: usize) -> Plan {
+    let (out_h, out_w) = (g.out_height(), g.out_width());
+    let positions = out_h * out_w;
+    if positions <= target && g.batch >= threads.max(2) {
+        // Several whole images per chunk, in a multiple of the thread count of chunks.
+        let wanted = (g.batch * positions).div_ceil(target).max(threads);
+        let chunks = wanted.div_ceil(threads) * threads;
+        let per = g.batch.div_ceil(chunks.min(g.batch));
+        let units = (0..g.batch)
+            .step_by(per)
+            .map(|image| {
+                vec![Chunk {
+                    image,
+                    images: per.min(g.batch - image),
+                    rows: 0..out_h,
+                }]
+            })
+            .collect();
+        return Plan {
+            images_per_unit: per,
+            units,
+        };
+    }
+    // Bands of rows of one image; small batches cut finer so every thread has work.
+    let mut rows = (target / out_w).clamp(1, out_h);
+    if g.batch < threads {
+        let bands = threads.div_ceil(g.batch);
+        rows = rows.min(out_h.div_ceil(bands)).max(1);
+    }
+    let units = (0..g.batch)
+        .map(|image| {
+            (0..out_h)
+                .step_by(rows)
+                .map(|r| Chunk {
+                    image,
+                    images: 1,
+                    rows: r..(r + rows).min(out_h),
+                })
+                .collect()
+        })
+        .collect();
+    Plan {
+        images_per_unit: 1,
+        units,
+    }
+}
+
+/// The output columns `[lo, hi)` of a row whose input column is `ow * stride + offset - pad`
+/// that land inside the input (`0 ≤ iw < width`).
+fn valid_range(out: usize, stride: usize, offset: usize, pad: usize, width: usize) -> Range<usize> {
+    // iw = ow * stride + offset - pad ≥ 0  ⇔  ow ≥ ceil((pad - offset) / stride)
+    let lo = if pad > offset {
+        (pad - offset).div_ceil(stride)
+    } else {
+        0
+    };
+    // iw < width  ⇔  ow * stride < width + pad - offset
+    let hi = if width + pad > offset {
+        (width + pad - offset).div_ceil(stride)
+    } else {
+        0
+    };
+    lo.min(out)..hi.min(out).max(lo.min(out))
+}
+
+/// For each row of the im2col matrix and each (image, output row) of `chunk`, the input row it
+/// reads (`None` in the padding) and where its `out_w` columns start in the chunk's row.
+/// `visit(matrix_row, input_row_start, valid, column_start)`.
+fn for_each_segment(
+    g: &Geometry,
+    chunk: &Chunk,
+    mut visit: impl FnMut(usize, Option<usize>, usize, usize),
+) {
+    let (kh, kw) = (g.kernel[0], g.kernel[1]);
+    let out_w = g.out_width();
+    for c in 0..g.channels {
+        for i in 0..kh {
+            for j in 0..kw {
+                let row = (c * kh + i) * kw + j;
+                let mut col = 0;
+                for image in chunk.image..chunk.image + chunk.images {
+                    let plane = (image * g.channels + c) * g.height * g.width;
+                    for oh in chunk.rows.clone() {
+                        let ih = (oh * g.stride[0] + i).checked_sub(g.padding[0]);
+                        let input = ih
+                            .filter(|&ih| ih < g.height)
+                            .map(|ih| plane + ih * g.width);
+                        visit(row, input, j, col);
+                        col += out_w;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Fills `col` (`[patch_len, columns]`, row-major) with the chunk's patches of `x`.
+fn im2col(x: &[f32], g: &Geometry, chunk: &Chunk, col: &mut [f32]) {
+    let out_w = g.out_width();
+    let columns = chunk.columns(out_w);
+    let (sw, pw) = (g.stride[1], g.padding[1]);
+    for_each_segment(g, chunk, |row, input, j, start| {
+        let dst = &mut col[row * columns + start..][..out_w];
+        let Some(input) = input else {
+            dst.fill(0.0);
+            return;
+        };
+        let src = &x[input..input + g.width];
+        let valid = valid_range(out_w, sw, j, pw, g.width);
+        if valid.is_empty() {
+            dst.fill(0.0);
+            return;
+        }
+        dst[..valid.start].fill(0.0);
+        dst[valid.end..].fill(0.0);
+        let first = valid.start * sw + j - pw;
+        if sw == 1 {
+            dst[valid.clone()].copy_from_slice(&src[first..first + valid.len()]);
+        } else {
+            for (d, s) in dst[valid].iter_mut().zip(src[first..].iter().step_by(sw)) {
+                *d = *s;
+            }
+        }
+    });
+}
+
+/// Adds the chunk's columns of `col` back onto the input positions they were read from;
+/// `dx` holds the images from `first_image` on.
+fn col2im_add(col: &[f32], g: &Geometry, chunk: &Chunk, first_image: usize, dx: &mut [f32]) {
+    let out_w = g.out_width();
+    let columns = chunk.columns(out_w);
+    let (sw, pw) = (g.stride[1], g.padding[1]);
+    let base = first_image * g.input_len();
+    for_each_segment(g, chunk, |row, input, j, start| {
+        let Some(input) = input else { return };
+        let src = &col[row * columns + start..][..out_w];
+        let dst = &mut dx[input - base..input - base + g.width];
+        let valid = valid_range(out_w, sw, j, pw, g.width);
+        if valid.is_empty() {
+            return;
+        }
+        let first = valid.start * sw + j - pw;
+        if sw == 1 {
+            for (d, s) in dst[first..first + valid.len()].iter_mut().zip(&src[valid]) {
+                *d += *s;
+            }
+        } else {
+            for (d, s) in dst[first..].iter_mut().step_by(sw).zip(&src[valid]) {
+                *d += *s;
+            }
+        }
+    });
+}
+
+/// A `[rows, columns]` matrix in memory, by its row stride (columns are contiguous).
+#[derive(Clone, Copy)]
+struct Matrix {
+    ptr: *const f32,
+    row_stride: usize,
+}
+
+/// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]` on one thread; strides in elements.
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: *const f32,
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: *const f32,
+    (rhs_rs, rhs_cs): (usize, usize),
+) {
+    // SAFETY: every caller passes pointers into live buffers sized for these shapes and strides.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs,
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs,
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// A raw pointer that may cross threads: each chunk writes its own disjoint part.
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    /// The pointer `offset` elements on (a method, so closures capture the whole `Shared`).
+    fn at(self, offset: usize) -> *mut f32 {
+        // SAFETY: callers stay inside the buffer the pointer came from.
+        unsafe { self.0.add(offset) }
+    }
+}
+
+/// The chunk's columns of a `[batch, out_channels, positions]` tensor as a `[out_channels,
+/// columns]` matrix: in place for one image, gathered into `scratch` for several.
+fn chunk_columns(t: &[f32], g: &Geometry, chunk: &Chunk, scratch: &mut Vec<f32>) -> Matrix {
+    let positions = g.positions();
+    if chunk.images == 1 {
+        let start = chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
+        return Matrix {
+            ptr: t[start..].as_ptr(),
+            row_stride: positions,
+        };
+    }
+    let columns = chunk.columns(g.out_width());
+    scratch.clear();
+    scratch.resize(g.out_channels * columns, 0.0);
+    for (i, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
+        for o in 0..g.out_channels {
+            let src = &t[(image * g.out_channels + o) * positions..][..positions];
+            scratch[o * columns + i * positions..][..positions].copy_from_slice(src);
+        }
+    }
+    Matrix {
+        ptr: scratch.as_ptr(),
+        row_stride: columns,
+    }
+}
+
+fn all_chunks(plan: &Plan) -> Vec<&Chunk> {
+    plan.units.iter().flatten().collect()
+}
+
+fn check_weight(g: &Geometry, w: &[f32]) {
+    assert_eq!(w.len(), g.out_channels * g.patch_len(), "conv weight size");
+}
+
+fn check_input(g: &Geometry, x: &[f32]) {
+    assert_eq!(x.len(), g.batch * g.input_len(), "conv input size");
+}
+
+fn check_output(g: &Geometry, y: &[f32]) {
+    assert_eq!(
+        y.len(),
+        g.batch * g.out_channels * g.positions(),
+        "conv output-gradient size"
+    );
+}
+
+/// `y = conv(x, w)`: `[batch, out_channels, out_h, out_w]`.
+pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    forward_with(x, w, g, target_columns(g))
+}
+
+fn forward_with(x: &[f32], w: &[f32], g: &Geometry, target: usize) -> Vec<f32> {
+    check_input(g, x);
+    check_weight(g, w);
+    let positions = g.positions();
+    let k = g.patch_len();
+    let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
+    let out = Shared(y.as_mut_ptr());
+    let plan = plan(g, target, rayon::current_num_threads());
+    all_chunks(&plan).into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(col, scratch): &mut (Vec<f32>, Vec<f32>), chunk| {
+            let columns = chunk.columns(g.out_width());
+            col.resize(k * columns, 0.0);
+            im2col(x, g, chunk, col);
+            let shape = (g.out_channels, columns, k);
+            if chunk.images == 1 {
+                let start =
+                    chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
+                // This chunk's columns of `y` belong to it alone.
+                matmul(
+                    shape,
+                    out.at(start),
+                    positions,
+                    false,
+                    w.as_ptr(),
+                    (k, 1),
+                    col.as_ptr(),
+                    (columns, 1),
+                );
+            } else {
+                scratch.resize(g.out_channels * columns, 0.0);
+                matmul(
+                    shape,
+                    scratch.as_mut_ptr(),
+                    columns,
+                    false,
+                    w.as_ptr(),
+                    (k, 1),
+                    col.as_ptr(),
+                    (columns, 1),
+                );
+                for (i, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
+                    for o in 0..g.out_channels {
+                        let src = &scratch[o * columns + i * positions..][..positions];
+                        let start = (image * g.out_channels + o) * positions;
+                        // SAFETY: as above; `src` and the destination do not overlap.
+                        unsafe {
+                            std::ptr::copy_nonoverlapping(src.as_ptr(), out.at(start), positions)
+                        };
+                    }
+                }
+            }
+        },
+    );
+    y
+}
+
+/// The gradient of the loss with respect to `x`, from `dy` (the output's gradient).
+pub fn input_grad(dy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    input_grad_with(dy, w, g, target_columns(g))
+}
+
+fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, target: usize) -> Vec<f32> {
+    check_output(g, dy);
+    check_weight(g, w);
+    let k = g.patch_len();
+    let mut dx = vec![0.0f32; g.batch * g.input_len()];
+    let plan = plan(g, target, rayon::current_num_threads());
+    dx.par_chunks_mut(plan.images_per_unit * g.input_len())
+        .zip(&plan.units)
+        .for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(col, scratch): &mut (Vec<f32>, Vec<f32>), (dx, unit)| {
+                for chunk in unit {
+                    let columns = chunk.columns(g.out_width());
+                    let dy = chunk_columns(dy, g, chunk, scratch);
+                    col.resize(k * columns, 0.0);
+                    // col[k, columns] = wᵀ[k, out_channels] · dy[out_channels, columns]
+                    matmul(
+                        (k, columns, g.out_channels),
+                        col.as_mut_ptr(),
+                        columns,
+                        false,
+                        w.as_ptr(),
+                        (1, k),
+                        dy.ptr,
+                        (dy.row_stride, 1),
+                    );
+                    col2im_add(col, g, chunk, unit[0].image, dx);
+                }
+            },
+        );
+    dx
+}
+
+/// The gradient of the loss with respect to `w`: `[out_channels, channels, kh, kw]`.
+pub fn weight_grad(x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
+    weight_grad_with(x, dy, g, target_columns(g))
+}
+
+fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, target: usize) -> Vec<f32> {
+    check_input(g, x);
+    check_output(g, dy);
+    let k = g.patch_len();
+    let threads = rayon::current_num_threads();
+    let plan = plan(g, target, threads);
+    let chunks = all_chunks(&plan);
+    // One partial sum per thread over consecutive chunks, added in a fixed order: the result
+    // does not depend on scheduling.
+    let per_group = chunks.len().div_ceil(threads).max(1);
+    let partials: Vec<Vec<f32>> = chunks
+        .par_chunks(per_group)
+        .map(|group| {
+            let mut dw = vec![0.0f32; g.out_channels * k];
+            let (mut col, mut scratch) = (Vec::new(), Vec::new());
+            for chunk in group {
+                let columns = chunk.columns(g.out_width());
+                col.resize(k * columns, 0.0);
+                im2col(x, g, chunk, &mut col);
+                let dy = chunk_columns(dy, g, chunk, &mut scratch);
+                // dw[out_channels, k] += dy[out_channels, columns] · colᵀ[columns, k]
+                matmul(
+                    (g.out_channels, k, columns),
+                    dw.as_mut_ptr(),
+                    k,
+                    true,
+                    dy.ptr,
+                    (dy.row_stride, 1),
+                    col.as_ptr(),
+                    (1, columns),
+                );
+            }
+            dw
+        })
+        .collect();
+    let mut partials = partials.into_iter();
+    let mut dw = partials
+        .next()
+        .unwrap_or_else(|| vec![0.0; g.out_channels * k]);
+    for p in partials {
+        dw.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
+    }
+    dw
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The definitions, one term at a time: `y`, and the gradients of `⟨y, dy⟩`.
+    fn reference(x: &[f32], w: &[f32], dy: &[f32], g: &Geometry) -> [Vec<f32>; 3] {
+        let (oh, ow) = (g.out_height(), g.out_width());
+        let mut y = vec![0.0f64; dy.len()];
+        let mut dx = vec![0.0f64; x.len()];
+        let mut dw = vec![0.0f64; w.len()];
+        for b in 0..g.batch {
+            for o in 0..g.out_channels {
+                for (r, s) in (0..oh).flat_map(|r| (0..ow).map(move |s| (r, s))) {
+                    let out = ((b * g.out_channels + o) * oh + r) * ow + s;
+                    for c in 0..g.channels {
+                        for (i, j) in
+                            (0..g.kernel[0]).flat_map(|i| (0..g.kernel[1]).map(move |j| (i, j)))
+                        {
+                            let ih = (r * g.stride[0] + i).checked_sub(g.padding[0]);
+                            let iw = (s * g.stride[1] + j).checked_sub(g.padding[1]);
+                            let (Some(ih), Some(iw)) = (ih, iw) else {
+                                continue;
+                            };
+                            if ih >= g.height || iw >= g.width {
+                                continue;
+                            }
+                            let xi = ((b * g.channels + c) * g.height + ih) * g.width + iw;
+                            let wi = ((o * g.channels + c) * g.kernel[0] + i) * g.kernel[1] + j;
+                            y[out] += (x[xi] * w[wi]) as f64;
+                            dx[xi] += (dy[out] * w[wi]) as f64;
+                            dw[wi] += (dy[out] * x[xi]) as f64;
+                        }
+                    }
+                }
+            }
+        }
+        [y, dx, dw].map(|v| v.into_iter().map(|e| e as f32).collect())
+    }
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n)
+            .map(|i| {
+                let v = (i as u32)
+                    .wrapping_mul(2654435761)
+                    .wrapping_add(seed.wrapping_mul(40503));
+                ((v >> 8) % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn close(a: &[f32], b: &[f32], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}: length");
+        let scale = b.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1.0);
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= 1e-4 * scale, "{what}[{i}]: {x} vs {y}");
+        }
+    }
+
+    fn geometries() -> Vec<Geometry> {
+        let g = |batch, channels, hw: [usize; 2], out, k: usize, s: usize, p: usize| Geometry {
+            batch,
+            channels,
+            height: hw[0],
+            width: hw[1],
+            out_channels: out,
+            kernel: [k, k],
+            stride: [s, s],
+            padding: [p, p],
+        };
+        vec![
+            g(3, 3, [13, 11], 5, 7, 2, 3),
+            g(4, 6, [9, 9], 7, 3, 1, 1),
+            g(2, 5, [10, 7], 4, 3, 2, 1),
+            g(5, 8, [6, 6], 3, 1, 2, 0),
+            g(1, 4, [12, 12], 6, 3, 1, 1),
+            g(2, 3, [4, 5], 2, 3, 1, 0),
+        ]
+    }
+
+    /// Each target size takes a different path: whole images per chunk, bands of rows,
+    /// one row per chunk.
+    const TARGETS: [usize; 4] = [1, 7, 40, 10_000];
+
+    #[test]
+    fn forward_and_gradients_match_the_definitions() {
+        for g in geometries() {
+            let x = values(g.batch * g.input_len(), 1);
+            let w = values(g.out_channels * g.patch_len(), 2);
+            let dy = values(g.batch * g.out_channels * g.positions(), 3);
+            let [y, dx, dw] = reference(&x, &w, &dy, &g);
+            for target in TARGETS {
+                let what = format!("{g:?}, {target} columns");
+                close(&forward_with(&x, &w, &g, target), &y, &format!("y {what}"));
+                close(
+                    &input_grad_with(&dy, &w, &g, target),
+                    &dx,
+                    &format!("dx {what}"),
+                );
+                close(
+                    &weight_grad_with(&x, &dy, &g, target),
+                    &dw,
+                    &format!("dw {what}"),
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn plans_cover_every_output_once() {
+        for g in geometries() {
+            for threads in [1, 2, 3, 8] {
+                for target in TARGETS {
+                    let plan = plan(&g, target, threads);
+                    let mut seen = vec![0u8; g.batch * g.out_height()];
+                    for (u, unit) in plan.units.iter().enumerate() {
+                        for chunk in unit {
+                            assert!(chunk.image >= u * plan.images_per_unit);
+                            assert!(chunk.image + chunk.images <= (u + 1) * plan.images_per_unit);
+                            for image in chunk.image..chunk.image + chunk.images {
+                                for r in chunk.rows.clone() {
+                                    seen[image * g.out_height() + r] += 1;
+                                }
+                            }
+                        }
+                    }
+                    assert!(seen.iter().all(|&s| s == 1), "{g:?} {threads} {target}");
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,585 @@
+//! The ResNet streams' convolutions and batch norms as a burn backend extension: on flex they
+//! run this crate's host kernels ([`conv`]: im2col and wide matrix products, [`norm`]: one or
+//! two passes per step), forward and backward; every other backend computes them with its own
+//! operations. The layers stay burn's [`Conv2d`] and [`BatchNorm`], so weights, import and
+//! checkpoints do not change.
+// ndarray is deprecated upstream but our users ask for it.
+#![allow(deprecated)]
+
+pub mod conv;
+pub mod norm;
+
+use burn::backend::autodiff::NodeId;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::ops::{ConvOptions, ModuleOps};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{
+    Autodiff, AutodiffBackend, Backend, Cube, Dispatch, Flex, NdArray, TensorMetadata,
+    backend_extension,
+};
+use burn::module::RunningState;
+use burn::nn::conv::Conv2d;
+use burn::nn::{BatchNorm, PaddingConfig2d};
+use burn::tensor::{DType, Tensor, TensorData};
+
+use conv::Geometry;
+
+#[backend_extension(Flex, NdArray, Cube, Autodiff)]
+pub trait HostOps: Backend {
+    /// `conv2d(x, weight)` with no bias.
+    fn conv2d_unbiased(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self> {
+        Self::conv2d(x, weight, None, options)
+    }
+
+    /// The gradient with respect to `x`, given the output's gradient `dy`.
+    fn conv2d_unbiased_x_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self> {
+        Self::conv2d_x_backward(x, weight, dy, options)
+    }
+
+    /// The gradient with respect to `weight`.
+    fn conv2d_unbiased_weight_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self> {
+        Self::conv2d_weight_backward(x, weight, dy, options)
+    }
+
+    /// Batch norm with given statistics (evaluation mode, or a frozen layer).
+    fn batch_norm_given(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> FloatTensor<Self> {
+        Self::batch_norm(x, gamma, beta, mean, variance, epsilon)
+    }
+
+    /// Batch norm with the batch's own statistics: the output, the mean and the biased
+    /// variance.
+    fn batch_norm_batch(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let r = Self::batch_norm_train(x, gamma, beta, epsilon);
+        (r.output, r.mean, r.variance)
+    }
+
+    /// The gradients of [`HostOps::batch_norm_batch`] for `x`, `gamma` and `beta`.
+    fn batch_norm_batch_grads(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
+        dy: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let r = Self::batch_norm_train_backward(x, gamma, mean, variance, epsilon, dy);
+        (r.x_grad, r.gamma_grad, r.beta_grad)
+    }
+}
+
+impl HostOps for NdArray {}
+impl HostOps for Cube {}
+
+/// The host kernels' geometry, where they apply: f32, one group, no dilation, the same
+/// padding on both sides.
+fn host_geometry(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    options: &ConvOptions<2>,
+) -> Option<Geometry> {
+    let supported = x.dtype() == DType::F32
+        && weight.dtype() == DType::F32
+        && options.groups == 1
+        && options.dilation == [1, 1]
+        && !options.is_asymmetric();
+    if !supported {
+        return None;
+    }
+    let [batch, channels, height, width] = x.shape().dims();
+    let [out_channels, in_channels, kh, kw] = weight.shape().dims();
+    let padding = options.padding_begin();
+    let fits =
+        in_channels == channels && height + 2 * padding[0] >= kh && width + 2 * padding[1] >= kw;
+    fits.then_some(Geometry {
+        batch,
+        channels,
+        height,
+        width,
+        out_channels,
+        kernel: [kh, kw],
+        stride: options.stride,
+        padding,
+    })
+}
+
+/// A flex tensor's f32 elements in row-major order (copied only where it is not contiguous).
+fn contiguous(t: FlexTensor) -> FlexTensor {
+    t.to_contiguous()
+}
+
+fn slice(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>().expect("a contiguous f32 tensor")
+}
+
+fn flex_tensor<const D: usize>(values: Vec<f32>, shape: [usize; D]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+/// `[batch, channels, …]` as the norm kernels see it, where they apply (f32 throughout).
+fn norm_layout(x: &FlexTensor, params: &[&FlexTensor]) -> Option<norm::Layout> {
+    let shape = x.shape();
+    let f32s = x.dtype() == DType::F32 && params.iter().all(|p| p.dtype() == DType::F32);
+    (f32s && shape.num_dims() >= 2).then(|| norm::Layout {
+        batch: shape[0],
+        channels: shape[1],
+        spatial: shape.num_elements() / (shape[0] * shape[1]).max(1),
+    })
+}
+
+impl HostOps for Flex {
+    fn conv2d_unbiased(x: FlexTensor, weight: FlexTensor, options: ConvOptions<2>) -> FlexTensor {
+        let Some(g) = host_geometry(&x, &weight, &options) else {
+            return Self::conv2d(x, weight, None, options);
+        };
+        let (x, weight) = (contiguous(x), contiguous(weight));
+        flex_tensor(
+            conv::forward(slice(&x), slice(&weight), &g),
+            g.output_shape(),
+        )
+    }
+
+    fn conv2d_unbiased_x_grad(
+        x: FlexTensor,
+        weight: FlexTensor,
+        dy: FlexTensor,
+        options: ConvOptions<2>,
+    ) -> FlexTensor {
+        let Some(g) = host_geometry(&x, &weight, &options) else {
+            return Self::conv2d_x_backward(x, weight, dy, options);
+        };
+        let (weight, dy) = (contiguous(weight), contiguous(dy));
+        let dx = conv::input_grad(slice(&dy), slice(&weight), &g);
+        flex_tensor(dx, [g.batch, g.channels, g.height, g.width])
+    }
+
+    fn conv2d_unbiased_weight_grad(
+        x: FlexTensor,
+        weight: FlexTensor,
+        dy: FlexTensor,
+        options: ConvOptions<2>,
+    ) -> FlexTensor {
+        let Some(g) = host_geometry(&x, &weight, &options) else {
+            return Self::conv2d_weight_backward(x, weight, dy, options);
+        };
+        let (x, dy) = (contiguous(x), contiguous(dy));
+        let dw = conv::weight_grad(slice(&x), slice(&dy), &g);
+        flex_tensor(dw, [g.out_channels, g.channels, g.kernel[0], g.kernel[1]])
+    }
+
+    fn batch_norm_given(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        mean: FlexTensor,
+        variance: FlexTensor,
+        epsilon: f64,
+    ) -> FlexTensor {
+        let Some(l) = norm_layout(&x, &[&gamma, &beta, &mean, &variance]) else {
+            return Self::batch_norm(x, gamma, beta, mean, variance, epsilon);
+        };
+        let shape = x.shape();
+        let [x, gamma, beta, mean, variance] = [x, gamma, beta, mean, variance].map(contiguous);
+        let (scale, shift) = norm::affine(
+            slice(&gamma),
+            slice(&beta),
+            slice(&mean),
+            slice(&variance),
+            epsilon,
+        );
+        let y = norm::apply(slice(&x), &l, &scale, &shift);
+        FlexTensor::from_data(TensorData::new(y, shape))
+    }
+
+    fn batch_norm_batch(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        epsilon: f64,
+    ) -> (FlexTensor, FlexTensor, FlexTensor) {
+        let Some(l) = norm_layout(&x, &[&gamma, &beta]) else {
+            let r = Self::batch_norm_train(x, gamma, beta, epsilon);
+            return (r.output, r.mean, r.variance);
+        };
+        let shape = x.shape();
+        let [x, gamma, beta] = [x, gamma, beta].map(contiguous);
+        let (mean, variance) = norm::statistics(slice(&x), &l);
+        let (scale, shift) = norm::affine(slice(&gamma), slice(&beta), &mean, &variance, epsilon);
+        let y = norm::apply(slice(&x), &l, &scale, &shift);
+        (
+            FlexTensor::from_data(TensorData::new(y, shape)),
+            flex_tensor(mean, [l.channels]),
+            flex_tensor(variance, [l.channels]),
+        )
+    }
+
+    fn batch_norm_batch_grads(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        mean: FlexTensor,
+        variance: FlexTensor,
+        epsilon: f64,
+        dy: FlexTensor,
+    ) -> (FlexTensor, FlexTensor, FlexTensor) {
+        let Some(l) = norm_layout(&x, &[&gamma, &mean, &variance, &dy]) else {
+            let r = Self::batch_norm_train_backward(x, gamma, mean, variance, epsilon, dy);
+            return (r.x_grad, r.gamma_grad, r.beta_grad);
+        };
+        let shape = x.shape();
+        let [x, gamma, mean, variance, dy] = [x, gamma, mean, variance, dy].map(contiguous);
+        let (dx, dgamma, dbeta) = norm::train_backward(
+            slice(&x),
+            slice(&dy),
+            &l,
+            slice(&gamma),
+            slice(&mean),
+            slice(&variance),
+            epsilon,
+        );
+        (
+            FlexTensor::from_data(TensorData::new(dx, shape)),
+            flex_tensor(dgamma, [l.channels]),
+            flex_tensor(dbeta, [l.channels]),
+        )
+    }
+}
+
+/// The backward step of [`HostOps::conv2d_unbiased`] on an autodiff device.
+#[derive(Debug)]
+struct UnbiasedConvBackward;
+
+impl<B: HostOps> Backward<B, 2> for UnbiasedConvBackward {
+    type State = (NodeId, NodeId, ConvOptions<2>);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_weight] = ops.parents;
+        let dy = grads.consume::<B>(&ops.node);
+        let (x_state, weight_state, options) = ops.state;
+        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
+        let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
+        if let Some(node) = node_x {
+            let dx =
+                B::conv2d_unbiased_x_grad(x.clone(), weight.clone(), dy.clone(), options.clone());
+            grads.register::<B>(node.id, dx);
+        }
+        if let Some(node) = node_weight {
+            grads.register::<B>(
+                node.id,
+                B::conv2d_unbiased_weight_grad(x, weight, dy, options),
+            );
+        }
+    }
+}
+
+/// The backward step of [`HostOps::batch_norm_batch`]: the batch statistics come along as the
+/// forward computed them.
+#[derive(Debug)]
+struct BatchNormBackward;
+
+impl<B: HostOps> Backward<B, 3> for BatchNormBackward {
+    type State = (NodeId, NodeId, FloatTensor<B>, FloatTensor<B>, f64);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 3>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_gamma, node_beta] = ops.parents;
+        let dy = grads.consume::<B>(&ops.node);
+        let (x_state, gamma_state, mean, variance, epsilon) = ops.state;
+        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
+        let gamma = checkpointer.retrieve_node_output::<FloatTensor<B>>(gamma_state);
+        let (dx, dgamma, dbeta) = B::batch_norm_batch_grads(x, gamma, mean, variance, epsilon, dy);
+        for (node, grad) in [(node_x, dx), (node_gamma, dgamma), (node_beta, dbeta)] {
+            if let Some(node) = node {
+                grads.register::<B>(node.id, grad);
+            }
+        }
+    }
+}
+
+impl<B: HostOps, C: CheckpointStrategy> HostOps for Autodiff<B, C> {
+    fn conv2d_unbiased(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self> {
+        let prep = UnbiasedConvBackward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful();
+        match prep {
+            OpsKind::Tracked(mut prep) => {
+                let state = (
+                    prep.checkpoint(&x),
+                    prep.checkpoint(&weight),
+                    options.clone(),
+                );
+                let y = B::conv2d_unbiased(x.into_primitive(), weight.into_primitive(), options);
+                prep.finish(state, y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::conv2d_unbiased(
+                x.into_primitive(),
+                weight.into_primitive(),
+                options,
+            )),
+        }
+    }
+
+    fn batch_norm_given(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> FloatTensor<Self> {
+        // Where a gradient must flow, burn's composite form records it.
+        if [&x, &gamma, &beta].iter().any(|t| t.is_tracked()) {
+            return Self::batch_norm(x, gamma, beta, mean, variance, epsilon);
+        }
+        let [x, gamma, beta, mean, variance] =
+            [x, gamma, beta, mean, variance].map(|t| t.into_primitive());
+        Self::from_inner(B::batch_norm_given(x, gamma, beta, mean, variance, epsilon))
+    }
+
+    fn batch_norm_batch(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let prep = BatchNormBackward
+            .prepare::<C>([x.node(), gamma.node(), beta.node()])
+            .compute_bound()
+            .stateful();
+        match prep {
+            OpsKind::Tracked(mut prep) => {
+                let (x_state, gamma_state) = (prep.checkpoint(&x), prep.checkpoint(&gamma));
+                let (y, mean, variance) = B::batch_norm_batch(
+                    x.into_primitive(),
+                    gamma.into_primitive(),
+                    beta.into_primitive(),
+                    epsilon,
+                );
+                let state = (
+                    x_state,
+                    gamma_state,
+                    mean.clone(),
+                    variance.clone(),
+                    epsilon,
+                );
+                let y = prep.finish(state, y);
+                (y, Self::from_inner(mean), Self::from_inner(variance))
+            }
+            OpsKind::UnTracked(prep) => {
+                let (y, mean, variance) = B::batch_norm_batch(
+                    x.into_primitive(),
+                    gamma.into_primitive(),
+                    beta.into_primitive(),
+                    epsilon,
+                );
+                (
+                    prep.finish(y),
+                    Self::from_inner(mean),
+                    Self::from_inner(variance),
+                )
+            }
+        }
+    }
+}
+
+/// `conv.forward(x)`, through [`HostOps`] where the layer has no bias and explicit padding
+/// (all of ResNet's).
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let padding = match conv.padding {
+        PaddingConfig2d::Valid => [(0, 0), (0, 0)],
+        PaddingConfig2d::Explicit(top, left, bottom, right) => [(top, bottom), (left, right)],
+        PaddingConfig2d::Same => return conv.forward(x),
+    };
+    if conv.bias.is_some() {
+        return conv.forward(x);
+    }
+    let options = ConvOptions::new_with_padding(conv.stride, padding, conv.dilation, conv.groups);
+    let y = <Dispatch as HostOps>::conv2d_unbiased(
+        x.into_dispatch(),
+        conv.weight.val().into_dispatch(),
+        options,
+    );
+    Tensor::from_dispatch(y)
+}
+
+/// `bn.forward(x)` through [`HostOps`], with burn's semantics: batch statistics (and a
+/// running-statistics update) on an autodiff device with the layer in training, the running
+/// statistics otherwise.
+pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
+    let device = x.device();
+    let (gamma, beta) = (
+        bn.gamma.val().into_dispatch(),
+        bn.beta.val().into_dispatch(),
+    );
+    if !(device.is_autodiff() && bn.training.is_enabled()) {
+        let mean = bn.running_mean.value().to_device(&device).into_dispatch();
+        let variance = bn.running_var.value().to_device(&device).into_dispatch();
+        let y = <Dispatch as HostOps>::batch_norm_given(
+            x.into_dispatch(),
+            gamma,
+            beta,
+            mean,
+            variance,
+            bn.epsilon,
+        );
+        return Tensor::from_dispatch(y);
+    }
+    let (y, mean, variance) =
+        <Dispatch as HostOps>::batch_norm_batch(x.into_dispatch(), gamma, beta, bn.epsilon);
+    let update = |running: &RunningState<Tensor<1>>, batch: Tensor<1>| {
+        let old = running.value_sync().to_device(&device);
+        let new = old
+            .mul_scalar(1.0 - bn.momentum)
+            .add(batch.detach().mul_scalar(bn.momentum));
+        running.update(new.detach());
+    };
+    update(&bn.running_mean, Tensor::from_dispatch(mean));
+    update(&bn.running_var, Tensor::from_dispatch(variance));
+    Tensor::from_dispatch(y)
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::Module;
+    use burn::optim::GradientsParams;
+    use burn::tensor::{Device, Distribution, Tensor};
+
+    use crate::model::resnet::ResNet18;
+
+    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().convert::<f32>().try_to_vec().unwrap()
+    }
+
+    /// `|a − b| / |b|` over the whole tensor.
+    fn relative_error(a: &[f32], b: &[f32]) -> f32 {
+        let norm = |v: &mut dyn Iterator<Item = f32>| v.map(|x| x * x).sum::<f32>().sqrt();
+        let diff = norm(&mut a.iter().zip(b).map(|(a, b)| a - b));
+        diff / norm(&mut b.iter().copied()).max(f32::MIN_POSITIVE)
+    }
+
+    /// A training step's forward, backward and batch-norm statistics on flex (host kernels)
+    /// against ndarray (burn's own operations), from the same weights: every level, the input
+    /// gradient and the gradients of convolutions of each kind (7×7 stride 2, 3×3, 3×3 stride 2,
+    /// 1×1 stride 2) and of batch-norm parameters, then the same with frozen layers.
+    #[test]
+    fn flex_host_kernels_train_like_burns_operations() {
+        let flex = Device::flex().autodiff();
+        #[allow(deprecated)]
+        let ndarray = Device::ndarray().autodiff();
+        let model = ResNet18::new(&flex);
+        let x = Tensor::<4>::random([3, 3, 40, 40], Distribution::Normal(0.0, 1.0), &flex);
+        // A fixed random weighting of every level, so each one's gradient matters.
+        let levels = model.levels(x.clone());
+        let weights: Vec<Tensor<4>> = levels
+            .iter()
+            .map(|l| Tensor::random(l.dims(), Distribution::Normal(0.0, 1.0), &flex))
+            .collect();
+
+        let run = |model: &ResNet18, device: &Device| {
+            let x = x.clone().to_device(device).detach().require_grad();
+            let levels = model.levels(x.clone());
+            let loss = levels
+                .iter()
+                .zip(&weights)
+                .map(|(l, w)| (l.clone() * w.clone().to_device(device)).sum())
+                .reduce(|a, b| a + b)
+                .unwrap();
+            let grads = loss.backward();
+            let dx = x.grad(&grads).unwrap();
+            (levels, dx, GradientsParams::from_grads(grads, model))
+        };
+        let on_ndarray = model.clone().fork(&ndarray);
+        let (levels, dx, grads) = run(&model, &flex);
+        let (levels_nd, dx_nd, grads_nd) = run(&on_ndarray, &ndarray);
+
+        for (i, (a, b)) in levels.into_iter().zip(levels_nd).enumerate() {
+            let e = relative_error(&values(a), &values(b));
+            assert!(e < 1e-4, "level {i}: relative error {e}");
+        }
+        let e = relative_error(&values(dx), &values(dx_nd));
+        assert!(e < 1e-3, "input gradient: relative error {e}");
+        let downsample = model.layer2[0].downsample.as_ref().unwrap();
+        for (name, id) in [
+            ("conv1", model.conv1.weight.id),
+            ("layer1.0.conv2", model.layer1[0].conv2.weight.id),
+            ("layer2.0.conv1", model.layer2[0].conv1.weight.id),
+            ("layer2.0.downsample", downsample.conv.weight.id),
+            ("layer4.1.conv2", model.layer4[1].conv2.weight.id),
+        ] {
+            let a = values(grads.get::<4>(id).unwrap());
+            let b = values(grads_nd.get::<4>(id).unwrap());
+            let e = relative_error(&a, &b);
+            assert!(e < 1e-3, "{name}: relative error {e}");
+        }
+        for (name, id) in [
+            ("bn1.gamma", model.bn1.gamma.id),
+            ("bn1.beta", model.bn1.beta.id),
+            ("layer3.1.bn2.gamma", model.layer3[1].bn2.gamma.id),
+            ("layer2.0.downsample.bn.beta", downsample.bn.beta.id),
+        ] {
+            let a = values(grads.get::<1>(id).unwrap());
+            let b = values(grads_nd.get::<1>(id).unwrap());
+            let e = relative_error(&a, &b);
+            assert!(e < 1e-3, "{name}: relative error {e}");
+        }
+        for (a, b) in [
+            (&model.bn1.running_mean, &on_ndarray.bn1.running_mean),
+            (
+                &model.layer4[1].bn2.running_var,
+                &on_ndarray.layer4[1].bn2.running_var,
+            ),
+        ] {
+            let e = relative_error(&values(a.value()), &values(b.value()));
+            assert!(e < 1e-5, "running statistics: relative error {e}");
+        }
+
+        // Frozen: running statistics, no parameter gradients; the input still has one.
+        let frozen = model.clone().freeze();
+        let (_, dx, _) = run(&frozen, &flex);
+        let (_, dx_nd, _) = run(&frozen.fork(&ndarray), &ndarray);
+        let e = relative_error(&values(dx), &values(dx_nd));
+        assert!(e < 1e-3, "frozen input gradient: relative error {e}");
+    }
+}
