@@ -59,8 +59,8 @@ fn main() {
         });
         let xs = x.to_data().try_to_vec::<f32>().unwrap();
         let ws = w.to_data().try_to_vec::<f32>().unwrap();
-        let dy = host::forward(&xs, &ws, &g);
-        let ours = best_of(3, || drop(host::forward(&xs, &ws, &g)));
+        let dy = host::forward(&xs, &ws, &g, None);
+        let ours = best_of(3, || drop(host::forward(&xs, &ws, &g, None)));
         let dx = best_of(3, || drop(host::input_grad(&dy, &ws, &g)));
         let dw = best_of(3, || drop(host::weight_grad(&xs, &dy, &g)));
         let rate = |t: f64| flops / t / 1e9;

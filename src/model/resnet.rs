@@ -63,11 +63,11 @@ impl BasicBlock {
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some(d) => host::batch_norm(&d.bn, host::conv2d(&d.conv, x.clone())),
+            Some(d) => host::conv2d_batch_norm(&d.conv, &d.bn, x.clone(), false),
             None => x.clone(),
         };
-        let out = relu(host::batch_norm(&self.bn1, host::conv2d(&self.conv1, x)));
-        let out = host::batch_norm(&self.bn2, host::conv2d(&self.conv2, out));
+        let out = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, true);
+        let out = host::conv2d_batch_norm(&self.conv2, &self.bn2, out, false);
         relu(out + identity)
     }
 }
@@ -116,9 +116,9 @@ impl ResNet18 {
 
     /// The nine levels: the ReLU after bn1 (before maxpool), then each BasicBlock's output.
     pub fn levels(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
-        let stem = relu(host::batch_norm(&self.bn1, host::conv2d(&self.conv1, x)));
+        let stem = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, true);
         let mut levels = Vec::with_capacity(9);
-        let mut x = self.maxpool.forward(stem.clone());
+        let mut x = host::max_pool2d(&self.maxpool, stem.clone());
         levels.push(stem);
         for block in self.blocks() {
             x = block.forward(x);
@@ -129,10 +129,10 @@ impl ResNet18 {
 
     /// The last level, global-average pooled: `[B, 512]`, torchvision's input to `fc`.
     pub fn pooled(&self, x: Tensor<4>) -> Tensor<2> {
-        let stem = relu(host::batch_norm(&self.bn1, host::conv2d(&self.conv1, x)));
+        let stem = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, true);
         let last = self
             .blocks()
-            .fold(self.maxpool.forward(stem), |x, block| block.forward(x));
+            .fold(host::max_pool2d(&self.maxpool, stem), |x, block| block.forward(x));
         last.mean_dims(&[2, 3]).flatten(1, 3)
     }
 }

@@ -346,14 +346,43 @@ fn check_output(g: &Geometry, y: &[f32]) {
     );
 }
 
-/// `y = conv(x, w)`: `[batch, out_channels, out_h, out_w]`.
-pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
-    forward_with(x, w, g, target_columns(g))
+/// A per-output-channel map applied to the convolution's result while it is still in cache:
+/// `y · scale[o] + shift[o]` (an evaluation-mode batch norm), then `max(·, 0)` where `relu`.
+#[derive(Debug, Clone, Copy)]
+pub struct Epilogue<'a> {
+    pub scale: &'a [f32],
+    pub shift: &'a [f32],
+    pub relu: bool,
 }
 
-fn forward_with(x: &[f32], w: &[f32], g: &Geometry, target: usize) -> Vec<f32> {
+impl Epilogue<'_> {
+    fn apply(&self, o: usize, row: &mut [f32]) {
+        let (s, t) = (self.scale[o], self.shift[o]);
+        if self.relu {
+            row.iter_mut().for_each(|v| *v = (*v * s + t).max(0.0));
+        } else {
+            row.iter_mut().for_each(|v| *v = *v * s + t);
+        }
+    }
+}
+
+/// `y = conv(x, w)`, then `epilogue`: `[batch, out_channels, out_h, out_w]`.
+pub fn forward(x: &[f32], w: &[f32], g: &Geometry, epilogue: Option<Epilogue>) -> Vec<f32> {
+    forward_with(x, w, g, epilogue, target_columns(g))
+}
+
+fn forward_with(
+    x: &[f32],
+    w: &[f32],
+    g: &Geometry,
+    epilogue: Option<Epilogue>,
+    target: usize,
+) -> Vec<f32> {
     check_input(g, x);
     check_weight(g, w);
+    if let Some(e) = &epilogue {
+        assert!(e.scale.len() == g.out_channels && e.shift.len() == g.out_channels);
+    }
     let positions = g.positions();
     let k = g.patch_len();
     let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
@@ -380,6 +409,15 @@ fn forward_with(x: &[f32], w: &[f32], g: &Geometry, target: usize) -> Vec<f32> {
                     col.as_ptr(),
                     (columns, 1),
                 );
+                if let Some(e) = &epilogue {
+                    for o in 0..g.out_channels {
+                        // SAFETY: as above, and inside `y`.
+                        let row = unsafe {
+                            std::slice::from_raw_parts_mut(out.at(start + o * positions), columns)
+                        };
+                        e.apply(o, row);
+                    }
+                }
             } else {
                 scratch.resize(g.out_channels * columns, 0.0);
                 matmul(
@@ -392,6 +430,11 @@ fn forward_with(x: &[f32], w: &[f32], g: &Geometry, target: usize) -> Vec<f32> {
                     col.as_ptr(),
                     (columns, 1),
                 );
+                if let Some(e) = &epilogue {
+                    for (o, row) in scratch.chunks_exact_mut(columns).enumerate() {
+                        e.apply(o, row);
+                    }
+                }
                 for (i, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
                     for o in 0..g.out_channels {
                         let src = &scratch[o * columns + i * positions..][..positions];
@@ -588,7 +631,22 @@ mod tests {
             let [y, dx, dw] = reference(&x, &w, &dy, &g);
             for target in TARGETS {
                 let what = format!("{g:?}, {target} columns");
-                close(&forward_with(&x, &w, &g, target), &y, &format!("y {what}"));
+                close(&forward_with(&x, &w, &g, None, target), &y, &format!("y {what}"));
+                let (scale, shift) = (values(g.out_channels, 4), values(g.out_channels, 5));
+                for relu in [false, true] {
+                    let e = Epilogue { scale: &scale, shift: &shift, relu };
+                    let mapped: Vec<f32> = y
+                        .iter()
+                        .enumerate()
+                        .map(|(i, v)| {
+                            let o = i / g.positions() % g.out_channels;
+                            let v = v * scale[o] + shift[o];
+                            if relu { v.max(0.0) } else { v }
+                        })
+                        .collect();
+                    let got = forward_with(&x, &w, &g, Some(e), target);
+                    close(&got, &mapped, &format!("y with {e:?}, {what}"));
+                }
                 close(
                     &input_grad_with(&dy, &w, &g, target),
                     &dx,

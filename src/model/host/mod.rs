@@ -8,6 +8,7 @@
 
 pub mod conv;
 pub mod norm;
+pub mod pool;
 
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -15,16 +16,17 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
-use burn::backend::ops::{ConvOptions, ModuleOps};
+use burn::backend::ops::{ActivationOps, ConvOptions, ModuleOps};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{
     Autodiff, AutodiffBackend, Backend, Cube, Dispatch, Flex, NdArray, TensorMetadata,
-    backend_extension,
+    backend_extension, get_or_init_device_settings,
 };
 use burn::module::RunningState;
 use burn::nn::conv::Conv2d;
+use burn::nn::pool::MaxPool2d;
 use burn::nn::{BatchNorm, PaddingConfig2d};
-use burn::tensor::{DType, Tensor, TensorData};
+use burn::tensor::{DType, Device, Tensor, TensorData, activation};
 
 use conv::Geometry;
 
@@ -57,6 +59,66 @@ pub trait HostOps: Backend {
         options: ConvOptions<2>,
     ) -> FloatTensor<Self> {
         Self::conv2d_weight_backward(x, weight, dy, options)
+    }
+
+    /// `conv2d_unbiased`, then `batch_norm_given`, then ReLU where `relu`: on flex in one pass.
+    #[allow(clippy::too_many_arguments)]
+    fn conv2d_batch_norm(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<2>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
+        relu: bool,
+    ) -> FloatTensor<Self> {
+        let y = Self::conv2d_unbiased(x, weight, options);
+        let y = Self::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
+        if relu { Self::relu(y) } else { y }
+    }
+
+    /// Max pooling without dilation, in floor mode.
+    fn max_pool2d_plain(
+        x: FloatTensor<Self>,
+        kernel: [usize; 2],
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FloatTensor<Self> {
+        Self::max_pool2d(x, kernel, stride, padding, [1, 1], false)
+    }
+
+    /// The gradient of [`HostOps::max_pool2d_plain`] with respect to `x`.
+    fn max_pool2d_plain_grad(
+        x: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        kernel: [usize; 2],
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FloatTensor<Self> {
+        let int_dtype = get_or_init_device_settings::<Self>(&x.device()).int_dtype;
+        let pooled = Self::max_pool2d_with_indices(
+            x.clone(),
+            kernel,
+            stride,
+            padding,
+            [1, 1],
+            false,
+            int_dtype,
+        );
+        let (dilation, ceil) = ([1, 1], false);
+        Self::max_pool2d_with_indices_backward(
+            x,
+            kernel,
+            stride,
+            padding,
+            dilation,
+            ceil,
+            dy,
+            pooled.indices,
+        )
+        .x_grad
     }
 
     /// Batch norm with given statistics (evaluation mode, or a frozen layer).
@@ -156,6 +218,26 @@ fn norm_layout(x: &FlexTensor, params: &[&FlexTensor]) -> Option<norm::Layout> {
     })
 }
 
+/// The pooling kernels' geometry, where they apply: f32, every window overlapping the input.
+fn pool_geometry(
+    x: &FlexTensor,
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    padding: [usize; 2],
+) -> Option<pool::PoolGeometry> {
+    let [batch, channels, height, width] = x.shape().dims();
+    let fits = (0..2).all(|a| padding[a] < kernel[a] && [height, width][a] + 2 * padding[a] >= kernel[a]);
+    (x.dtype() == DType::F32 && fits).then_some(pool::PoolGeometry {
+        batch,
+        channels,
+        height,
+        width,
+        kernel,
+        stride,
+        padding,
+    })
+}
+
 impl HostOps for Flex {
     fn conv2d_unbiased(x: FlexTensor, weight: FlexTensor, options: ConvOptions<2>) -> FlexTensor {
         let Some(g) = host_geometry(&x, &weight, &options) else {
@@ -163,7 +245,7 @@ impl HostOps for Flex {
         };
         let (x, weight) = (contiguous(x), contiguous(weight));
         flex_tensor(
-            conv::forward(slice(&x), slice(&weight), &g),
+            conv::forward(slice(&x), slice(&weight), &g, None),
             g.output_shape(),
         )
     }
@@ -194,6 +276,83 @@ impl HostOps for Flex {
         let (x, dy) = (contiguous(x), contiguous(dy));
         let dw = conv::weight_grad(slice(&x), slice(&dy), &g);
         flex_tensor(dw, [g.out_channels, g.channels, g.kernel[0], g.kernel[1]])
+    }
+
+    fn conv2d_batch_norm(
+        x: FlexTensor,
+        weight: FlexTensor,
+        options: ConvOptions<2>,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        mean: FlexTensor,
+        variance: FlexTensor,
+        epsilon: f64,
+        relu: bool,
+    ) -> FlexTensor {
+        let geometry = host_geometry(&x, &weight, &options);
+        let params = [&gamma, &beta, &mean, &variance];
+        let (Some(g), true) = (geometry, params.iter().all(|p| p.dtype() == DType::F32)) else {
+            let y = Self::conv2d_unbiased(x, weight, options);
+            let y = Self::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
+            return if relu { Self::relu(y) } else { y };
+        };
+        let [x, weight, gamma, beta, mean, variance] =
+            [x, weight, gamma, beta, mean, variance].map(contiguous);
+        let (scale, shift) =
+            norm::affine(slice(&gamma), slice(&beta), slice(&mean), slice(&variance), epsilon);
+        let epilogue = conv::Epilogue { scale: &scale, shift: &shift, relu };
+        let y = conv::forward(slice(&x), slice(&weight), &g, Some(epilogue));
+        flex_tensor(y, g.output_shape())
+    }
+
+    fn max_pool2d_plain(
+        x: FlexTensor,
+        kernel: [usize; 2],
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FlexTensor {
+        let Some(g) = pool_geometry(&x, kernel, stride, padding) else {
+            return Self::max_pool2d(x, kernel, stride, padding, [1, 1], false);
+        };
+        let x = contiguous(x);
+        flex_tensor(pool::forward(slice(&x), &g), g.output_shape())
+    }
+
+    fn max_pool2d_plain_grad(
+        x: FlexTensor,
+        dy: FlexTensor,
+        kernel: [usize; 2],
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FlexTensor {
+        let g = pool_geometry(&x, kernel, stride, padding).filter(|_| dy.dtype() == DType::F32);
+        let Some(g) = g else {
+            let int_dtype = get_or_init_device_settings::<Self>(&x.device()).int_dtype;
+            let pooled = Self::max_pool2d_with_indices(
+                x.clone(),
+                kernel,
+                stride,
+                padding,
+                [1, 1],
+                false,
+                int_dtype,
+            );
+            let (dilation, ceil) = ([1, 1], false);
+            return Self::max_pool2d_with_indices_backward(
+                x,
+                kernel,
+                stride,
+                padding,
+                dilation,
+                ceil,
+                dy,
+                pooled.indices,
+            )
+            .x_grad;
+        };
+        let shape = x.shape();
+        let (x, dy) = (contiguous(x), contiguous(dy));
+        FlexTensor::from_data(TensorData::new(pool::backward(slice(&x), slice(&dy), &g), shape))
     }
 
     fn batch_norm_given(
@@ -333,7 +492,43 @@ impl<B: HostOps> Backward<B, 3> for BatchNormBackward {
     }
 }
 
+/// The backward step of [`HostOps::max_pool2d_plain`]: the winners are found again from the
+/// input.
+#[derive(Debug)]
+struct MaxPoolBackward;
+
+impl<B: HostOps> Backward<B, 1> for MaxPoolBackward {
+    type State = (NodeId, [[usize; 2]; 3]);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
+        let [node_x] = ops.parents;
+        let dy = grads.consume::<B>(&ops.node);
+        let (x_state, [kernel, stride, padding]) = ops.state;
+        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
+        if let Some(node) = node_x {
+            grads.register::<B>(node.id, B::max_pool2d_plain_grad(x, dy, kernel, stride, padding));
+        }
+    }
+}
+
 impl<B: HostOps, C: CheckpointStrategy> HostOps for Autodiff<B, C> {
+    fn max_pool2d_plain(
+        x: FloatTensor<Self>,
+        kernel: [usize; 2],
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FloatTensor<Self> {
+        match MaxPoolBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(mut prep) => {
+                let state = (prep.checkpoint(&x), [kernel, stride, padding]);
+                prep.finish(state, B::max_pool2d_plain(x.into_primitive(), kernel, stride, padding))
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::max_pool2d_plain(x.into_primitive(), kernel, stride, padding))
+            }
+        }
+    }
+
     fn conv2d_unbiased(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -359,6 +554,30 @@ impl<B: HostOps, C: CheckpointStrategy> HostOps for Autodiff<B, C> {
                 options,
             )),
         }
+    }
+
+    fn conv2d_batch_norm(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<2>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
+        relu: bool,
+    ) -> FloatTensor<Self> {
+        // Where a gradient must flow, the three steps record it one by one.
+        if [&x, &weight, &gamma, &beta].iter().any(|t| t.is_tracked()) {
+            let y = Self::conv2d_unbiased(x, weight, options);
+            let y = Self::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
+            return if relu { Self::relu(y) } else { y };
+        }
+        let [x, weight, gamma, beta, mean, variance] =
+            [x, weight, gamma, beta, mean, variance].map(|t| t.into_primitive());
+        Self::from_inner(B::conv2d_batch_norm(
+            x, weight, options, gamma, beta, mean, variance, epsilon, relu,
+        ))
     }
 
     fn batch_norm_given(
@@ -424,22 +643,77 @@ impl<B: HostOps, C: CheckpointStrategy> HostOps for Autodiff<B, C> {
     }
 }
 
-/// `conv.forward(x)`, through [`HostOps`] where the layer has no bias and explicit padding
-/// (all of ResNet's).
-pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+/// The options of a layer [`HostOps`] computes: no bias, explicit padding (all of ResNet's).
+fn host_options(conv: &Conv2d) -> Option<ConvOptions<2>> {
     let padding = match conv.padding {
         PaddingConfig2d::Valid => [(0, 0), (0, 0)],
         PaddingConfig2d::Explicit(top, left, bottom, right) => [(top, bottom), (left, right)],
-        PaddingConfig2d::Same => return conv.forward(x),
+        PaddingConfig2d::Same => return None,
     };
-    if conv.bias.is_some() {
-        return conv.forward(x);
-    }
     let options = ConvOptions::new_with_padding(conv.stride, padding, conv.dilation, conv.groups);
+    conv.bias.is_none().then_some(options)
+}
+
+/// `conv.forward(x)`, through [`HostOps`] where it applies.
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let Some(options) = host_options(conv) else {
+        return conv.forward(x);
+    };
     let y = <Dispatch as HostOps>::conv2d_unbiased(
         x.into_dispatch(),
         conv.weight.val().into_dispatch(),
         options,
+    );
+    Tensor::from_dispatch(y)
+}
+
+/// `pool.forward(x)`, through [`HostOps`] where it applies (no dilation, floor mode, explicit
+/// symmetric padding: ResNet's stem pool).
+pub fn max_pool2d(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
+    let padding = match pool.padding {
+        PaddingConfig2d::Valid => [0, 0],
+        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => {
+            [top, left]
+        }
+        _ => return pool.forward(x),
+    };
+    if pool.dilation != [1, 1] || pool.ceil_mode {
+        return pool.forward(x);
+    }
+    let y = <Dispatch as HostOps>::max_pool2d_plain(
+        x.into_dispatch(),
+        pool.kernel_size,
+        pool.stride,
+        padding,
+    );
+    Tensor::from_dispatch(y)
+}
+
+/// Whether `bn` normalises with the batch's statistics (burn's rule: an autodiff device and
+/// the layer in training) rather than its running ones.
+fn uses_batch_statistics(bn: &BatchNorm, device: &Device) -> bool {
+    device.is_autodiff() && bn.training.is_enabled()
+}
+
+/// `bn.forward(conv.forward(x))`, then ReLU where `relu`; with running statistics, one pass
+/// on flex.
+pub fn conv2d_batch_norm(conv: &Conv2d, bn: &BatchNorm, x: Tensor<4>, relu: bool) -> Tensor<4> {
+    let device = x.device();
+    let options = host_options(conv).filter(|_| !uses_batch_statistics(bn, &device));
+    let Some(options) = options else {
+        let y = batch_norm(bn, conv2d(conv, x));
+        return if relu { activation::relu(y) } else { y };
+    };
+    let y = <Dispatch as HostOps>::conv2d_batch_norm(
+        x.into_dispatch(),
+        conv.weight.val().into_dispatch(),
+        options,
+        bn.gamma.val().into_dispatch(),
+        bn.beta.val().into_dispatch(),
+        bn.running_mean.value().to_device(&device).into_dispatch(),
+        bn.running_var.value().to_device(&device).into_dispatch(),
+        bn.epsilon,
+        relu,
     );
     Tensor::from_dispatch(y)
 }
