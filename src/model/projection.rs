@@ -7,6 +7,8 @@ use burn::nn::{BatchNorm, BatchNormConfig, Initializer};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use super::host;
+
 /// Xavier (Glorot) uniform, the paper's initialisation for everything not pretrained.
 pub const XAVIER: Initializer = Initializer::XavierUniform { gain: 1.0 };
 
@@ -70,9 +72,9 @@ impl ProjectionBlock {
             .val()
             .reshape([d, c * k * k])
             .transpose();
-        let x = relu(self.spatial_bn.forward(patches.matmul(spatial)));
+        let x = relu(host::batch_norm(&self.spatial_bn, patches.matmul(spatial)));
         let point = self.point.weight.val().reshape([d, d]).transpose();
-        let x = relu(self.point_bn.forward(x.matmul(point)));
+        let x = relu(host::batch_norm(&self.point_bn, x.matmul(point)));
         x.reshape([b, oh * ow, d]).max_dim(1).reshape([b, d])
     }
 }

@@ -132,7 +132,9 @@ impl ResNet18 {
         let stem = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, true);
         let last = self
             .blocks()
-            .fold(host::max_pool2d(&self.maxpool, stem), |x, block| block.forward(x));
+            .fold(host::max_pool2d(&self.maxpool, stem), |x, block| {
+                block.forward(x)
+            });
         last.mean_dims(&[2, 3]).flatten(1, 3)
     }
 }

@@ -152,19 +152,39 @@ fn valid_range(out: usize, stride: usize, offset: usize, pad: usize, width: usiz
     lo.min(out)..hi.min(out).max(lo.min(out))
 }
 
-/// For each row of the im2col matrix and each (image, output row) of `chunk`, the input row it
-/// reads (`None` in the padding) and where its `out_w` columns start in the chunk's row.
-/// `visit(matrix_row, input_row_start, valid, column_start)`.
+/// The part of an output row that kernel column `j` reads inside the input: output columns
+/// `valid`, reading input columns `first`, `first + stride`, …
+struct Span {
+    valid: Range<usize>,
+    first: usize,
+}
+
+/// For each row of the im2col matrix and each (image, output row) of `chunk`: the matrix row,
+/// the start of the input row it reads (`None` in the padding), the span of its kernel
+/// column, and where its `out_w` columns start in the chunk's row.
+#[inline]
 fn for_each_segment(
     g: &Geometry,
     chunk: &Chunk,
-    mut visit: impl FnMut(usize, Option<usize>, usize, usize),
+    mut visit: impl FnMut(usize, Option<usize>, &Span, usize),
 ) {
     let (kh, kw) = (g.kernel[0], g.kernel[1]);
     let out_w = g.out_width();
+    let (sw, pw) = (g.stride[1], g.padding[1]);
+    let spans: Vec<Span> = (0..kw)
+        .map(|j| {
+            let valid = valid_range(out_w, sw, j, pw, g.width);
+            let first = if valid.is_empty() {
+                0
+            } else {
+                valid.start * sw + j - pw
+            };
+            Span { valid, first }
+        })
+        .collect();
     for c in 0..g.channels {
         for i in 0..kh {
-            for j in 0..kw {
+            for (j, span) in spans.iter().enumerate() {
                 let row = (c * kh + i) * kw + j;
                 let mut col = 0;
                 for image in chunk.image..chunk.image + chunk.images {
@@ -174,7 +194,7 @@ fn for_each_segment(
                         let input = ih
                             .filter(|&ih| ih < g.height)
                             .map(|ih| plane + ih * g.width);
-                        visit(row, input, j, col);
+                        visit(row, input, span, col);
                         col += out_w;
                     }
                 }
@@ -187,26 +207,21 @@ fn for_each_segment(
 fn im2col(x: &[f32], g: &Geometry, chunk: &Chunk, col: &mut [f32]) {
     let out_w = g.out_width();
     let columns = chunk.columns(out_w);
-    let (sw, pw) = (g.stride[1], g.padding[1]);
-    for_each_segment(g, chunk, |row, input, j, start| {
+    let sw = g.stride[1];
+    for_each_segment(g, chunk, |row, input, span, start| {
         let dst = &mut col[row * columns + start..][..out_w];
-        let Some(input) = input else {
+        let Some(input) = input.filter(|_| !span.valid.is_empty()) else {
             dst.fill(0.0);
             return;
         };
-        let src = &x[input..input + g.width];
-        let valid = valid_range(out_w, sw, j, pw, g.width);
-        if valid.is_empty() {
-            dst.fill(0.0);
-            return;
-        }
+        let valid = span.valid.clone();
+        let src = &x[input + span.first..input + g.width];
         dst[..valid.start].fill(0.0);
         dst[valid.end..].fill(0.0);
-        let first = valid.start * sw + j - pw;
         if sw == 1 {
-            dst[valid.clone()].copy_from_slice(&src[first..first + valid.len()]);
+            dst[valid.clone()].copy_from_slice(&src[..valid.len()]);
         } else {
-            for (d, s) in dst[valid].iter_mut().zip(src[first..].iter().step_by(sw)) {
+            for (d, s) in dst[valid].iter_mut().zip(src.iter().step_by(sw)) {
                 *d = *s;
             }
         }
@@ -218,23 +233,20 @@ fn im2col(x: &[f32], g: &Geometry, chunk: &Chunk, col: &mut [f32]) {
 fn col2im_add(col: &[f32], g: &Geometry, chunk: &Chunk, first_image: usize, dx: &mut [f32]) {
     let out_w = g.out_width();
     let columns = chunk.columns(out_w);
-    let (sw, pw) = (g.stride[1], g.padding[1]);
+    let sw = g.stride[1];
     let base = first_image * g.input_len();
-    for_each_segment(g, chunk, |row, input, j, start| {
-        let Some(input) = input else { return };
-        let src = &col[row * columns + start..][..out_w];
-        let dst = &mut dx[input - base..input - base + g.width];
-        let valid = valid_range(out_w, sw, j, pw, g.width);
-        if valid.is_empty() {
+    for_each_segment(g, chunk, |row, input, span, start| {
+        let Some(input) = input.filter(|_| !span.valid.is_empty()) else {
             return;
-        }
-        let first = valid.start * sw + j - pw;
+        };
+        let src = &col[row * columns + start..][..out_w][span.valid.clone()];
+        let dst = &mut dx[input - base + span.first..input - base + g.width];
         if sw == 1 {
-            for (d, s) in dst[first..first + valid.len()].iter_mut().zip(&src[valid]) {
+            for (d, s) in dst[..src.len()].iter_mut().zip(src) {
                 *d += *s;
             }
         } else {
-            for (d, s) in dst[first..].iter_mut().step_by(sw).zip(&src[valid]) {
+            for (d, s) in dst.iter_mut().step_by(sw).zip(src) {
                 *d += *s;
             }
         }
@@ -631,10 +643,18 @@ mod tests {
             let [y, dx, dw] = reference(&x, &w, &dy, &g);
             for target in TARGETS {
                 let what = format!("{g:?}, {target} columns");
-                close(&forward_with(&x, &w, &g, None, target), &y, &format!("y {what}"));
+                close(
+                    &forward_with(&x, &w, &g, None, target),
+                    &y,
+                    &format!("y {what}"),
+                );
                 let (scale, shift) = (values(g.out_channels, 4), values(g.out_channels, 5));
                 for relu in [false, true] {
-                    let e = Epilogue { scale: &scale, shift: &shift, relu };
+                    let e = Epilogue {
+                        scale: &scale,
+                        shift: &shift,
+                        relu,
+                    };
                     let mapped: Vec<f32> = y
                         .iter()
                         .enumerate()

@@ -226,7 +226,8 @@ fn pool_geometry(
     padding: [usize; 2],
 ) -> Option<pool::PoolGeometry> {
     let [batch, channels, height, width] = x.shape().dims();
-    let fits = (0..2).all(|a| padding[a] < kernel[a] && [height, width][a] + 2 * padding[a] >= kernel[a]);
+    let fits =
+        (0..2).all(|a| padding[a] < kernel[a] && [height, width][a] + 2 * padding[a] >= kernel[a]);
     (x.dtype() == DType::F32 && fits).then_some(pool::PoolGeometry {
         batch,
         channels,
@@ -298,9 +299,18 @@ impl HostOps for Flex {
         };
         let [x, weight, gamma, beta, mean, variance] =
             [x, weight, gamma, beta, mean, variance].map(contiguous);
-        let (scale, shift) =
-            norm::affine(slice(&gamma), slice(&beta), slice(&mean), slice(&variance), epsilon);
-        let epilogue = conv::Epilogue { scale: &scale, shift: &shift, relu };
+        let (scale, shift) = norm::affine(
+            slice(&gamma),
+            slice(&beta),
+            slice(&mean),
+            slice(&variance),
+            epsilon,
+        );
+        let epilogue = conv::Epilogue {
+            scale: &scale,
+            shift: &shift,
+            relu,
+        };
         let y = conv::forward(slice(&x), slice(&weight), &g, Some(epilogue));
         flex_tensor(y, g.output_shape())
     }
@@ -352,7 +362,10 @@ impl HostOps for Flex {
         };
         let shape = x.shape();
         let (x, dy) = (contiguous(x), contiguous(dy));
-        FlexTensor::from_data(TensorData::new(pool::backward(slice(&x), slice(&dy), &g), shape))
+        FlexTensor::from_data(TensorData::new(
+            pool::backward(slice(&x), slice(&dy), &g),
+            shape,
+        ))
     }
 
     fn batch_norm_given(
@@ -500,13 +513,21 @@ struct MaxPoolBackward;
 impl<B: HostOps> Backward<B, 1> for MaxPoolBackward {
     type State = (NodeId, [[usize; 2]; 3]);
 
-    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
+    fn backward(
+        self,
+        ops: Ops<Self::State, 1>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
         let [node_x] = ops.parents;
         let dy = grads.consume::<B>(&ops.node);
         let (x_state, [kernel, stride, padding]) = ops.state;
         let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
         if let Some(node) = node_x {
-            grads.register::<B>(node.id, B::max_pool2d_plain_grad(x, dy, kernel, stride, padding));
+            grads.register::<B>(
+                node.id,
+                B::max_pool2d_plain_grad(x, dy, kernel, stride, padding),
+            );
         }
     }
 }
@@ -518,14 +539,24 @@ impl<B: HostOps, C: CheckpointStrategy> HostOps for Autodiff<B, C> {
         stride: [usize; 2],
         padding: [usize; 2],
     ) -> FloatTensor<Self> {
-        match MaxPoolBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
+        match MaxPoolBackward
+            .prepare::<C>([x.node()])
+            .compute_bound()
+            .stateful()
+        {
             OpsKind::Tracked(mut prep) => {
                 let state = (prep.checkpoint(&x), [kernel, stride, padding]);
-                prep.finish(state, B::max_pool2d_plain(x.into_primitive(), kernel, stride, padding))
+                prep.finish(
+                    state,
+                    B::max_pool2d_plain(x.into_primitive(), kernel, stride, padding),
+                )
             }
-            OpsKind::UnTracked(prep) => {
-                prep.finish(B::max_pool2d_plain(x.into_primitive(), kernel, stride, padding))
-            }
+            OpsKind::UnTracked(prep) => prep.finish(B::max_pool2d_plain(
+                x.into_primitive(),
+                kernel,
+                stride,
+                padding,
+            )),
         }
     }
 
@@ -721,7 +752,7 @@ pub fn conv2d_batch_norm(conv: &Conv2d, bn: &BatchNorm, x: Tensor<4>, relu: bool
 /// `bn.forward(x)` through [`HostOps`], with burn's semantics: batch statistics (and a
 /// running-statistics update) on an autodiff device with the layer in training, the running
 /// statistics otherwise.
-pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
+pub fn batch_norm<const D: usize>(bn: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
     let device = x.device();
     let (gamma, beta) = (
         bn.gamma.val().into_dispatch(),

@@ -49,26 +49,125 @@ fn lane_sum(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
     acc.iter().map(|&v| v as f64).sum::<f64>() + rest
 }
 
+/// `Σ f(a, b, m[c])` over the batch and space of each channel `c`, in f64, in an order that does
+/// not depend on scheduling. Large planes are summed per channel; small ones (a projection
+/// block's `[positions, D]` rows have one element per channel) a batch row at a time. The
+/// per-channel value comes in as an argument, not an index, so the loops vectorise.
+fn per_channel_sum(
+    l: &Layout,
+    a: &[f32],
+    b: &[f32],
+    m: &[f32],
+    f: impl Fn(f32, f32, f32) -> f32 + Sync,
+) -> Vec<f64> {
+    if l.spatial >= LANES {
+        return (0..l.channels)
+            .into_par_iter()
+            .map(|c| {
+                l.planes(a, c)
+                    .zip(l.planes(b, c))
+                    .map(|(pa, pb)| lane_sum(pa, pb, |x, y| f(x, y, m[c])))
+                    .sum()
+            })
+            .collect();
+    }
+    let row = l.channels * l.spatial;
+    let rows_per_task = (1 << 16) / row.max(1) + 1;
+    let partials: Vec<Vec<f64>> = a
+        .par_chunks(row * rows_per_task)
+        .zip(b.par_chunks(row * rows_per_task))
+        .map(|(a, b)| {
+            let mut acc = vec![0.0f32; l.channels];
+            for (ra, rb) in a.chunks_exact(row).zip(b.chunks_exact(row)) {
+                if l.spatial == 1 {
+                    for (acc, ((&x, &y), &m)) in acc.iter_mut().zip(ra.iter().zip(rb).zip(m)) {
+                        *acc += f(x, y, m);
+                    }
+                } else {
+                    let planes = ra.chunks_exact(l.spatial).zip(rb.chunks_exact(l.spatial));
+                    for (acc, ((pa, pb), &m)) in acc.iter_mut().zip(planes.zip(m)) {
+                        *acc += pa.iter().zip(pb).map(|(&x, &y)| f(x, y, m)).sum::<f32>();
+                    }
+                }
+            }
+            acc.into_iter().map(f64::from).collect()
+        })
+        .collect();
+    let mut total = vec![0.0f64; l.channels];
+    for p in partials {
+        total.iter_mut().zip(p).for_each(|(t, v)| *t += v);
+    }
+    total
+}
+
+/// Per-channel coefficients of an element-wise map.
+type Coefficients = [f32; 4];
+
+/// `out[i] = f(x[i], y[i], k[c])` with `c` the channel of element `i`.
+fn per_element(
+    l: &Layout,
+    x: &[f32],
+    y: &[f32],
+    k: &[Coefficients],
+    f: impl Fn(f32, f32, &Coefficients) -> f32 + Sync,
+) -> Vec<f32> {
+    let mut out = vec![0.0f32; x.len()];
+    if l.spatial >= LANES {
+        out.par_chunks_mut(l.spatial)
+            .zip(x.par_chunks(l.spatial).zip(y.par_chunks(l.spatial)))
+            .enumerate()
+            .for_each(|(plane, (out, (x, y)))| {
+                let k = &k[plane % l.channels];
+                for (o, (&x, &y)) in out.iter_mut().zip(x.iter().zip(y)) {
+                    *o = f(x, y, k);
+                }
+            });
+        return out;
+    }
+    let row = l.channels * l.spatial;
+    let rows_per_task = (1 << 16) / row.max(1) + 1;
+    out.par_chunks_mut(row * rows_per_task)
+        .zip(
+            x.par_chunks(row * rows_per_task)
+                .zip(y.par_chunks(row * rows_per_task)),
+        )
+        .for_each(|(out, (x, y))| {
+            let rows = out
+                .chunks_exact_mut(row)
+                .zip(x.chunks_exact(row).zip(y.chunks_exact(row)));
+            for (out, (x, y)) in rows {
+                if l.spatial == 1 {
+                    for ((o, &x), (&y, k)) in out.iter_mut().zip(x).zip(y.iter().zip(k)) {
+                        *o = f(x, y, k);
+                    }
+                    continue;
+                }
+                let planes = out
+                    .chunks_exact_mut(l.spatial)
+                    .zip(x.chunks_exact(l.spatial));
+                for ((out, x), (y, k)) in planes.zip(y.chunks_exact(l.spatial).zip(k)) {
+                    for (o, (&x, &y)) in out.iter_mut().zip(x.iter().zip(y)) {
+                        *o = f(x, y, k);
+                    }
+                }
+            }
+        });
+    out
+}
+
 /// The batch mean and biased variance of each channel (two passes, so no cancellation).
 pub fn statistics(x: &[f32], l: &Layout) -> (Vec<f32>, Vec<f32>) {
     assert_eq!(x.len(), l.len(), "batch-norm input size");
-    (0..l.channels)
-        .into_par_iter()
-        .map(|c| {
-            let mean = l
-                .planes(x, c)
-                .map(|p| lane_sum(p, p, |v, _| v))
-                .sum::<f64>()
-                / l.count();
-            let m = mean as f32;
-            let var = l
-                .planes(x, c)
-                .map(|p| lane_sum(p, p, |v, _| (v - m) * (v - m)))
-                .sum::<f64>()
-                / l.count();
-            (m, var as f32)
-        })
-        .unzip()
+    let zeros = vec![0.0f32; l.channels];
+    let mean: Vec<f32> = per_channel_sum(l, x, x, &zeros, |v, _, _| v)
+        .into_iter()
+        .map(|s| (s / l.count()) as f32)
+        .collect();
+    let var = per_channel_sum(l, x, x, &mean, |v, _, m| (v - m) * (v - m))
+        .into_iter()
+        .map(|s| (s / l.count()) as f32)
+        .collect();
+    (mean, var)
 }
 
 /// The per-channel `scale` and `shift` with which `y = x · scale + shift` normalises.
@@ -93,16 +192,12 @@ pub fn affine(
 /// `y = x · scale[c] + shift[c]`.
 pub fn apply(x: &[f32], l: &Layout, scale: &[f32], shift: &[f32]) -> Vec<f32> {
     assert_eq!(x.len(), l.len(), "batch-norm input size");
-    let mut y = vec![0.0f32; x.len()];
-    y.par_chunks_mut(l.spatial)
-        .zip(x.par_chunks(l.spatial))
-        .enumerate()
-        .for_each(|(plane, (y, x))| {
-            let c = plane % l.channels;
-            let (s, t) = (scale[c], shift[c]);
-            y.iter_mut().zip(x).for_each(|(y, &x)| *y = x * s + t);
-        });
-    y
+    let k: Vec<Coefficients> = scale
+        .iter()
+        .zip(shift)
+        .map(|(&s, &t)| [s, t, 0.0, 0.0])
+        .collect();
+    per_element(l, x, x, &k, |x, _, k| x * k[0] + k[1])
 }
 
 /// Gradients of training-mode batch norm: `(dx, dgamma, dbeta)`, given the statistics the
@@ -118,39 +213,35 @@ pub fn train_backward(
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     assert_eq!(x.len(), l.len(), "batch-norm input size");
     assert_eq!(dy.len(), l.len(), "batch-norm output-gradient size");
-    let inv_std: Vec<f32> = var
+    let inv_std: Vec<f64> = var
         .iter()
-        .map(|&v| (1.0 / (v as f64 + epsilon).sqrt()) as f32)
+        .map(|&v| 1.0 / (v as f64 + epsilon).sqrt())
         .collect();
     // dbeta = Σ dy, dgamma = Σ dy · x̂ with x̂ = (x − mean) / std.
-    let (dgamma, dbeta): (Vec<f32>, Vec<f32>) = (0..l.channels)
-        .into_par_iter()
-        .map(|c| {
-            let (m, s) = (mean[c], inv_std[c]);
-            let (mut dg, mut db) = (0.0f64, 0.0f64);
-            for (x, dy) in l.planes(x, c).zip(l.planes(dy, c)) {
-                db += lane_sum(dy, dy, |g, _| g);
-                dg += lane_sum(x, dy, |x, g| (x - m) * g);
-            }
-            ((dg * s as f64) as f32, db as f32)
-        })
-        .unzip();
-    // dx = γ/std · (dy − dbeta/N − x̂ · dgamma/N)
+    let dbeta: Vec<f32> = per_channel_sum(l, dy, dy, mean, |g, _, _| g)
+        .into_iter()
+        .map(|s| s as f32)
+        .collect();
+    let dgamma: Vec<f32> = per_channel_sum(l, x, dy, mean, |x, g, m| (x - m) * g)
+        .into_iter()
+        .zip(&inv_std)
+        .map(|(s, &i)| (s * i) as f32)
+        .collect();
+    // dx = γ/std · (dy − dbeta/N − x̂ · dgamma/N) = k0 · dy + k1 · (x − mean) + k2
     let n = l.count();
-    let mut dx = vec![0.0f32; x.len()];
-    dx.par_chunks_mut(l.spatial)
-        .zip(x.par_chunks(l.spatial).zip(dy.par_chunks(l.spatial)))
-        .enumerate()
-        .for_each(|(plane, (dx, (x, dy)))| {
-            let c = plane % l.channels;
-            let (m, s) = (mean[c], inv_std[c]);
-            let k = gamma[c] * s;
-            let mean_dy = (dbeta[c] as f64 / n) as f32;
-            let mean_dy_xhat = (dgamma[c] as f64 / n) as f32;
-            for ((dx, &x), &g) in dx.iter_mut().zip(x).zip(dy) {
-                *dx = k * (g - mean_dy - (x - m) * s * mean_dy_xhat);
-            }
-        });
+    let k: Vec<Coefficients> = (0..l.channels)
+        .map(|c| {
+            let g = gamma[c] as f64 * inv_std[c];
+            let xhat_coefficient = -g * inv_std[c] * dgamma[c] as f64 / n;
+            [
+                g as f32,
+                xhat_coefficient as f32,
+                (-g * dbeta[c] as f64 / n) as f32,
+                mean[c],
+            ]
+        })
+        .collect();
+    let dx = per_element(l, x, dy, &k, |x, g, k| k[0] * g + k[1] * (x - k[3]) + k[2]);
     (dx, dgamma, dbeta)
 }
 

@@ -27,7 +27,12 @@ impl PoolGeometry {
     }
 
     pub fn output_shape(&self) -> [usize; 4] {
-        [self.batch, self.channels, self.out_height(), self.out_width()]
+        [
+            self.batch,
+            self.channels,
+            self.out_height(),
+            self.out_width(),
+        ]
     }
 
     fn plane(&self) -> usize {
@@ -43,7 +48,9 @@ impl PoolGeometry {
         let size = [self.height, self.width][axis];
         let start = o * self.stride[axis];
         let lo = start.saturating_sub(self.padding[axis]);
-        let hi = (start + self.kernel[axis]).saturating_sub(self.padding[axis]).min(size);
+        let hi = (start + self.kernel[axis])
+            .saturating_sub(self.padding[axis])
+            .min(size);
         lo..hi
     }
 }
@@ -58,7 +65,10 @@ fn for_each_winner(x: &[f32], g: &PoolGeometry, mut visit: impl FnMut(usize, usi
             let mut best = rows.start * g.width + cols.start;
             let mut max = f32::NEG_INFINITY;
             for r in rows.clone() {
-                for (i, &v) in x[r * g.width + cols.start..r * g.width + cols.end].iter().enumerate() {
+                for (i, &v) in x[r * g.width + cols.start..r * g.width + cols.end]
+                    .iter()
+                    .enumerate()
+                {
                     if v > max || v.is_nan() {
                         max = v;
                         best = r * g.width + cols.start + i;
@@ -77,7 +87,11 @@ fn for_each_winner(x: &[f32], g: &PoolGeometry, mut visit: impl FnMut(usize, usi
 }
 
 pub fn forward(x: &[f32], g: &PoolGeometry) -> Vec<f32> {
-    assert_eq!(x.len(), g.batch * g.channels * g.plane(), "max-pool input size");
+    assert_eq!(
+        x.len(),
+        g.batch * g.channels * g.plane(),
+        "max-pool input size"
+    );
     let mut y = vec![0.0f32; g.batch * g.channels * g.out_plane()];
     y.par_chunks_mut(g.out_plane())
         .zip(x.par_chunks(g.plane()))
@@ -87,8 +101,16 @@ pub fn forward(x: &[f32], g: &PoolGeometry) -> Vec<f32> {
 
 /// The input's gradient: each output's gradient goes to its window's winner.
 pub fn backward(x: &[f32], dy: &[f32], g: &PoolGeometry) -> Vec<f32> {
-    assert_eq!(x.len(), g.batch * g.channels * g.plane(), "max-pool input size");
-    assert_eq!(dy.len(), g.batch * g.channels * g.out_plane(), "max-pool output-gradient size");
+    assert_eq!(
+        x.len(),
+        g.batch * g.channels * g.plane(),
+        "max-pool input size"
+    );
+    assert_eq!(
+        dy.len(),
+        g.batch * g.channels * g.out_plane(),
+        "max-pool output-gradient size"
+    );
     let mut dx = vec![0.0f32; x.len()];
     dx.par_chunks_mut(g.plane())
         .zip(x.par_chunks(g.plane()).zip(dy.par_chunks(g.out_plane())))
