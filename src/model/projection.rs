@@ -74,7 +74,9 @@ impl ProjectionBlock {
             .transpose();
         let x = relu(host::batch_norm(&self.spatial_bn, patches.matmul(spatial)));
         let point = self.point.weight.val().reshape([d, d]).transpose();
-        let x = relu(host::batch_norm(&self.point_bn, x.matmul(point)));
-        x.reshape([b, oh * ow, d]).max_dim(1).reshape([b, d])
+        let x = host::batch_norm(&self.point_bn, x.matmul(point));
+        // ReLU is monotone, so it commutes with the max pool: applied after, it touches one
+        // value per sample instead of every position (same values, same gradients).
+        relu(x.reshape([b, oh * ow, d]).max_dim(1).reshape([b, d]))
     }
 }
