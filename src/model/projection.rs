@@ -21,6 +21,9 @@ pub struct ProjectionBlock {
     pub point_bn: BatchNorm,
 }
 
+/// Up to how many rows a projection is computed weight-first (see `ProjectionBlock::forward`).
+const FEW_ROWS: usize = 128;
+
 /// The spatial kernel for a level of height `height`: 7, or the whole map when it is smaller.
 pub fn spatial_kernel(height: usize) -> usize {
     height.min(7)
@@ -66,13 +69,17 @@ impl ProjectionBlock {
             .reshape([b, c, oh, k, ow, k])
             .permute([0, 2, 4, 1, 3, 5])
             .reshape([b * oh * ow, c * k * k]);
-        let spatial = self
-            .spatial
-            .weight
-            .val()
-            .reshape([d, c * k * k])
-            .transpose();
-        let x = relu(host::batch_norm(&self.spatial_bn, patches.matmul(spatial)));
+        let spatial = self.spatial.weight.val().reshape([d, c * k * k]);
+        // With few rows (deep levels, small batches) the product is taken as `W · patchesᵀ`:
+        // the matrix library then reads the weight in place instead of repacking all of it
+        // (up to 51 MB a level) for a handful of rows.
+        let rows = b * oh * ow;
+        let projected = if rows <= FEW_ROWS {
+            spatial.matmul(patches.transpose()).transpose()
+        } else {
+            patches.matmul(spatial.transpose())
+        };
+        let x = relu(host::batch_norm(&self.spatial_bn, projected));
         let point = self.point.weight.val().reshape([d, d]).transpose();
         let x = host::batch_norm(&self.point_bn, x.matmul(point));
         // ReLU is monotone, so it commutes with the max pool: applied after, it touches one
