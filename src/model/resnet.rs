@@ -5,7 +5,6 @@ use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
 use super::host;
@@ -63,12 +62,11 @@ impl BasicBlock {
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some(d) => host::conv2d_batch_norm(&d.conv, &d.bn, x.clone(), false),
+            Some(d) => host::conv2d_batch_norm(&d.conv, &d.bn, x.clone(), None, false),
             None => x.clone(),
         };
-        let out = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, true);
-        let out = host::conv2d_batch_norm(&self.conv2, &self.bn2, out, false);
-        relu(out + identity)
+        let out = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, None, true);
+        host::conv2d_batch_norm(&self.conv2, &self.bn2, out, Some(identity), true)
     }
 }
 
@@ -116,7 +114,7 @@ impl ResNet18 {
 
     /// The nine levels: the ReLU after bn1 (before maxpool), then each BasicBlock's output.
     pub fn levels(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
-        let stem = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, true);
+        let stem = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, None, true);
         let mut levels = Vec::with_capacity(9);
         let mut x = host::max_pool2d(&self.maxpool, stem.clone());
         levels.push(stem);
@@ -129,7 +127,7 @@ impl ResNet18 {
 
     /// The last level, global-average pooled: `[B, 512]`, torchvision's input to `fc`.
     pub fn pooled(&self, x: Tensor<4>) -> Tensor<2> {
-        let stem = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, true);
+        let stem = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, None, true);
         let last = self
             .blocks()
             .fold(host::max_pool2d(&self.maxpool, stem), |x, block| {

@@ -359,21 +359,30 @@ fn check_output(g: &Geometry, y: &[f32]) {
 }
 
 /// A per-output-channel map applied to the convolution's result while it is still in cache:
-/// `y · scale[o] + shift[o]` (an evaluation-mode batch norm), then `max(·, 0)` where `relu`.
+/// `y · scale[o] + shift[o]` (an evaluation-mode batch norm), plus `residual` (a tensor of the
+/// output's shape) where given, then `max(·, 0)` where `relu`.
 #[derive(Debug, Clone, Copy)]
 pub struct Epilogue<'a> {
     pub scale: &'a [f32],
     pub shift: &'a [f32],
+    pub residual: Option<&'a [f32]>,
     pub relu: bool,
 }
 
 impl Epilogue<'_> {
-    fn apply(&self, o: usize, row: &mut [f32]) {
+    /// Maps `row`, the output channel `o` of `y` from element `start` on.
+    fn apply(&self, o: usize, row: &mut [f32], start: usize) {
         let (s, t) = (self.scale[o], self.shift[o]);
-        if self.relu {
-            row.iter_mut().for_each(|v| *v = (*v * s + t).max(0.0));
-        } else {
-            row.iter_mut().for_each(|v| *v = *v * s + t);
+        match (self.residual, self.relu) {
+            (None, false) => row.iter_mut().for_each(|v| *v = *v * s + t),
+            (None, true) => row.iter_mut().for_each(|v| *v = (*v * s + t).max(0.0)),
+            (Some(r), relu) => {
+                let r = &r[start..start + row.len()];
+                for (v, &r) in row.iter_mut().zip(r) {
+                    let mapped = *v * s + t + r;
+                    *v = if relu { mapped.max(0.0) } else { mapped };
+                }
+            }
         }
     }
 }
@@ -394,6 +403,11 @@ fn forward_with(
     check_weight(g, w);
     if let Some(e) = &epilogue {
         assert!(e.scale.len() == g.out_channels && e.shift.len() == g.out_channels);
+        let outputs = g.batch * g.out_channels * g.positions();
+        assert!(
+            e.residual.is_none_or(|r| r.len() == outputs),
+            "conv residual size"
+        );
     }
     let positions = g.positions();
     let k = g.patch_len();
@@ -423,11 +437,10 @@ fn forward_with(
                 );
                 if let Some(e) = &epilogue {
                     for o in 0..g.out_channels {
+                        let at = start + o * positions;
                         // SAFETY: as above, and inside `y`.
-                        let row = unsafe {
-                            std::slice::from_raw_parts_mut(out.at(start + o * positions), columns)
-                        };
-                        e.apply(o, row);
+                        let row = unsafe { std::slice::from_raw_parts_mut(out.at(at), columns) };
+                        e.apply(o, row, at);
                     }
                 }
             } else {
@@ -442,15 +455,13 @@ fn forward_with(
                     col.as_ptr(),
                     (columns, 1),
                 );
-                if let Some(e) = &epilogue {
-                    for (o, row) in scratch.chunks_exact_mut(columns).enumerate() {
-                        e.apply(o, row);
-                    }
-                }
                 for (i, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
                     for o in 0..g.out_channels {
-                        let src = &scratch[o * columns + i * positions..][..positions];
+                        let src = &mut scratch[o * columns + i * positions..][..positions];
                         let start = (image * g.out_channels + o) * positions;
+                        if let Some(e) = &epilogue {
+                            e.apply(o, src, start);
+                        }
                         // SAFETY: as above; `src` and the destination do not overlap.
                         unsafe {
                             std::ptr::copy_nonoverlapping(src.as_ptr(), out.at(start), positions)
@@ -649,10 +660,12 @@ mod tests {
                     &format!("y {what}"),
                 );
                 let (scale, shift) = (values(g.out_channels, 4), values(g.out_channels, 5));
-                for relu in [false, true] {
+                let residual = values(y.len(), 6);
+                for (relu, with_residual) in [(false, false), (true, false), (true, true)] {
                     let e = Epilogue {
                         scale: &scale,
                         shift: &shift,
+                        residual: with_residual.then_some(&residual[..]),
                         relu,
                     };
                     let mapped: Vec<f32> = y
@@ -660,7 +673,8 @@ mod tests {
                         .enumerate()
                         .map(|(i, v)| {
                             let o = i / g.positions() % g.out_channels;
-                            let v = v * scale[o] + shift[o];
+                            let r = if with_residual { residual[i] } else { 0.0 };
+                            let v = v * scale[o] + shift[o] + r;
                             if relu { v.max(0.0) } else { v }
                         })
                         .collect();

@@ -16,11 +16,11 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
-use burn::backend::ops::{ActivationOps, ConvOptions, ModuleOps};
+use burn::backend::ops::{ActivationOps, ConvOptions, FloatTensorOps, ModuleOps};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{
-    Autodiff, AutodiffBackend, Backend, Cube, Dispatch, Flex, NdArray, TensorMetadata,
-    backend_extension, get_or_init_device_settings,
+    Autodiff, AutodiffBackend, Backend, Cube, Dispatch, ExtensionType, Flex, NdArray,
+    TensorMetadata, backend_extension, get_or_init_device_settings,
 };
 use burn::module::RunningState;
 use burn::nn::conv::Conv2d;
@@ -29,6 +29,28 @@ use burn::nn::{BatchNorm, PaddingConfig2d};
 use burn::tensor::{DType, Device, Tensor, TensorData, activation};
 
 use conv::Geometry;
+
+/// A tensor added to a result before its activation, or none.
+#[derive(ExtensionType)]
+pub enum Residual<B: Backend> {
+    Add(FloatTensor<B>),
+    Nothing,
+}
+
+impl<B: Backend> Residual<B> {
+    fn into_option(self) -> Option<FloatTensor<B>> {
+        match self {
+            Residual::Add(t) => Some(t),
+            Residual::Nothing => None,
+        }
+    }
+}
+
+impl<B: Backend> From<Option<FloatTensor<B>>> for Residual<B> {
+    fn from(t: Option<FloatTensor<B>>) -> Self {
+        t.map_or(Residual::Nothing, Residual::Add)
+    }
+}
 
 #[backend_extension(Flex, NdArray, Cube, Autodiff)]
 pub trait HostOps: Backend {
@@ -61,7 +83,8 @@ pub trait HostOps: Backend {
         Self::conv2d_weight_backward(x, weight, dy, options)
     }
 
-    /// `conv2d_unbiased`, then `batch_norm_given`, then ReLU where `relu`: on flex in one pass.
+    /// `conv2d_unbiased`, then `batch_norm_given`, plus `residual` where given, then ReLU
+    /// where `relu`: on flex in one pass.
     #[allow(clippy::too_many_arguments)]
     fn conv2d_batch_norm(
         x: FloatTensor<Self>,
@@ -72,10 +95,15 @@ pub trait HostOps: Backend {
         mean: FloatTensor<Self>,
         variance: FloatTensor<Self>,
         epsilon: f64,
+        #[extension_type] residual: Residual<Self>,
         relu: bool,
     ) -> FloatTensor<Self> {
         let y = Self::conv2d_unbiased(x, weight, options);
         let y = Self::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
+        let y = match residual {
+            Residual::Add(r) => Self::float_add(y, r),
+            Residual::Nothing => y,
+        };
         if relu { Self::relu(y) } else { y }
     }
 
@@ -288,17 +316,31 @@ impl HostOps for Flex {
         mean: FlexTensor,
         variance: FlexTensor,
         epsilon: f64,
+        residual: Residual<Self>,
         relu: bool,
     ) -> FlexTensor {
+        let residual = residual.into_option();
         let geometry = host_geometry(&x, &weight, &options);
         let params = [&gamma, &beta, &mean, &variance];
-        let (Some(g), true) = (geometry, params.iter().all(|p| p.dtype() == DType::F32)) else {
+        let f32s = params
+            .iter()
+            .chain(&residual.as_ref())
+            .all(|p| p.dtype() == DType::F32);
+        let fits = residual
+            .as_ref()
+            .is_none_or(|r| geometry.is_some_and(|g| r.shape().dims::<4>() == g.output_shape()));
+        let (Some(g), true) = (geometry, f32s && fits) else {
             let y = Self::conv2d_unbiased(x, weight, options);
             let y = Self::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
+            let y = match residual {
+                Some(r) => Self::float_add(y, r),
+                None => y,
+            };
             return if relu { Self::relu(y) } else { y };
         };
         let [x, weight, gamma, beta, mean, variance] =
             [x, weight, gamma, beta, mean, variance].map(contiguous);
+        let residual = residual.map(contiguous);
         let (scale, shift) = norm::affine(
             slice(&gamma),
             slice(&beta),
@@ -309,6 +351,7 @@ impl HostOps for Flex {
         let epilogue = conv::Epilogue {
             scale: &scale,
             shift: &shift,
+            residual: residual.as_ref().map(slice),
             relu,
         };
         let y = conv::forward(slice(&x), slice(&weight), &g, Some(epilogue));
@@ -596,18 +639,26 @@ impl<B: HostOps, C: CheckpointStrategy> HostOps for Autodiff<B, C> {
         mean: FloatTensor<Self>,
         variance: FloatTensor<Self>,
         epsilon: f64,
+        residual: Residual<Self>,
         relu: bool,
     ) -> FloatTensor<Self> {
-        // Where a gradient must flow, the three steps record it one by one.
-        if [&x, &weight, &gamma, &beta].iter().any(|t| t.is_tracked()) {
+        let residual = residual.into_option();
+        // Where a gradient must flow, the steps record it one by one.
+        let tracked = [&x, &weight, &gamma, &beta].into_iter().chain(&residual);
+        if tracked.into_iter().any(|t| t.is_tracked()) {
             let y = Self::conv2d_unbiased(x, weight, options);
             let y = Self::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
+            let y = match residual {
+                Some(r) => Self::float_add(y, r),
+                None => y,
+            };
             return if relu { Self::relu(y) } else { y };
         }
         let [x, weight, gamma, beta, mean, variance] =
             [x, weight, gamma, beta, mean, variance].map(|t| t.into_primitive());
+        let residual = Residual::from(residual.map(|r| r.into_primitive()));
         Self::from_inner(B::conv2d_batch_norm(
-            x, weight, options, gamma, beta, mean, variance, epsilon, relu,
+            x, weight, options, gamma, beta, mean, variance, epsilon, residual, relu,
         ))
     }
 
@@ -726,13 +777,23 @@ fn uses_batch_statistics(bn: &BatchNorm, device: &Device) -> bool {
     device.is_autodiff() && bn.training.is_enabled()
 }
 
-/// `bn.forward(conv.forward(x))`, then ReLU where `relu`; with running statistics, one pass
-/// on flex.
-pub fn conv2d_batch_norm(conv: &Conv2d, bn: &BatchNorm, x: Tensor<4>, relu: bool) -> Tensor<4> {
+/// `bn.forward(conv.forward(x))`, plus `residual` where given, then ReLU where `relu`; with
+/// running statistics, one pass on flex.
+pub fn conv2d_batch_norm(
+    conv: &Conv2d,
+    bn: &BatchNorm,
+    x: Tensor<4>,
+    residual: Option<Tensor<4>>,
+    relu: bool,
+) -> Tensor<4> {
     let device = x.device();
     let options = host_options(conv).filter(|_| !uses_batch_statistics(bn, &device));
     let Some(options) = options else {
         let y = batch_norm(bn, conv2d(conv, x));
+        let y = match residual {
+            Some(r) => y + r,
+            None => y,
+        };
         return if relu { activation::relu(y) } else { y };
     };
     let y = <Dispatch as HostOps>::conv2d_batch_norm(
@@ -744,6 +805,7 @@ pub fn conv2d_batch_norm(conv: &Conv2d, bn: &BatchNorm, x: Tensor<4>, relu: bool
         bn.running_mean.value().to_device(&device).into_dispatch(),
         bn.running_var.value().to_device(&device).into_dispatch(),
         bn.epsilon,
+        Residual::from(residual.map(Tensor::into_dispatch)),
         relu,
     );
     Tensor::from_dispatch(y)
