@@ -1,8 +1,9 @@
-//! The ResNet streams' convolutions and batch norms as a burn backend extension: on flex they
-//! run this crate's host kernels ([`conv`]: im2col and wide matrix products, [`norm`]: one or
-//! two passes per step), forward and backward; every other backend computes them with its own
-//! operations. The layers stay burn's [`Conv2d`] and [`BatchNorm`], so weights, import and
-//! checkpoints do not change.
+//! The ResNet streams' convolutions, batch norms and max pool (and the projection blocks' batch
+//! norms) as a burn backend extension: on flex they run this crate's host kernels ([`conv`]:
+//! im2col and wide matrix products, [`norm`]: one or two passes per step, [`pool`]), forward
+//! and backward; every other backend computes them with its own operations. The layers stay
+//! burn's [`Conv2d`], [`BatchNorm`] and [`MaxPool2d`], so weights, import and checkpoints do
+//! not change.
 // ndarray is deprecated upstream but our users ask for it.
 #![allow(deprecated)]
 
@@ -16,7 +17,7 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
-use burn::backend::ops::{ActivationOps, ConvOptions, FloatTensorOps, ModuleOps};
+use burn::backend::ops::{ConvOptions, ModuleOps};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{
     Autodiff, AutodiffBackend, Backend, Cube, Dispatch, ExtensionType, Flex, NdArray,
@@ -52,7 +53,64 @@ impl<B: Backend> From<Option<FloatTensor<B>>> for Residual<B> {
     }
 }
 
+/// [`HostOps::conv2d_batch_norm`] one step at a time.
+#[allow(clippy::too_many_arguments)]
+fn conv2d_batch_norm_in_steps<B: HostOps>(
+    x: FloatTensor<B>,
+    weight: FloatTensor<B>,
+    options: ConvOptions<2>,
+    gamma: FloatTensor<B>,
+    beta: FloatTensor<B>,
+    mean: FloatTensor<B>,
+    variance: FloatTensor<B>,
+    epsilon: f64,
+    residual: Option<FloatTensor<B>>,
+    relu: bool,
+) -> FloatTensor<B> {
+    let y = B::conv2d_unbiased(x, weight, options);
+    let y = B::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
+    let y = match residual {
+        Some(r) => B::float_add(y, r),
+        None => y,
+    };
+    if relu { B::relu(y) } else { y }
+}
+
+/// [`HostOps::max_pool2d_plain_grad`] with burn's operations: pooling with indices, then
+/// their backward.
+fn max_pool2d_grad_by_indices<B: Backend>(
+    x: FloatTensor<B>,
+    dy: FloatTensor<B>,
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    padding: [usize; 2],
+) -> FloatTensor<B> {
+    let int_dtype = get_or_init_device_settings::<B>(&x.device()).int_dtype;
+    let (dilation, ceil) = ([1, 1], false);
+    let pooled = B::max_pool2d_with_indices(
+        x.clone(),
+        kernel,
+        stride,
+        padding,
+        dilation,
+        ceil,
+        int_dtype,
+    );
+    B::max_pool2d_with_indices_backward(
+        x,
+        kernel,
+        stride,
+        padding,
+        dilation,
+        ceil,
+        dy,
+        pooled.indices,
+    )
+    .x_grad
+}
+
 #[backend_extension(Flex, NdArray, Cube, Autodiff)]
+/// Operations flex computes with this crate's kernels; the default bodies are burn's own.
 pub trait HostOps: Backend {
     /// `conv2d(x, weight)` with no bias.
     fn conv2d_unbiased(
@@ -98,13 +156,10 @@ pub trait HostOps: Backend {
         #[extension_type] residual: Residual<Self>,
         relu: bool,
     ) -> FloatTensor<Self> {
-        let y = Self::conv2d_unbiased(x, weight, options);
-        let y = Self::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
-        let y = match residual {
-            Residual::Add(r) => Self::float_add(y, r),
-            Residual::Nothing => y,
-        };
-        if relu { Self::relu(y) } else { y }
+        let residual = residual.into_option();
+        conv2d_batch_norm_in_steps::<Self>(
+            x, weight, options, gamma, beta, mean, variance, epsilon, residual, relu,
+        )
     }
 
     /// Max pooling without dilation, in floor mode.
@@ -125,28 +180,7 @@ pub trait HostOps: Backend {
         stride: [usize; 2],
         padding: [usize; 2],
     ) -> FloatTensor<Self> {
-        let int_dtype = get_or_init_device_settings::<Self>(&x.device()).int_dtype;
-        let pooled = Self::max_pool2d_with_indices(
-            x.clone(),
-            kernel,
-            stride,
-            padding,
-            [1, 1],
-            false,
-            int_dtype,
-        );
-        let (dilation, ceil) = ([1, 1], false);
-        Self::max_pool2d_with_indices_backward(
-            x,
-            kernel,
-            stride,
-            padding,
-            dilation,
-            ceil,
-            dy,
-            pooled.indices,
-        )
-        .x_grad
+        max_pool2d_grad_by_indices::<Self>(x, dy, kernel, stride, padding)
     }
 
     /// Batch norm with given statistics (evaluation mode, or a frozen layer).
@@ -222,7 +256,7 @@ fn host_geometry(
     })
 }
 
-/// A flex tensor's f32 elements in row-major order (copied only where it is not contiguous).
+/// The tensor in row-major order, copied only where it is not already.
 fn contiguous(t: FlexTensor) -> FlexTensor {
     t.to_contiguous()
 }
@@ -285,7 +319,8 @@ impl HostOps for Flex {
         dy: FlexTensor,
         options: ConvOptions<2>,
     ) -> FlexTensor {
-        let Some(g) = host_geometry(&x, &weight, &options) else {
+        let g = host_geometry(&x, &weight, &options).filter(|_| dy.dtype() == DType::F32);
+        let Some(g) = g else {
             return Self::conv2d_x_backward(x, weight, dy, options);
         };
         let (weight, dy) = (contiguous(weight), contiguous(dy));
@@ -299,7 +334,8 @@ impl HostOps for Flex {
         dy: FlexTensor,
         options: ConvOptions<2>,
     ) -> FlexTensor {
-        let Some(g) = host_geometry(&x, &weight, &options) else {
+        let g = host_geometry(&x, &weight, &options).filter(|_| dy.dtype() == DType::F32);
+        let Some(g) = g else {
             return Self::conv2d_weight_backward(x, weight, dy, options);
         };
         let (x, dy) = (contiguous(x), contiguous(dy));
@@ -330,13 +366,9 @@ impl HostOps for Flex {
             .as_ref()
             .is_none_or(|r| geometry.is_some_and(|g| r.shape().dims::<4>() == g.output_shape()));
         let (Some(g), true) = (geometry, f32s && fits) else {
-            let y = Self::conv2d_unbiased(x, weight, options);
-            let y = Self::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
-            let y = match residual {
-                Some(r) => Self::float_add(y, r),
-                None => y,
-            };
-            return if relu { Self::relu(y) } else { y };
+            return conv2d_batch_norm_in_steps::<Self>(
+                x, weight, options, gamma, beta, mean, variance, epsilon, residual, relu,
+            );
         };
         let [x, weight, gamma, beta, mean, variance] =
             [x, weight, gamma, beta, mean, variance].map(contiguous);
@@ -380,28 +412,7 @@ impl HostOps for Flex {
     ) -> FlexTensor {
         let g = pool_geometry(&x, kernel, stride, padding).filter(|_| dy.dtype() == DType::F32);
         let Some(g) = g else {
-            let int_dtype = get_or_init_device_settings::<Self>(&x.device()).int_dtype;
-            let pooled = Self::max_pool2d_with_indices(
-                x.clone(),
-                kernel,
-                stride,
-                padding,
-                [1, 1],
-                false,
-                int_dtype,
-            );
-            let (dilation, ceil) = ([1, 1], false);
-            return Self::max_pool2d_with_indices_backward(
-                x,
-                kernel,
-                stride,
-                padding,
-                dilation,
-                ceil,
-                dy,
-                pooled.indices,
-            )
-            .x_grad;
+            return max_pool2d_grad_by_indices::<Self>(x, dy, kernel, stride, padding);
         };
         let shape = x.shape();
         let (x, dy) = (contiguous(x), contiguous(dy));
@@ -646,13 +657,9 @@ impl<B: HostOps, C: CheckpointStrategy> HostOps for Autodiff<B, C> {
         // Where a gradient must flow, the steps record it one by one.
         let tracked = [&x, &weight, &gamma, &beta].into_iter().chain(&residual);
         if tracked.into_iter().any(|t| t.is_tracked()) {
-            let y = Self::conv2d_unbiased(x, weight, options);
-            let y = Self::batch_norm_given(y, gamma, beta, mean, variance, epsilon);
-            let y = match residual {
-                Some(r) => Self::float_add(y, r),
-                None => y,
-            };
-            return if relu { Self::relu(y) } else { y };
+            return conv2d_batch_norm_in_steps::<Self>(
+                x, weight, options, gamma, beta, mean, variance, epsilon, residual, relu,
+            );
         }
         let [x, weight, gamma, beta, mean, variance] =
             [x, weight, gamma, beta, mean, variance].map(|t| t.into_primitive());

@@ -275,12 +275,18 @@ mod tests {
     /// of `Σ y · w` for a fixed `w` taken by central differences of the f64 forward.
     #[test]
     fn kernels_match_the_definitions() {
-        // 17 elements per plane: the 16-lane loop and its remainder both run.
-        let l = Layout {
-            batch: 3,
-            channels: 4,
-            spatial: 17,
-        };
+        // 17 elements per plane: the 16-lane loop and its remainder both run; planes of 3 and
+        // 1 elements take the per-row sums.
+        for spatial in [17, 3, 1] {
+            check(Layout {
+                batch: 3,
+                channels: 4,
+                spatial,
+            });
+        }
+    }
+
+    fn check(l: Layout) {
         let n = l.count();
         // An offset of 40 makes a naive E[x²] − E[x]² lose digits.
         let x = values(l.len(), 1, 40.0);
@@ -312,10 +318,10 @@ mod tests {
         let (y_ref, mean_ref, var_ref) = forward64(&x64, &g64, &b64);
 
         let (mean, var) = statistics(&x, &l);
-        close(&mean, &mean_ref, "mean");
-        close(&var, &var_ref, "variance");
+        close(&mean, &mean_ref, &format!("mean, {l:?}"));
+        close(&var, &var_ref, &format!("variance, {l:?}"));
         let (scale, shift) = affine(&gamma, &beta, &mean, &var, eps);
-        close(&apply(&x, &l, &scale, &shift), &y_ref, "y");
+        close(&apply(&x, &l, &scale, &shift), &y_ref, &format!("y, {l:?}"));
 
         let loss = |x: &[f64], gamma: &[f64], beta: &[f64]| -> f64 {
             let (y, _, _) = forward64(x, gamma, beta);
@@ -336,8 +342,8 @@ mod tests {
         let dg_ref = numeric(&g64, &|g| loss(&x64, g, &b64));
         let db_ref = numeric(&b64, &|b| loss(&x64, &g64, b));
         let (dx, dg, db) = train_backward(&x, &w, &l, &gamma, &mean, &var, eps);
-        close(&dx, &dx_ref, "dx");
-        close(&dg, &dg_ref, "dgamma");
-        close(&db, &db_ref, "dbeta");
+        close(&dx, &dx_ref, &format!("dx, {l:?}"));
+        close(&dg, &dg_ref, &format!("dgamma, {l:?}"));
+        close(&db, &db_ref, &format!("dbeta, {l:?}"));
     }
 }
