@@ -203,11 +203,65 @@ fn for_each_segment(
     }
 }
 
-/// Fills `col` (`[patch_len, columns]`, row-major) with the chunk's patches of `x`.
-fn im2col(x: &[f32], g: &Geometry, chunk: &Chunk, col: &mut [f32]) {
+/// The input as [`im2col`] reads it. With a column stride `s > 1` every input row is stored
+/// with its elements grouped by phase (`iw mod s`: first iw = 0, s, 2s, …, then iw = 1, 1 + s,
+/// …), so the samples a kernel column takes from a row are contiguous and are copied with
+/// one `memcpy` instead of a strided gather (conv1's im2col took as long as its product).
+/// Rows keep their length, so offsets into the input are unchanged.
+struct Source<'a> {
+    data: std::borrow::Cow<'a, [f32]>,
+    /// Where phase `p` starts within a row.
+    phase_start: Vec<usize>,
+    stride: usize,
+}
+
+impl<'a> Source<'a> {
+    fn new(x: &'a [f32], g: &Geometry) -> Self {
+        let (width, stride) = (g.width, g.stride[1]);
+        let phase_len = |p: usize| (width.saturating_sub(p)).div_ceil(stride);
+        let phase_start: Vec<usize> = (0..stride)
+            .scan(0, |start, p| {
+                let here = *start;
+                *start += phase_len(p);
+                Some(here)
+            })
+            .collect();
+        let data = if stride == 1 || width == 0 {
+            std::borrow::Cow::Borrowed(x)
+        } else {
+            let mut split = vec![0.0f32; x.len()];
+            split
+                .par_chunks_mut(width)
+                .zip(x.par_chunks(width))
+                .for_each(|(dst, src)| {
+                    for (p, &start) in phase_start.iter().enumerate() {
+                        let phase = src.iter().skip(p).step_by(stride);
+                        dst[start..]
+                            .iter_mut()
+                            .zip(phase)
+                            .for_each(|(d, s)| *d = *s);
+                    }
+                });
+            std::borrow::Cow::Owned(split)
+        };
+        Self {
+            data,
+            phase_start,
+            stride,
+        }
+    }
+
+    /// `len` samples of the input row at `row` from column `first` on, every `stride`-th.
+    fn samples(&self, row: usize, first: usize, len: usize) -> &[f32] {
+        let at = row + self.phase_start[first % self.stride] + first / self.stride;
+        &self.data[at..at + len]
+    }
+}
+
+/// Fills `col` (`[patch_len, columns]`, row-major) with the chunk's patches of the input.
+fn im2col(x: &Source, g: &Geometry, chunk: &Chunk, col: &mut [f32]) {
     let out_w = g.out_width();
     let columns = chunk.columns(out_w);
-    let sw = g.stride[1];
     for_each_segment(g, chunk, |row, input, span, start| {
         let dst = &mut col[row * columns + start..][..out_w];
         let Some(input) = input.filter(|_| !span.valid.is_empty()) else {
@@ -215,16 +269,9 @@ fn im2col(x: &[f32], g: &Geometry, chunk: &Chunk, col: &mut [f32]) {
             return;
         };
         let valid = span.valid.clone();
-        let src = &x[input + span.first..input + g.width];
         dst[..valid.start].fill(0.0);
         dst[valid.end..].fill(0.0);
-        if sw == 1 {
-            dst[valid.clone()].copy_from_slice(&src[..valid.len()]);
-        } else {
-            for (d, s) in dst[valid].iter_mut().zip(src.iter().step_by(sw)) {
-                *d = *s;
-            }
-        }
+        dst[valid.clone()].copy_from_slice(x.samples(input, span.first, valid.len()));
     });
 }
 
@@ -411,6 +458,7 @@ fn forward_with(
     }
     let positions = g.positions();
     let k = g.patch_len();
+    let source = Source::new(x, g);
     let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
     let out = Shared(y.as_mut_ptr());
     let plan = plan(g, target, rayon::current_num_threads());
@@ -419,7 +467,7 @@ fn forward_with(
         |(col, scratch): &mut (Vec<f32>, Vec<f32>), chunk| {
             let columns = chunk.columns(g.out_width());
             col.resize(k * columns, 0.0);
-            im2col(x, g, chunk, col);
+            im2col(&source, g, chunk, col);
             let shape = (g.out_channels, columns, k);
             if chunk.images == 1 {
                 let start =
@@ -524,6 +572,7 @@ fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, target: usize) -> Vec<f
     let threads = rayon::current_num_threads();
     let plan = plan(g, target, threads);
     let chunks = all_chunks(&plan);
+    let source = Source::new(x, g);
     // One partial sum per thread over consecutive chunks, added in a fixed order: the result
     // does not depend on scheduling.
     let per_group = chunks.len().div_ceil(threads).max(1);
@@ -535,7 +584,7 @@ fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, target: usize) -> Vec<f
             for chunk in group {
                 let columns = chunk.columns(g.out_width());
                 col.resize(k * columns, 0.0);
-                im2col(x, g, chunk, &mut col);
+                im2col(&source, g, chunk, &mut col);
                 let dy = chunk_columns(dy, g, chunk, &mut scratch);
                 // dw[out_channels, k] += dy[out_channels, columns] · colᵀ[columns, k]
                 matmul(

@@ -86,16 +86,46 @@ fn for_each_winner(x: &[f32], g: &PoolGeometry, mut visit: impl FnMut(usize, usi
     }
 }
 
+/// The larger of `acc` and `v`, NaN if either is: the window's maximum folded in reading
+/// order (between equal values the first is kept), branch-free so that it vectorises.
+#[inline]
+fn fold_max(acc: f32, v: f32) -> f32 {
+    if v > acc || v.is_nan() { v } else { acc }
+}
+
+/// The window maxima, without finding their positions: per output row, one pass takes the
+/// maximum down the window's input rows at every column (contiguous, vectorised), a second the
+/// maximum across each window's columns of that. The value is the same as the winner's: the
+/// maximum, or NaN where the window holds one.
 pub fn forward(x: &[f32], g: &PoolGeometry) -> Vec<f32> {
     assert_eq!(
         x.len(),
         g.batch * g.channels * g.plane(),
         "max-pool input size"
     );
+    let ow_n = g.out_width();
     let mut y = vec![0.0f32; g.batch * g.channels * g.out_plane()];
     y.par_chunks_mut(g.out_plane())
         .zip(x.par_chunks(g.plane()))
-        .for_each(|(y, x)| for_each_winner(x, g, |o, i| y[o] = x[i]));
+        .for_each_init(
+            || vec![0.0f32; g.width],
+            |column_max, (y, x)| {
+                for (oh, y) in y.chunks_mut(ow_n).enumerate() {
+                    column_max.fill(f32::NEG_INFINITY);
+                    for r in g.window(0, oh) {
+                        let row = &x[r * g.width..][..g.width];
+                        for (m, &v) in column_max.iter_mut().zip(row) {
+                            *m = fold_max(*m, v);
+                        }
+                    }
+                    for (ow, y) in y.iter_mut().enumerate() {
+                        *y = column_max[g.window(1, ow)]
+                            .iter()
+                            .fold(f32::NEG_INFINITY, |m, &v| fold_max(m, v));
+                    }
+                }
+            },
+        );
     y
 }
 
@@ -158,5 +188,50 @@ mod tests {
         with_nan[7] = f32::NAN;
         let y = forward(&with_nan, &g);
         assert!(y[1].is_nan() && y[4].is_nan() && !y[0].is_nan() && !y[3].is_nan());
+    }
+
+    /// The window maxima taken without positions are the winners' values, on strided, padded,
+    /// overlapping and non-overlapping windows, with NaN and infinities among the inputs.
+    #[test]
+    fn forward_takes_the_winners_values() {
+        let shapes = [
+            ([3, 3], [2, 2], [1, 1], [9, 8]),
+            ([2, 2], [2, 2], [0, 0], [6, 7]),
+            ([3, 2], [1, 2], [1, 0], [5, 6]),
+            ([1, 1], [1, 1], [0, 0], [3, 4]),
+        ];
+        for (kernel, stride, padding, [height, width]) in shapes {
+            let g = PoolGeometry {
+                batch: 2,
+                channels: 3,
+                height,
+                width,
+                kernel,
+                stride,
+                padding,
+            };
+            let x: Vec<f32> = (0..g.batch * g.channels * g.plane())
+                .map(|i| match i % 23 {
+                    5 => f32::NAN,
+                    9 => f32::NEG_INFINITY,
+                    14 => f32::INFINITY,
+                    _ => ((i * 37) % 101) as f32 - 50.0,
+                })
+                .collect();
+            let mut winners = Vec::new();
+            for plane in x.chunks(g.plane()) {
+                let mut y = vec![0.0; g.out_plane()];
+                for_each_winner(plane, &g, |o, i| y[o] = plane[i]);
+                winners.extend(y);
+            }
+            let y = forward(&x, &g);
+            assert_eq!(y.len(), winners.len());
+            for (i, (a, b)) in y.iter().zip(&winners).enumerate() {
+                assert!(
+                    a == b || a.is_nan() && b.is_nan(),
+                    "{g:?} [{i}]: {a} vs {b}"
+                );
+            }
+        }
     }
 }
