@@ -20,6 +20,8 @@ fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
+    // As `rcfusion` runs: freed buffers are reused, not returned and faulted in again.
+    rcfusion::backend::keep_freed_memory();
     let batch = std::env::var("BATCH")
         .ok()
         .and_then(|b| b.parse().ok())

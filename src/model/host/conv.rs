@@ -1,5 +1,6 @@
-//! 2-D convolution on host memory (NCHW, f32, one group, no dilation) as im2col and one matrix
-//! product per chunk of output positions, with its two gradients built the same way.
+//! 2-D convolution on host memory (NCHW, f32, one group, no dilation) as im2col and matrix
+//! products, one per chunk of output positions and block of input channels, with its two
+//! gradients built the same way.
 //!
 //! flex runs one matrix product per image and tile, so the deep stages (7×7 and 14×14 maps)
 //! repack their whole weight matrix for every image, and it computes the weight gradient as a
@@ -56,6 +57,34 @@ impl Geometry {
             self.out_width(),
         ]
     }
+}
+
+/// im2col rows per matrix product. A chunk's im2col matrix is built and multiplied a block
+/// of input channels at a time, the products accumulating, so the block is still in L2 when
+/// the matrix library packs it: written whole (up to 4608 rows) it went out to L3 and back.
+/// Measured with `cargo bench --bench conv`: the forward +4–11% on the 3×3 layers, the
+/// gradients +0–9% (each of their blocks repacks the output gradient, so they are larger);
+/// inference +5% over six alternating `rcfusion bench` pairs.
+const FORWARD_BLOCK_ROWS: usize = 256;
+const BACKWARD_BLOCK_ROWS: usize = 512;
+
+/// How a convolution's work is cut: output columns per chunk, im2col rows per block.
+#[derive(Debug, Clone, Copy)]
+struct Cuts {
+    columns: usize,
+    block_rows: usize,
+}
+
+/// The input channels in near-equal blocks of at most about `rows` im2col rows each.
+fn channel_blocks(g: &Geometry, rows: usize) -> impl Iterator<Item = Range<usize>> + '_ {
+    let per_block = (rows / (g.kernel[0] * g.kernel[1])).max(1);
+    let block = g
+        .channels
+        .div_ceil(g.channels.div_ceil(per_block).max(1))
+        .max(1);
+    (0..g.channels)
+        .step_by(block)
+        .map(move |first| first..(first + block).min(g.channels))
 }
 
 /// Output columns handled by one matrix product: `images` whole images from `image`, or the
@@ -166,6 +195,7 @@ struct Span {
 fn for_each_segment(
     g: &Geometry,
     chunk: &Chunk,
+    channels: Range<usize>,
     mut visit: impl FnMut(usize, Option<usize>, &Span, usize),
 ) {
     let (kh, kw) = (g.kernel[0], g.kernel[1]);
@@ -182,10 +212,10 @@ fn for_each_segment(
             Span { valid, first }
         })
         .collect();
-    for c in 0..g.channels {
+    for c in channels.clone() {
         for i in 0..kh {
             for (j, span) in spans.iter().enumerate() {
-                let row = (c * kh + i) * kw + j;
+                let row = ((c - channels.start) * kh + i) * kw + j;
                 let mut col = 0;
                 for image in chunk.image..chunk.image + chunk.images {
                     let plane = (image * g.channels + c) * g.height * g.width;
@@ -259,10 +289,10 @@ impl<'a> Source<'a> {
 }
 
 /// Fills `col` (`[patch_len, columns]`, row-major) with the chunk's patches of the input.
-fn im2col(x: &Source, g: &Geometry, chunk: &Chunk, col: &mut [f32]) {
+fn im2col(x: &Source, g: &Geometry, chunk: &Chunk, channels: Range<usize>, col: &mut [f32]) {
     let out_w = g.out_width();
     let columns = chunk.columns(out_w);
-    for_each_segment(g, chunk, |row, input, span, start| {
+    for_each_segment(g, chunk, channels, |row, input, span, start| {
         let dst = &mut col[row * columns + start..][..out_w];
         let Some(input) = input.filter(|_| !span.valid.is_empty()) else {
             dst.fill(0.0);
@@ -277,12 +307,19 @@ fn im2col(x: &Source, g: &Geometry, chunk: &Chunk, col: &mut [f32]) {
 
 /// Adds the chunk's columns of `col` back onto the input positions they were read from;
 /// `dx` holds the images from `first_image` on.
-fn col2im_add(col: &[f32], g: &Geometry, chunk: &Chunk, first_image: usize, dx: &mut [f32]) {
+fn col2im_add(
+    col: &[f32],
+    g: &Geometry,
+    chunk: &Chunk,
+    channels: Range<usize>,
+    first_image: usize,
+    dx: &mut [f32],
+) {
     let out_w = g.out_width();
     let columns = chunk.columns(out_w);
     let sw = g.stride[1];
     let base = first_image * g.input_len();
-    for_each_segment(g, chunk, |row, input, span, start| {
+    for_each_segment(g, chunk, channels, |row, input, span, start| {
         let Some(input) = input.filter(|_| !span.valid.is_empty()) else {
             return;
         };
@@ -436,7 +473,11 @@ impl Epilogue<'_> {
 
 /// `y = conv(x, w)`, then `epilogue`: `[batch, out_channels, out_h, out_w]`.
 pub fn forward(x: &[f32], w: &[f32], g: &Geometry, epilogue: Option<Epilogue>) -> Vec<f32> {
-    forward_with(x, w, g, epilogue, target_columns(g))
+    let cuts = Cuts {
+        columns: target_columns(g),
+        block_rows: FORWARD_BLOCK_ROWS,
+    };
+    forward_with(x, w, g, epilogue, cuts)
 }
 
 fn forward_with(
@@ -444,7 +485,7 @@ fn forward_with(
     w: &[f32],
     g: &Geometry,
     epilogue: Option<Epilogue>,
-    target: usize,
+    cuts: Cuts,
 ) -> Vec<f32> {
     check_input(g, x);
     check_weight(g, w);
@@ -461,28 +502,41 @@ fn forward_with(
     let source = Source::new(x, g);
     let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
     let out = Shared(y.as_mut_ptr());
-    let plan = plan(g, target, rayon::current_num_threads());
+    let plan = plan(g, cuts.columns, rayon::current_num_threads());
     all_chunks(&plan).into_par_iter().for_each_init(
         || (Vec::new(), Vec::new()),
         |(col, scratch): &mut (Vec<f32>, Vec<f32>), chunk| {
             let columns = chunk.columns(g.out_width());
-            col.resize(k * columns, 0.0);
-            im2col(&source, g, chunk, col);
-            let shape = (g.out_channels, columns, k);
-            if chunk.images == 1 {
+            let multi = chunk.images > 1;
+            let (dst, dst_rs) = if multi {
+                scratch.resize(g.out_channels * columns, 0.0);
+                (scratch.as_mut_ptr(), columns)
+            } else {
                 let start =
                     chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
                 // This chunk's columns of `y` belong to it alone.
+                (out.at(start), positions)
+            };
+            let taps = g.kernel[0] * g.kernel[1];
+            for channels in channel_blocks(g, cuts.block_rows) {
+                let first = channels.start;
+                let rows = channels.len() * taps;
+                col.resize(rows * columns, 0.0);
+                im2col(&source, g, chunk, channels, col);
                 matmul(
-                    shape,
-                    out.at(start),
-                    positions,
-                    false,
-                    w.as_ptr(),
+                    (g.out_channels, columns, rows),
+                    dst,
+                    dst_rs,
+                    first > 0,
+                    w[first * taps..].as_ptr(),
                     (k, 1),
                     col.as_ptr(),
                     (columns, 1),
                 );
+            }
+            if !multi {
+                let start =
+                    chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
                 if let Some(e) = &epilogue {
                     for o in 0..g.out_channels {
                         let at = start + o * positions;
@@ -492,17 +546,6 @@ fn forward_with(
                     }
                 }
             } else {
-                scratch.resize(g.out_channels * columns, 0.0);
-                matmul(
-                    shape,
-                    scratch.as_mut_ptr(),
-                    columns,
-                    false,
-                    w.as_ptr(),
-                    (k, 1),
-                    col.as_ptr(),
-                    (columns, 1),
-                );
                 for (i, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
                     for o in 0..g.out_channels {
                         let src = &mut scratch[o * columns + i * positions..][..positions];
@@ -524,15 +567,23 @@ fn forward_with(
 
 /// The gradient of the loss with respect to `x`, from `dy` (the output's gradient).
 pub fn input_grad(dy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
-    input_grad_with(dy, w, g, target_columns(g))
+    input_grad_with(dy, w, g, backward_cuts(g))
 }
 
-fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, target: usize) -> Vec<f32> {
+fn backward_cuts(g: &Geometry) -> Cuts {
+    Cuts {
+        columns: target_columns(g),
+        block_rows: BACKWARD_BLOCK_ROWS,
+    }
+}
+
+fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> {
     check_output(g, dy);
     check_weight(g, w);
     let k = g.patch_len();
+    let taps = g.kernel[0] * g.kernel[1];
     let mut dx = vec![0.0f32; g.batch * g.input_len()];
-    let plan = plan(g, target, rayon::current_num_threads());
+    let plan = plan(g, cuts.columns, rayon::current_num_threads());
     dx.par_chunks_mut(plan.images_per_unit * g.input_len())
         .zip(&plan.units)
         .for_each_init(
@@ -541,19 +592,23 @@ fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, target: usize) -> Vec<f3
                 for chunk in unit {
                     let columns = chunk.columns(g.out_width());
                     let dy = chunk_columns(dy, g, chunk, scratch);
-                    col.resize(k * columns, 0.0);
-                    // col[k, columns] = wᵀ[k, out_channels] · dy[out_channels, columns]
-                    matmul(
-                        (k, columns, g.out_channels),
-                        col.as_mut_ptr(),
-                        columns,
-                        false,
-                        w.as_ptr(),
-                        (1, k),
-                        dy.ptr,
-                        (dy.row_stride, 1),
-                    );
-                    col2im_add(col, g, chunk, unit[0].image, dx);
+                    for channels in channel_blocks(g, cuts.block_rows) {
+                        let first = channels.start * taps;
+                        let rows = channels.len() * taps;
+                        col.resize(rows * columns, 0.0);
+                        // col[rows, columns] = wᵀ[rows, out_channels] · dy[out_channels, columns]
+                        matmul(
+                            (rows, columns, g.out_channels),
+                            col.as_mut_ptr(),
+                            columns,
+                            false,
+                            w[first..].as_ptr(),
+                            (1, k),
+                            dy.ptr,
+                            (dy.row_stride, 1),
+                        );
+                        col2im_add(col, g, chunk, channels, unit[0].image, dx);
+                    }
                 }
             },
         );
@@ -562,17 +617,18 @@ fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, target: usize) -> Vec<f3
 
 /// The gradient of the loss with respect to `w`: `[out_channels, channels, kh, kw]`.
 pub fn weight_grad(x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
-    weight_grad_with(x, dy, g, target_columns(g))
+    weight_grad_with(x, dy, g, backward_cuts(g))
 }
 
-fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, target: usize) -> Vec<f32> {
+fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> {
     check_input(g, x);
     check_output(g, dy);
     let k = g.patch_len();
     let threads = rayon::current_num_threads();
-    let plan = plan(g, target, threads);
+    let plan = plan(g, cuts.columns, threads);
     let chunks = all_chunks(&plan);
     let source = Source::new(x, g);
+    let taps = g.kernel[0] * g.kernel[1];
     // One partial sum per thread over consecutive chunks, added in a fixed order: the result
     // does not depend on scheduling.
     let per_group = chunks.len().div_ceil(threads).max(1);
@@ -583,20 +639,24 @@ fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, target: usize) -> Vec<f
             let (mut col, mut scratch) = (Vec::new(), Vec::new());
             for chunk in group {
                 let columns = chunk.columns(g.out_width());
-                col.resize(k * columns, 0.0);
-                im2col(&source, g, chunk, &mut col);
                 let dy = chunk_columns(dy, g, chunk, &mut scratch);
-                // dw[out_channels, k] += dy[out_channels, columns] · colᵀ[columns, k]
-                matmul(
-                    (g.out_channels, k, columns),
-                    dw.as_mut_ptr(),
-                    k,
-                    true,
-                    dy.ptr,
-                    (dy.row_stride, 1),
-                    col.as_ptr(),
-                    (1, columns),
-                );
+                for channels in channel_blocks(g, cuts.block_rows) {
+                    let first = channels.start * taps;
+                    let rows = channels.len() * taps;
+                    col.resize(rows * columns, 0.0);
+                    im2col(&source, g, chunk, channels, &mut col);
+                    // dw[out_channels, rows] += dy[out_channels, columns] · colᵀ[columns, rows]
+                    matmul(
+                        (g.out_channels, rows, columns),
+                        dw[first..].as_mut_ptr(),
+                        k,
+                        true,
+                        dy.ptr,
+                        (dy.row_stride, 1),
+                        col.as_ptr(),
+                        (1, columns),
+                    );
+                }
             }
             dw
         })
@@ -694,6 +754,10 @@ mod tests {
     /// one row per chunk.
     const TARGETS: [usize; 4] = [1, 7, 40, 10_000];
 
+    /// Blocks of one input channel, of two or three (for a 3×3 kernel), and the whole
+    /// im2col matrix at once.
+    const BLOCK_ROWS: [usize; 3] = [1, 20, usize::MAX];
+
     #[test]
     fn forward_and_gradients_match_the_definitions() {
         for g in geometries() {
@@ -701,10 +765,16 @@ mod tests {
             let w = values(g.out_channels * g.patch_len(), 2);
             let dy = values(g.batch * g.out_channels * g.positions(), 3);
             let [y, dx, dw] = reference(&x, &w, &dy, &g);
-            for target in TARGETS {
-                let what = format!("{g:?}, {target} columns");
+            let cuts = TARGETS.into_iter().flat_map(|columns| {
+                BLOCK_ROWS.map(|block_rows| Cuts {
+                    columns,
+                    block_rows,
+                })
+            });
+            for cuts in cuts {
+                let what = format!("{g:?}, {cuts:?}");
                 close(
-                    &forward_with(&x, &w, &g, None, target),
+                    &forward_with(&x, &w, &g, None, cuts),
                     &y,
                     &format!("y {what}"),
                 );
@@ -727,16 +797,16 @@ mod tests {
                             if relu { v.max(0.0) } else { v }
                         })
                         .collect();
-                    let got = forward_with(&x, &w, &g, Some(e), target);
+                    let got = forward_with(&x, &w, &g, Some(e), cuts);
                     close(&got, &mapped, &format!("y with {e:?}, {what}"));
                 }
                 close(
-                    &input_grad_with(&dy, &w, &g, target),
+                    &input_grad_with(&dy, &w, &g, cuts),
                     &dx,
                     &format!("dx {what}"),
                 );
                 close(
-                    &weight_grad_with(&x, &dy, &g, target),
+                    &weight_grad_with(&x, &dy, &g, cuts),
                     &dw,
                     &format!("dw {what}"),
                 );
