@@ -106,8 +106,13 @@ impl Chunk {
 /// without overlapping another unit), each a list of chunks.
 #[derive(Debug, Clone)]
 struct Plan {
-    images_per_unit: usize,
-    units: Vec<Vec<Chunk>>,
+    units: Vec<Unit>,
+}
+
+#[derive(Debug, Clone)]
+struct Unit {
+    images: Range<usize>,
+    chunks: Vec<Chunk>,
 }
 
 /// Columns a chunk aims at: about 4 MB of im2col matrix, at least 512 columns so the weight's
@@ -116,51 +121,50 @@ fn target_columns(g: &Geometry) -> usize {
     ((1 << 20) / g.patch_len().max(1)).clamp(512, 8192)
 }
 
+/// `0..n` in `parts` consecutive ranges whose lengths differ by at most one.
+fn even_split(n: usize, parts: usize) -> impl Iterator<Item = Range<usize>> {
+    (0..parts).map(move |i| i * n / parts..(i + 1) * n / parts)
+}
+
 fn plan(g: &Geometry, target: usize, threads: usize) -> Plan {
     let (out_h, out_w) = (g.out_height(), g.out_width());
     let positions = out_h * out_w;
     if positions <= target && g.batch >= threads.max(2) {
-        // Several whole images per chunk, in a multiple of the thread count of chunks.
+        // Several whole images per chunk, in a multiple of the thread count of chunks of
+        // near-equal size (equal counts of equal chunks keep both threads busy to the end).
         let wanted = (g.batch * positions).div_ceil(target).max(threads);
-        let chunks = wanted.div_ceil(threads) * threads;
-        let per = g.batch.div_ceil(chunks.min(g.batch));
-        let units = (0..g.batch)
-            .step_by(per)
-            .map(|image| {
-                vec![Chunk {
-                    image,
-                    images: per.min(g.batch - image),
+        let per = g.batch.div_ceil(wanted.min(g.batch));
+        let chunks = (g.batch.div_ceil(per).div_ceil(threads) * threads).min(g.batch);
+        let units = even_split(g.batch, chunks)
+            .map(|images| Unit {
+                chunks: vec![Chunk {
+                    image: images.start,
+                    images: images.len(),
                     rows: 0..out_h,
-                }]
+                }],
+                images,
             })
             .collect();
-        return Plan {
-            images_per_unit: per,
-            units,
-        };
+        return Plan { units };
     }
-    // Bands of rows of one image; small batches cut finer so every thread has work.
-    let mut rows = (target / out_w).clamp(1, out_h);
+    // Near-equal bands of rows of one image; small batches cut finer so every thread has work.
+    let mut bands = out_h.div_ceil((target / out_w).clamp(1, out_h));
     if g.batch < threads {
-        let bands = threads.div_ceil(g.batch);
-        rows = rows.min(out_h.div_ceil(bands)).max(1);
+        bands = bands.max(threads.div_ceil(g.batch)).min(out_h);
     }
     let units = (0..g.batch)
-        .map(|image| {
-            (0..out_h)
-                .step_by(rows)
-                .map(|r| Chunk {
+        .map(|image| Unit {
+            images: image..image + 1,
+            chunks: even_split(out_h, bands)
+                .map(|rows| Chunk {
                     image,
                     images: 1,
-                    rows: r..(r + rows).min(out_h),
+                    rows,
                 })
-                .collect()
+                .collect(),
         })
         .collect();
-    Plan {
-        images_per_unit: 1,
-        units,
-    }
+    Plan { units }
 }
 
 /// The output columns `[lo, hi)` of a row whose input column is `ow * stride + offset - pad`
@@ -423,7 +427,7 @@ fn chunk_columns(t: &[f32], g: &Geometry, chunk: &Chunk, scratch: &mut Vec<f32>)
 }
 
 fn all_chunks(plan: &Plan) -> Vec<&Chunk> {
-    plan.units.iter().flatten().collect()
+    plan.units.iter().flat_map(|u| &u.chunks).collect()
 }
 
 fn check_weight(g: &Geometry, w: &[f32]) {
@@ -584,34 +588,44 @@ fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> 
     let taps = g.kernel[0] * g.kernel[1];
     let mut dx = vec![0.0f32; g.batch * g.input_len()];
     let plan = plan(g, cuts.columns, rayon::current_num_threads());
-    dx.par_chunks_mut(plan.images_per_unit * g.input_len())
-        .zip(&plan.units)
-        .for_each_init(
-            || (Vec::new(), Vec::new()),
-            |(col, scratch): &mut (Vec<f32>, Vec<f32>), (dx, unit)| {
-                for chunk in unit {
-                    let columns = chunk.columns(g.out_width());
-                    let dy = chunk_columns(dy, g, chunk, scratch);
-                    for channels in channel_blocks(g, cuts.block_rows) {
-                        let first = channels.start * taps;
-                        let rows = channels.len() * taps;
-                        col.resize(rows * columns, 0.0);
-                        // col[rows, columns] = wᵀ[rows, out_channels] · dy[out_channels, columns]
-                        matmul(
-                            (rows, columns, g.out_channels),
-                            col.as_mut_ptr(),
-                            columns,
-                            false,
-                            w[first..].as_ptr(),
-                            (1, k),
-                            dy.ptr,
-                            (dy.row_stride, 1),
-                        );
-                        col2im_add(col, g, chunk, channels, unit[0].image, dx);
-                    }
+    // Each unit's images of `dx`, to write without locks.
+    let mut rest = &mut dx[..];
+    let parts: Vec<(&mut [f32], &Unit)> = plan
+        .units
+        .iter()
+        .map(|unit| {
+            let (part, tail) =
+                std::mem::take(&mut rest).split_at_mut(unit.images.len() * g.input_len());
+            rest = tail;
+            (part, unit)
+        })
+        .collect();
+    parts.into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(col, scratch): &mut (Vec<f32>, Vec<f32>), (dx, unit)| {
+            for chunk in &unit.chunks {
+                let columns = chunk.columns(g.out_width());
+                let dy = chunk_columns(dy, g, chunk, scratch);
+                for channels in channel_blocks(g, cuts.block_rows) {
+                    let first = channels.start * taps;
+                    let rows = channels.len() * taps;
+                    col.resize(rows * columns, 0.0);
+                    // col[rows, columns] = wᵀ[rows, out_channels] · dy[out_channels, columns]
+                    matmul(
+                        (rows, columns, g.out_channels),
+                        col.as_mut_ptr(),
+                        columns,
+                        false,
+                        w[first..].as_ptr(),
+                        (1, k),
+                        dy.ptr,
+                        (dy.row_stride, 1),
+                    );
+                    col2im_add(col, g, chunk, channels, unit.images.start, dx);
                 }
-            },
-        );
+            }
+        },
+    );
     dx
 }
 
@@ -815,24 +829,45 @@ mod tests {
     }
 
     #[test]
-    fn plans_cover_every_output_once() {
+    fn plans_cover_every_output_once_in_even_parts() {
         for g in geometries() {
             for threads in [1, 2, 3, 8] {
                 for target in TARGETS {
                     let plan = plan(&g, target, threads);
+                    let what = format!("{g:?} {threads} {target}");
                     let mut seen = vec![0u8; g.batch * g.out_height()];
-                    for (u, unit) in plan.units.iter().enumerate() {
-                        for chunk in unit {
-                            assert!(chunk.image >= u * plan.images_per_unit);
-                            assert!(chunk.image + chunk.images <= (u + 1) * plan.images_per_unit);
-                            for image in chunk.image..chunk.image + chunk.images {
+                    let mut next_image = 0;
+                    for unit in &plan.units {
+                        assert_eq!(unit.images.start, next_image, "{what}");
+                        next_image = unit.images.end;
+                        for chunk in &unit.chunks {
+                            let images = chunk.image..chunk.image + chunk.images;
+                            assert!(unit.images.start <= images.start, "{what}");
+                            assert!(images.end <= unit.images.end, "{what}");
+                            for image in images {
                                 for r in chunk.rows.clone() {
                                     seen[image * g.out_height() + r] += 1;
                                 }
                             }
                         }
                     }
-                    assert!(seen.iter().all(|&s| s == 1), "{g:?} {threads} {target}");
+                    assert_eq!(next_image, g.batch, "{what}");
+                    assert!(seen.iter().all(|&s| s == 1), "{what}");
+                    // Chunks of several images come in a multiple of the thread count (or one
+                    // image each), so no thread is left with one chunk more than another.
+                    let chunks = all_chunks(&plan);
+                    if chunks.iter().any(|c| c.images > 1) {
+                        assert!(
+                            chunks.len() % threads == 0 || chunks.len() == g.batch,
+                            "{what}"
+                        );
+                    }
+                    // Near-equal: the image counts, and the band heights, differ by one at most.
+                    for size in [|c: &&Chunk| c.images, |c: &&Chunk| c.rows.len()] {
+                        let sizes: Vec<usize> = all_chunks(&plan).iter().map(size).collect();
+                        let (lo, hi) = (sizes.iter().min(), sizes.iter().max());
+                        assert!(hi.unwrap() - lo.unwrap() <= 1, "{what}: uneven {sizes:?}");
+                    }
                 }
             }
         }
