@@ -192,8 +192,8 @@ struct Span {
     first: usize,
 }
 
-/// For each row of the im2col matrix and each (image, output row) of `chunk`: the matrix row,
-/// the start of the input row it reads (`None` in the padding), the span of its kernel
+/// For each im2col row of the input `channels` (numbered from the first of them) and each
+/// (image, output row) of `chunk`: the matrix row, the start of the input row it reads (`None` in the padding), the span of its kernel
 /// column, and where its `out_w` columns start in the chunk's row.
 #[inline]
 fn for_each_segment(
@@ -292,7 +292,8 @@ impl<'a> Source<'a> {
     }
 }
 
-/// Fills `col` (`[patch_len, columns]`, row-major) with the chunk's patches of the input.
+/// Fills `col` (`[rows, columns]`, row-major) with the im2col rows of the input `channels`
+/// for the chunk's columns.
 fn im2col(x: &Source, g: &Geometry, chunk: &Chunk, channels: Range<usize>, col: &mut [f32]) {
     let out_w = g.out_width();
     let columns = chunk.columns(out_w);
@@ -309,8 +310,8 @@ fn im2col(x: &Source, g: &Geometry, chunk: &Chunk, channels: Range<usize>, col: 
     });
 }
 
-/// Adds the chunk's columns of `col` back onto the input positions they were read from;
-/// `dx` holds the images from `first_image` on.
+/// Adds the chunk's columns of `col` (the im2col rows of `channels`) back onto the input
+/// positions they were read from; `dx` holds the images from `first_image` on.
 fn col2im_add(
     col: &[f32],
     g: &Geometry,
