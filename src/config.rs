@@ -200,7 +200,7 @@ impl ModelConfig {
     /// Checks the values that serde cannot: sizes and probabilities.
     pub fn validate(&self) -> Result<()> {
         let s = self.image_size;
-        if s < 32 || s % 32 != 0 {
+        if s < 32 || !s.is_multiple_of(32) {
             bail!("model.image_size must be a multiple of 32 and at least 32, got {s}");
         }
         if self.projection_dim == 0 {

@@ -15,8 +15,7 @@ fn import_err(dict: &[(String, Vec<usize>, Vec<f32>)], model_toml: &str) -> Stri
     let config = Config::parse(model_toml, "test", dir.path()).unwrap();
     let device = backend::device(BackendKind::Flex);
     let err = import_network(&path, &config.model, case.classes.clone(), &device)
-        .err()
-        .expect("import must fail");
+        .expect_err("import must fail");
     format!("{err:#}")
 }
 

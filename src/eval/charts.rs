@@ -148,7 +148,7 @@ pub fn confusion_matrix(
         root.draw(&Text::new(
             title,
             (size.0 as i32 / 2, 20),
-            &label_style(18, Pos::new(HPos::Center, VPos::Center)),
+            label_style(18, Pos::new(HPos::Center, VPos::Center)),
         ))
         .map_err(plot_error)?;
         for (i, row) in matrix.iter().enumerate() {
@@ -170,7 +170,7 @@ pub fn confusion_matrix(
                     root.draw(&Text::new(
                         count.to_string(),
                         centre,
-                        &label_style(12, Pos::new(HPos::Center, VPos::Center)).color(&ink),
+                        label_style(12, Pos::new(HPos::Center, VPos::Center)).color(&ink),
                     ))
                     .map_err(plot_error)?;
                 }

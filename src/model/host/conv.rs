@@ -859,7 +859,7 @@ mod tests {
                     let chunks = all_chunks(&plan);
                     if chunks.iter().any(|c| c.images > 1) {
                         assert!(
-                            chunks.len() % threads == 0 || chunks.len() == g.batch,
+                            chunks.len().is_multiple_of(threads) || chunks.len() == g.batch,
                             "{what}"
                         );
                     }
