@@ -75,16 +75,30 @@ struct Cuts {
     block_rows: usize,
 }
 
+/// A block of input `channels` and the im2col rows (and weight columns) `first..first + rows`
+/// they make.
+struct Block {
+    channels: Range<usize>,
+    first: usize,
+    rows: usize,
+}
+
 /// The input channels in near-equal blocks of at most about `rows` im2col rows each.
-fn channel_blocks(g: &Geometry, rows: usize) -> impl Iterator<Item = Range<usize>> + '_ {
-    let per_block = (rows / (g.kernel[0] * g.kernel[1])).max(1);
+fn channel_blocks(g: &Geometry, rows: usize) -> impl Iterator<Item = Block> + '_ {
+    let taps = g.kernel[0] * g.kernel[1];
+    let per_block = (rows / taps).max(1);
     let block = g
         .channels
         .div_ceil(g.channels.div_ceil(per_block).max(1))
         .max(1);
-    (0..g.channels)
-        .step_by(block)
-        .map(move |first| first..(first + block).min(g.channels))
+    (0..g.channels).step_by(block).map(move |first| {
+        let channels = first..(first + block).min(g.channels);
+        Block {
+            first: first * taps,
+            rows: channels.len() * taps,
+            channels,
+        }
+    })
 }
 
 /// Output columns handled by one matrix product: `images` whole images from `image`, or the
@@ -513,19 +527,20 @@ fn forward_with(
         |(col, scratch): &mut (Vec<f32>, Vec<f32>), chunk| {
             let columns = chunk.columns(g.out_width());
             let multi = chunk.images > 1;
+            let start = chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
             let (dst, dst_rs) = if multi {
                 scratch.resize(g.out_channels * columns, 0.0);
                 (scratch.as_mut_ptr(), columns)
             } else {
-                let start =
-                    chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
                 // This chunk's columns of `y` belong to it alone.
                 (out.at(start), positions)
             };
-            let taps = g.kernel[0] * g.kernel[1];
-            for channels in channel_blocks(g, cuts.block_rows) {
-                let first = channels.start;
-                let rows = channels.len() * taps;
+            for Block {
+                channels,
+                first,
+                rows,
+            } in channel_blocks(g, cuts.block_rows)
+            {
                 col.resize(rows * columns, 0.0);
                 im2col(&source, g, chunk, channels, col);
                 matmul(
@@ -533,15 +548,13 @@ fn forward_with(
                     dst,
                     dst_rs,
                     first > 0,
-                    w[first * taps..].as_ptr(),
+                    w[first..].as_ptr(),
                     (k, 1),
                     col.as_ptr(),
                     (columns, 1),
                 );
             }
             if !multi {
-                let start =
-                    chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
                 if let Some(e) = &epilogue {
                     for o in 0..g.out_channels {
                         let at = start + o * positions;
@@ -586,7 +599,6 @@ fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> 
     check_output(g, dy);
     check_weight(g, w);
     let k = g.patch_len();
-    let taps = g.kernel[0] * g.kernel[1];
     let mut dx = vec![0.0f32; g.batch * g.input_len()];
     let plan = plan(g, cuts.columns, rayon::current_num_threads());
     // Each unit's images of `dx`, to write without locks.
@@ -607,9 +619,12 @@ fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> 
             for chunk in &unit.chunks {
                 let columns = chunk.columns(g.out_width());
                 let dy = chunk_columns(dy, g, chunk, scratch);
-                for channels in channel_blocks(g, cuts.block_rows) {
-                    let first = channels.start * taps;
-                    let rows = channels.len() * taps;
+                for Block {
+                    channels,
+                    first,
+                    rows,
+                } in channel_blocks(g, cuts.block_rows)
+                {
                     col.resize(rows * columns, 0.0);
                     // col[rows, columns] = wᵀ[rows, out_channels] · dy[out_channels, columns]
                     matmul(
@@ -643,7 +658,6 @@ fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32>
     let plan = plan(g, cuts.columns, threads);
     let chunks = all_chunks(&plan);
     let source = Source::new(x, g);
-    let taps = g.kernel[0] * g.kernel[1];
     // One partial sum per thread over consecutive chunks, added in a fixed order: the result
     // does not depend on scheduling.
     let per_group = chunks.len().div_ceil(threads).max(1);
@@ -655,9 +669,12 @@ fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32>
             for chunk in group {
                 let columns = chunk.columns(g.out_width());
                 let dy = chunk_columns(dy, g, chunk, &mut scratch);
-                for channels in channel_blocks(g, cuts.block_rows) {
-                    let first = channels.start * taps;
-                    let rows = channels.len() * taps;
+                for Block {
+                    channels,
+                    first,
+                    rows,
+                } in channel_blocks(g, cuts.block_rows)
+                {
                     col.resize(rows * columns, 0.0);
                     im2col(&source, g, chunk, channels, &mut col);
                     // dw[out_channels, rows] += dy[out_channels, columns] · colᵀ[columns, rows]
