@@ -118,10 +118,7 @@ impl Chunk {
 
 /// How the output columns are cut: units of whole images (what the input gradient may write
 /// without overlapping another unit), each a list of chunks.
-#[derive(Debug, Clone)]
-struct Plan {
-    units: Vec<Unit>,
-}
+type Plan = Vec<Unit>;
 
 #[derive(Debug, Clone)]
 struct Unit {
@@ -149,7 +146,7 @@ fn plan(g: &Geometry, target: usize, threads: usize) -> Plan {
         let wanted = (g.batch * positions).div_ceil(target).max(threads);
         let per = g.batch.div_ceil(wanted.min(g.batch));
         let chunks = (g.batch.div_ceil(per).div_ceil(threads) * threads).min(g.batch);
-        let units = even_split(g.batch, chunks)
+        return even_split(g.batch, chunks)
             .map(|images| Unit {
                 chunks: vec![Chunk {
                     image: images.start,
@@ -159,14 +156,13 @@ fn plan(g: &Geometry, target: usize, threads: usize) -> Plan {
                 images,
             })
             .collect();
-        return Plan { units };
     }
     // Near-equal bands of rows of one image; small batches cut finer so every thread has work.
     let mut bands = out_h.div_ceil((target / out_w).clamp(1, out_h));
     if g.batch < threads {
         bands = bands.max(threads.div_ceil(g.batch)).min(out_h);
     }
-    let units = (0..g.batch)
+    (0..g.batch)
         .map(|image| Unit {
             images: image..image + 1,
             chunks: even_split(out_h, bands)
@@ -177,8 +173,7 @@ fn plan(g: &Geometry, target: usize, threads: usize) -> Plan {
                 })
                 .collect(),
         })
-        .collect();
-    Plan { units }
+        .collect()
 }
 
 /// The output columns `[lo, hi)` of a row whose input column is `ow * stride + offset - pad`
@@ -442,7 +437,7 @@ fn chunk_columns(t: &[f32], g: &Geometry, chunk: &Chunk, scratch: &mut Vec<f32>)
 }
 
 fn all_chunks(plan: &Plan) -> Vec<&Chunk> {
-    plan.units.iter().flat_map(|u| &u.chunks).collect()
+    plan.iter().flat_map(|u| &u.chunks).collect()
 }
 
 fn check_weight(g: &Geometry, w: &[f32]) {
@@ -604,7 +599,6 @@ fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> 
     // Each unit's images of `dx`, to write without locks.
     let mut rest = &mut dx[..];
     let parts: Vec<(&mut [f32], &Unit)> = plan
-        .units
         .iter()
         .map(|unit| {
             let (part, tail) =
@@ -855,7 +849,7 @@ mod tests {
                     let what = format!("{g:?} {threads} {target}");
                     let mut seen = vec![0u8; g.batch * g.out_height()];
                     let mut next_image = 0;
-                    for unit in &plan.units {
+                    for unit in &plan {
                         assert_eq!(unit.images.start, next_image, "{what}");
                         next_image = unit.images.end;
                         for chunk in &unit.chunks {
