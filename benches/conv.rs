@@ -1,12 +1,12 @@
 //! `cargo bench --bench conv`: ResNet-18's convolutions at batch 32, 224², on flex's own
-//! `conv2d` and on `model::host::conv` (forward and both gradients), in GFLOP/s.
+//! `conv2d` and on `kernels::conv` (forward and both gradients), in GFLOP/s.
 
 use std::time::Instant;
 
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Distribution, Tensor};
-use rcfusion::model::host::conv::{self as host, Geometry};
+use rcfusion::kernels::conv::{self, Geometry};
 
 fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -39,7 +39,7 @@ fn main() {
     let device = Device::flex();
     println!(
         "{:<10} {:>9} {:>9} {:>9} {:>9}  (GFLOP/s, batch {batch})",
-        "layer", "flex", "host", "host dx", "host dw"
+        "layer", "flex", "kernels", "kernels dx", "kernels dw"
     );
     for (name, c, hw, o, k, s, p) in layers {
         let g = Geometry {
@@ -61,10 +61,10 @@ fn main() {
         });
         let xs = x.to_data().try_to_vec::<f32>().unwrap();
         let ws = w.to_data().try_to_vec::<f32>().unwrap();
-        let dy = host::forward(&xs, &ws, &g, None);
-        let ours = best_of(3, || drop(host::forward(&xs, &ws, &g, None)));
-        let dx = best_of(3, || drop(host::input_grad(&dy, &ws, &g)));
-        let dw = best_of(3, || drop(host::weight_grad(&xs, &dy, &g)));
+        let dy = conv::forward(&xs, &ws, &g, None);
+        let ours = best_of(3, || drop(conv::forward(&xs, &ws, &g, None)));
+        let dx = best_of(3, || drop(conv::input_grad(&dy, &ws, &g)));
+        let dw = best_of(3, || drop(conv::weight_grad(&xs, &dy, &g)));
         let rate = |t: f64| flops / t / 1e9;
         println!(
             "{name:<10} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",

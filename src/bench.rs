@@ -3,15 +3,17 @@
 use std::time::Instant;
 
 use anyhow::Result;
-use burn::tensor::{Distribution, Tensor};
+use burn::tensor::{Distribution, Tensor, TensorData};
 use serde::Serialize;
 
-use crate::backend;
-use crate::config::{BackendKind, Config, DataConfig, DataFormat, DeviceSpec};
-use crate::data::loader::{Loader, LoaderOptions, ProcessedSet, Subset};
+use crate::backend::{self, BackendKind, DeviceSpec};
+use crate::config::Config;
+use crate::data::loader::{Batch, Loader, LoaderOptions, ProcessedSet, Subset};
 use crate::data::preprocess::{self, Options};
 use crate::data::synth::{SynthSpec, generate};
-use crate::model::NetworkConfig;
+use crate::data::{DataConfig, DataFormat};
+use crate::model::{Modality, Network, NetworkConfig};
+use crate::train::{Stepper, Trainable};
 
 /// What to time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -44,6 +46,30 @@ pub struct Report {
     /// From the analytic FLOP count (`infer` and the train modes).
     pub gflops: Option<f64>,
     pub peak_rss_mb: f64,
+}
+
+impl std::fmt::Display for Report {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let unit = if self.mode == Mode::Preprocess {
+            "crops/s"
+        } else {
+            "pairs/s"
+        };
+        write!(
+            f,
+            "{:?} on {}, batch {}: {:.2} {unit} (min {:.2}, max {:.2}){}, peak RSS {:.0} MB",
+            self.mode,
+            self.devices.join(" + "),
+            self.batch,
+            self.pairs_per_s,
+            self.min_pairs_per_s,
+            self.max_pairs_per_s,
+            self.gflops
+                .map(|g| format!(", {g:.1} GFLOP/s"))
+                .unwrap_or_default(),
+            self.peak_rss_mb
+        )
+    }
 }
 
 /// Peak resident memory of this process so far (Linux; 0 elsewhere).
@@ -129,18 +155,12 @@ pub fn run(
         }
         Mode::Train | Mode::TrainFrozen => {
             let frozen = mode == Mode::TrainFrozen;
-            let mut rates = crate::train::time_steps(config, batch, steps, classes, frozen)?;
+            let mut rates = time_steps(config, batch, steps, classes, frozen)?;
             rates.sort_by(f64::total_cmp);
             // Backward costs about twice the forward; frozen backbones need no backward.
-            let network = NetworkConfig::new(config.model.clone(), classes);
+            let network = NetworkConfig::for_modality(&config.model, Modality::Rgbd, classes);
             let total = network.forward_flops();
-            let single = NetworkConfig::new(
-                crate::config::ModelConfig {
-                    modality: crate::config::Modality::Rgb,
-                    ..config.model.clone()
-                },
-                classes,
-            );
+            let single = NetworkConfig::for_modality(&config.model, Modality::Rgb, classes);
             let backbones = 2.0 * single.forward_flops();
             let per_pair = if frozen {
                 backbones + 3.0 * (total - backbones)
@@ -201,6 +221,53 @@ pub fn run(
         gflops,
         peak_rss_mb: peak_rss_mb(),
     })
+}
+
+/// Median-ready pairs/s of `steps` training steps of the configured fusion network on random
+/// inputs, after one warm-up step: the real step `train` takes (`frozen`: backbones frozen),
+/// over the configured training devices.
+fn time_steps(
+    config: &Config,
+    batch: usize,
+    steps: usize,
+    classes: usize,
+    frozen: bool,
+) -> Result<Vec<f64>> {
+    let devices = backend::autodiff_devices(&config.training_devices());
+    let device = devices[0].clone();
+    let network = NetworkConfig::for_modality(&config.model, Modality::Rgbd, classes);
+    let Network::Fusion(mut model) = network.init(&device)? else {
+        unreachable!("an rgbd config builds a fusion network")
+    };
+    if frozen {
+        model = model.freeze_backbones();
+    }
+    let size = config.model.image_size;
+    let input = || {
+        Tensor::<4>::random(
+            [batch, 3, size, size],
+            Distribution::Normal(0.0, 1.0),
+            &device,
+        )
+    };
+    let labels: Vec<i64> = (0..batch as i64).map(|i| i % classes as i64).collect();
+    let batch_data = Batch {
+        rgb: input(),
+        normals: input(),
+        labels: Tensor::from_data(TensorData::new(labels, [batch]), &device),
+        indices: (0..batch).collect(),
+    };
+    let mut stepper = Stepper::new(&config.train, devices);
+    let mut rates = Vec::with_capacity(steps);
+    for i in 0..=steps.max(1) {
+        let start = Instant::now();
+        let (m, _, _) = stepper.step(model, &batch_data, config.train.learning_rate)?;
+        model = m;
+        if i > 0 {
+            rates.push(batch as f64 / start.elapsed().as_secs_f64());
+        }
+    }
+    Ok(rates)
 }
 
 /// A fresh scratch folder under the system temp dir.

@@ -1,16 +1,33 @@
 //! RCFusion — Recurrent Convolutional Fusion for RGB-D object recognition (Loghmani et al.,
 //! IEEE RA-L 2019) — on burn.
 //!
-//! The modules follow the pipeline: [`data`] (images in), [`model`] (network, weight import,
-//! checkpoints), [`predict`], with [`config`] and [`backend`] beside them.
+//! The modules follow the pipeline, and none reaches back up it:
+//!
+//! - [`data`] — datasets in, depth encoding, the processed set and its loader (`[data]`);
+//! - [`model`] — the network, checkpoints and PyTorch import (`[model]`);
+//! - [`inference`] — a network run over a processed set (validation and eval);
+//! - [`runs`] — the run folder's layout, which train writes and eval and predict read;
+//! - [`train`] — the stages, the epoch loop, the optimizer (`[train]`);
+//! - [`eval`], [`predict`] — test accuracy with the paper's figures; classifying new pairs;
+//! - [`bench`](mod@bench), [`demo`] — timing the real code paths; the whole pipeline on synthetic data.
+//!
+//! Beside them: [`config`] composes the sections into the configuration file, [`backend`]
+//! turns the configured backend into a device (and holds the burn extension flex runs
+//! [`kernels`] through), [`atomic`] and [`progress`] serve every stage.
+
+#![warn(clippy::undocumented_unsafe_blocks)]
 
 pub mod atomic;
 pub mod backend;
 pub mod bench;
 pub mod config;
 pub mod data;
+pub mod demo;
 pub mod eval;
+pub mod inference;
+pub mod kernels;
 pub mod model;
 pub mod predict;
 pub mod progress;
+pub mod runs;
 pub mod train;

@@ -429,7 +429,7 @@ fn a_list_dataset_with_one_split_trains_and_evaluates() {
     }
     // With freeze_backbones the fusion network's streams are the single stages', unchanged.
     use rcfusion::model::{Network, checkpoint};
-    let device = rcfusion::backend::device(rcfusion::config::BackendKind::Flex);
+    let device = rcfusion::backend::device(rcfusion::backend::BackendKind::Flex);
     let load = |stage: &str| {
         checkpoint::load(
             &dir.path().join(format!("runs/split_1/{stage}/best.bpk")),

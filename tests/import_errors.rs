@@ -3,7 +3,8 @@
 mod common;
 
 use rcfusion::backend;
-use rcfusion::config::{BackendKind, Config};
+use rcfusion::backend::BackendKind;
+use rcfusion::config::Config;
 use rcfusion::model::{Network, import};
 use rcfusion::predict::import_network;
 

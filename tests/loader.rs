@@ -2,7 +2,9 @@
 
 use burn::tensor::Tensor;
 use rcfusion::backend;
-use rcfusion::config::{BackendKind, Config, ModelConfig};
+use rcfusion::backend::BackendKind;
+use rcfusion::config::Config;
+use rcfusion::model::ModelConfig;
 use rcfusion::data::loader::{Augment, Loader, LoaderOptions, ProcessedSet, Subset};
 use rcfusion::data::preprocess::{self, Options};
 use rcfusion::data::synth::{SynthSpec, generate};

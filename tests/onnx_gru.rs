@@ -12,7 +12,7 @@ use burn::module::Param;
 use burn::nn::Linear;
 use burn::tensor::{Device, Tensor, TensorData};
 use rcfusion::backend;
-use rcfusion::config::BackendKind;
+use rcfusion::backend::BackendKind;
 use rcfusion::model::gru::PaperGru;
 
 const ONNX_NODE_TESTS: &str = "/usr/share/libonnx-testdata/data/node";

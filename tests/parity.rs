@@ -9,7 +9,7 @@ use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor};
 use common::{Case, flat2, flat3, max_abs_diff, max_rel_diff};
 use rcfusion::backend;
-use rcfusion::config::BackendKind;
+use rcfusion::backend::BackendKind;
 use rcfusion::data::image::{batch, normalised_chw, read_rgb};
 use rcfusion::model::Network;
 use rcfusion::predict::import_network;

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use burn::store::{ModuleSnapshot, ModuleStore, PytorchStore};
 use rcfusion::backend;
-use rcfusion::config::BackendKind;
+use rcfusion::backend::BackendKind;
 use rcfusion::model::import::{load_backbone, pytorch_name};
 use rcfusion::model::resnet::ResNet18;
 

@@ -8,7 +8,8 @@ use std::path::Path;
 
 use burn::tensor::{Tensor, TensorData};
 use rcfusion::backend;
-use rcfusion::config::{BackendKind, ModelConfig};
+use rcfusion::backend::BackendKind;
+use rcfusion::model::ModelConfig;
 use rcfusion::data::image::input_from_file;
 use rcfusion::data::loader::Batch;
 use rcfusion::model::Network;

@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
 use super::{lists, wrgbd};
-use crate::config::{DataConfig, DataFormat};
+use super::config::{DataConfig, DataFormat};
 
 /// Where a sample's depth image comes from.
 #[derive(Debug, Clone, PartialEq)]

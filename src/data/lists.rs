@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use super::dataset::{Dataset, DepthSource, RawSample, Skip, Trial, id_from_path, inside};
 use super::wrgbd::read_trials;
-use crate::config::DataConfig;
+use super::config::DataConfig;
 
 /// `[data.ocid]`: where the OCID crops keep what, relative to `root` (defaults: the authors'
 /// distribution).

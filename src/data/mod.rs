@@ -1,5 +1,7 @@
-//! Data in: image reading and the network's input convention.
+//! Data in: the dataset readers (Washington RGB-D, OCID, list files), depth encoding,
+//! preprocessing into a processed set, and the loader that batches it. Owns `[data]`.
 
+pub mod config;
 pub mod dataset;
 pub mod depth;
 pub mod image;
@@ -9,3 +11,5 @@ pub mod matfile;
 pub mod preprocess;
 pub mod synth;
 pub mod wrgbd;
+
+pub use config::{DataConfig, DataFormat, Square};

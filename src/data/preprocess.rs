@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use super::dataset::{self, Dataset, DepthSource, Location, RawSample, Skip};
 use super::depth::{DepthEncoding, DepthMap, Intrinsics, encode};
-use crate::config::{DataConfig, Square};
+use super::config::{DataConfig, Square};
 use crate::{atomic, progress};
 
 /// Everything that decides the bytes of an output image; a change reprocesses everything.
@@ -85,6 +85,16 @@ pub struct Summary {
     pub processed: String,
     /// Pairs written by this run (the rest were up to date).
     pub written: usize,
+}
+
+impl std::fmt::Display for Summary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} pairs in {} classes, {} trials, {} skipped ({} written now) -> {}",
+            self.samples, self.classes, self.splits, self.skipped, self.written, self.processed
+        )
+    }
 }
 
 /// Σx and Σx² per channel for RGB then normals, and the pixel count.

@@ -9,7 +9,7 @@ use anyhow::{Context, Result, bail};
 
 use super::dataset::{Dataset, DepthSource, Location, RawSample, Skip, Trial};
 use super::matfile;
-use crate::config::DataConfig;
+use super::config::DataConfig;
 
 const PARTS: [&str; 4] = ["_crop.png", "_depthcrop.png", "_maskcrop.png", "_loc.txt"];
 

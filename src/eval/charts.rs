@@ -10,7 +10,7 @@ use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::atomic;
-use crate::train::EpochMetrics;
+use crate::runs::EpochMetrics;
 
 /// One colour per series (RGB, Depth, RGB-D and the curves' stages).
 const SERIES: [RGBColor; 3] = [

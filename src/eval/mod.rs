@@ -17,15 +17,12 @@ use crate::backend;
 use crate::config::Config;
 use crate::data::loader::{ProcessedSet, Subset};
 use crate::model::checkpoint;
-use crate::train::{EpochMetrics, Stage, best_checkpoint, infer, stage_dir};
+use crate::inference::{Inference, infer};
+use crate::runs::{RunDir, Stage, read_metrics};
 
 /// Column names of the table, per stage.
 fn column(stage: Stage) -> &'static str {
-    match stage {
-        Stage::Rgb => "rgb",
-        Stage::Depth => "depth",
-        Stage::Fusion => "rgbd",
-    }
+    stage.modality().name()
 }
 
 /// The table heading of a column.
@@ -56,7 +53,7 @@ impl Default for Figures {
 }
 
 /// `matrix[true][predicted]` counts.
-pub fn confusion(set: &ProcessedSet, inference: &crate::train::Inference) -> Vec<Vec<usize>> {
+pub fn confusion(set: &ProcessedSet, inference: &Inference) -> Vec<Vec<usize>> {
     let k = set.classes.len();
     let mut matrix = vec![vec![0usize; k]; k];
     for (&i, &p) in inference.indices.iter().zip(&inference.predicted) {
@@ -173,6 +170,7 @@ pub fn parse_splits(text: &str) -> Result<Vec<u32>> {
 pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<EvalReport> {
     let set = ProcessedSet::open(&config.data.processed)?;
     let device = backend::device(config.backend);
+    let runs = RunDir::new(&config.train.output);
     let k = set.classes.len();
     let mut results = Vec::new();
     let mut summed: BTreeMap<&'static str, Vec<Vec<usize>>> = BTreeMap::new();
@@ -180,13 +178,9 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
         let test = set.subset(split, Subset::Test, config.seed)?;
         let mut accuracy_by_stage = BTreeMap::new();
         let mut stage_reports = BTreeMap::new();
-        let report_dir = config
-            .train
-            .output
-            .join(format!("split_{split}"))
-            .join("report");
+        let report_dir = runs.split_report_dir(split);
         for stage in Stage::ALL {
-            let path = best_checkpoint(&config.train.output, split, stage);
+            let path = runs.best_checkpoint(split, stage);
             if !path.is_file() {
                 continue;
             }
@@ -283,7 +277,7 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
             );
         }
         if figures.enabled {
-            write_split_report(config, split, &set.classes, &stage_reports, &report_dir)?;
+            write_split_report(&runs, split, &set.classes, &stage_reports, &report_dir)?;
         }
         results.push(SplitResult {
             split,
@@ -310,22 +304,22 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
         mean,
         std,
     };
-    let out = &config.train.output;
-    std::fs::create_dir_all(out)?;
+    let out = runs.root();
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     atomic::write(
         &out.join("eval.json"),
         serde_json::to_string_pretty(&report)?.as_bytes(),
     )?;
     atomic::write(&out.join("eval.md"), table(&report).as_bytes())?;
     if figures.enabled {
-        write_run_report(&out.join("report"), &set.classes, &summed, splits)?;
+        write_run_report(&runs.report_dir(), &set.classes, &summed, splits)?;
     }
     Ok(report)
 }
 
 /// The split's `report.json` and training curves.
 fn write_split_report(
-    config: &Config,
+    runs: &RunDir,
     split: u32,
     classes: &[String],
     stages: &BTreeMap<&'static str, StageReport>,
@@ -349,8 +343,7 @@ fn write_split_report(
     )?;
     let mut curves = Vec::new();
     for stage in Stage::ALL {
-        let path = stage_dir(&config.train.output, split, stage).join("metrics.jsonl");
-        if let Some(history) = read_metrics(&path)? {
+        if let Some(history) = read_metrics(&runs.metrics(split, stage))? {
             curves.push((heading(column(stage)), history));
         }
     }
@@ -362,24 +355,6 @@ fn write_split_report(
         )?;
     }
     Ok(())
-}
-
-/// A stage's `metrics.jsonl`, or `None` when it has none.
-fn read_metrics(path: &Path) -> Result<Option<Vec<EpochMetrics>>> {
-    if !path.is_file() {
-        return Ok(None);
-    }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(n, l)| {
-            serde_json::from_str(l)
-                .with_context(|| format!("{} line {}: not an epoch record", path.display(), n + 1))
-        })
-        .collect::<Result<Vec<_>>>()
-        .map(Some)
 }
 
 /// Per-class accuracy, confusion matrices and Table III over the evaluated splits.

@@ -8,7 +8,7 @@ use burn::tensor::{Device, Tensor};
 use super::gru::PaperGru;
 use super::projection::{ProjectionBlock, XAVIER};
 use super::resnet::{FEATURE_DIM, LEVEL_CHANNELS, LEVEL_STRIDES, ResNet18};
-use crate::config::{Fusion, Levels, ModelConfig};
+use super::config::{Fusion, Levels, ModelConfig};
 
 fn classifier(d_in: usize, classes: usize, device: &Device) -> Linear {
     LinearConfig::new(d_in, classes)

@@ -1,10 +1,15 @@
-//! The network: ResNet-18 streams, projection blocks, fusion, and weight import/export.
+//! The network: ResNet-18 streams, projection blocks, fusion, checkpoints and PyTorch weight
+//! import. Owns `[model]`.
+//!
+//! [`resnet`], [`projection`], [`gru`] and [`fusion`] read as the architecture; they are
+//! written in the layer-level operations of [`layers`].
 
 pub mod checkpoint;
+pub mod config;
 pub mod fusion;
 pub mod gru;
-pub mod host;
 pub mod import;
+pub mod layers;
 pub mod projection;
 pub mod resnet;
 
@@ -12,7 +17,7 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Modality, ModelConfig};
+pub use config::{Fusion, Levels, Modality, ModelConfig};
 pub use fusion::{FusionTrace, RcFusion, SingleStream};
 
 /// What it takes to build a network: the `[model]` settings and the number of classes.
@@ -25,6 +30,17 @@ pub struct NetworkConfig {
 impl NetworkConfig {
     pub fn new(model: ModelConfig, num_classes: usize) -> Self {
         Self { model, num_classes }
+    }
+
+    /// The `[model]` settings with their inputs set to `modality`: the network of one stage.
+    pub fn for_modality(model: &ModelConfig, modality: Modality, num_classes: usize) -> Self {
+        Self::new(
+            ModelConfig {
+                modality,
+                ..model.clone()
+            },
+            num_classes,
+        )
     }
 
     /// Builds the network with fresh weights (Xavier for the non-pretrained parts).
@@ -136,8 +152,8 @@ impl NetworkConfig {
         let d = m.projection_dim as f64;
         let (mem, k) = (m.memory as f64, self.num_classes as f64);
         let levels: Vec<usize> = match m.levels {
-            crate::config::Levels::All => (0..9).collect(),
-            crate::config::Levels::Last => vec![8],
+            Levels::All => (0..9).collect(),
+            Levels::Last => vec![8],
         };
         let projections: f64 = levels
             .iter()
@@ -150,8 +166,8 @@ impl NetworkConfig {
             .sum();
         let steps = levels.len() as f64;
         let fusion = match m.fusion {
-            crate::config::Fusion::Gru => steps * 2.0 * (2.0 * d * 3.0 * mem + mem * 3.0 * mem),
-            crate::config::Fusion::Fc => 2.0 * steps * 2.0 * d * mem,
+            Fusion::Gru => steps * 2.0 * (2.0 * d * 3.0 * mem + mem * 3.0 * mem),
+            Fusion::Fc => 2.0 * steps * 2.0 * d * mem,
         };
         match m.modality {
             Modality::Rgbd => 2.0 * (stream + projections) + fusion + 2.0 * mem * k,
@@ -161,6 +177,8 @@ impl NetworkConfig {
 }
 
 /// A built network of any configured variant.
+// A process holds one or two networks, moved rarely: boxing the large variant buys nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum Network {
     Fusion(RcFusion),
@@ -201,13 +219,7 @@ mod tests {
     #[test]
     fn flop_count_matches_the_known_figures() {
         // ResNet-18 at 224²: 1.82 GMAC; RCFusion (D = 512, M = 50): about 10.9 GFLOP per pair.
-        let rgb = NetworkConfig::new(
-            ModelConfig {
-                modality: Modality::Rgb,
-                ..ModelConfig::default()
-            },
-            1000,
-        );
+        let rgb = NetworkConfig::for_modality(&ModelConfig::default(), Modality::Rgb, 1000);
         assert!(
             (rgb.forward_flops() / 2e9 - 1.82).abs() < 0.02,
             "{}",

@@ -7,7 +7,7 @@ use burn::nn::{BatchNorm, BatchNormConfig, Initializer};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
-use super::host;
+use super::layers;
 
 /// Xavier (Glorot) uniform, the paper's initialisation for everything not pretrained.
 pub const XAVIER: Initializer = Initializer::XavierUniform { gain: 1.0 };
@@ -79,9 +79,9 @@ impl ProjectionBlock {
         } else {
             patches.matmul(spatial.transpose())
         };
-        let x = relu(host::batch_norm(&self.spatial_bn, projected));
+        let x = relu(layers::batch_norm(&self.spatial_bn, projected));
         let point = self.point.weight.val().reshape([d, d]).transpose();
-        let x = host::batch_norm(&self.point_bn, x.matmul(point));
+        let x = layers::batch_norm(&self.point_bn, x.matmul(point));
         // ReLU is monotone, so it commutes with the max pool: applied after, it touches one
         // value per sample instead of every position (same values, same gradients).
         relu(x.reshape([b, oh * ow, d]).max_dim(1).reshape([b, d]))

@@ -7,7 +7,7 @@ use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::{Device, Tensor};
 
-use super::host;
+use super::layers;
 
 /// Channels of the nine levels, shallow to deep: conv1 then layer1.0 … layer4.1.
 pub const LEVEL_CHANNELS: [usize; 9] = [64, 64, 64, 128, 128, 256, 256, 512, 512];
@@ -62,11 +62,11 @@ impl BasicBlock {
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some(d) => host::conv2d_batch_norm(&d.conv, &d.bn, x.clone(), None, false),
+            Some(d) => layers::conv_bn(&d.conv, &d.bn, x.clone()),
             None => x.clone(),
         };
-        let out = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, None, true);
-        host::conv2d_batch_norm(&self.conv2, &self.bn2, out, Some(identity), true)
+        let out = layers::conv_bn_relu(&self.conv1, &self.bn1, x);
+        layers::conv_bn_add_relu(&self.conv2, &self.bn2, out, identity)
     }
 }
 
@@ -114,9 +114,9 @@ impl ResNet18 {
 
     /// The nine levels: the ReLU after bn1 (before maxpool), then each BasicBlock's output.
     pub fn levels(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
-        let stem = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, None, true);
+        let stem = layers::conv_bn_relu(&self.conv1, &self.bn1, x);
         let mut levels = Vec::with_capacity(9);
-        let mut x = host::max_pool2d(&self.maxpool, stem.clone());
+        let mut x = layers::max_pool(&self.maxpool, stem.clone());
         levels.push(stem);
         for block in self.blocks() {
             x = block.forward(x);
@@ -127,10 +127,10 @@ impl ResNet18 {
 
     /// The last level, global-average pooled: `[B, 512]`, torchvision's input to `fc`.
     pub fn pooled(&self, x: Tensor<4>) -> Tensor<2> {
-        let stem = host::conv2d_batch_norm(&self.conv1, &self.bn1, x, None, true);
+        let stem = layers::conv_bn_relu(&self.conv1, &self.bn1, x);
         let last = self
             .blocks()
-            .fold(host::max_pool2d(&self.maxpool, stem), |x, block| {
+            .fold(layers::max_pool(&self.maxpool, stem), |x, block| {
                 block.forward(x)
             });
         last.mean_dims(&[2, 3]).flatten(1, 3)

@@ -1,9 +1,9 @@
 //! RMSprop as burn's `RmsPropConfig` computes it (not centred; weight decay as L2 on the
 //! gradient; ε added after the square root; heavy-ball momentum), in one pass over each
 //! parameter on the CPU backends. burn's version chains about a dozen whole-tensor operations per
-//! parameter, each reading and writing the whole tensor; over the hundred million projection
-//! weights that was a tenth of a frozen-backbone step (0.53 s of 5.5 at batch 32; 0.22 s now). Other devices (wgpu) run the same update as
-//! tensor operations, so that the data stays on the GPU.
+//! parameter, each reading and writing the whole tensor, which over the hundred million
+//! projection weights is a large share of a frozen-backbone step. Other devices (wgpu) run the
+//! same update as tensor operations, so that the data stays on the GPU.
 
 use burn::optim::{LearningRate, Optimizer, RecordState, StateSink, StateSource, join_path};
 use burn::tensor::{DType, Device, Tensor, TensorData};
@@ -171,9 +171,8 @@ impl RmsProp {
             self.weight_decay,
             lr as f32,
         );
-        // Zipped slices (no bounds checks) and a `move` closure over copies of the settings:
-        // indexed, with the settings read through references that were reloaded after every
-        // store, the loop ran one float at a time (2.6% of a training step, now 1.6%).
+        // Zipped slices (no bounds checks) and a `move` closure over copies of the settings, so
+        // the loop vectorises: settings read through references are reloaded after every store.
         let update = move |p: &mut f32, g: f32, s: &mut f32, b: Option<&mut f32>| {
             let g = g + decay * *p;
             *s = alpha * *s + (1.0 - alpha) * g * g;

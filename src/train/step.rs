@@ -2,8 +2,6 @@
 //! several devices when the config lists them), global gradient clipping, RMSprop and the
 //! max-norm constraint.
 
-use std::time::Instant;
-
 use anyhow::{Result, bail};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::Linear;
@@ -11,12 +9,11 @@ use burn::nn::loss::{CrossEntropyLoss, CrossEntropyLossConfig};
 use burn::optim::{GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 
+use super::TrainConfig;
 use super::rmsprop::RmsProp;
-use super::{TrainConfig, int_values};
-use crate::backend;
-use crate::config::{Config, Modality};
 use crate::data::loader::Batch;
-use crate::model::{Network, NetworkConfig, RcFusion, SingleStream};
+use crate::inference::int_values;
+use crate::model::{Modality, Network, RcFusion, SingleStream};
 
 /// Rescales each column (one output unit's incoming weights) to norm at most `max`.
 fn max_norm(weight: Param<Tensor<2>>, max: f64) -> Param<Tensor<2>> {
@@ -82,7 +79,7 @@ impl Trainable for RcFusion {
 
 impl Trainable for SingleStream {
     fn logits(&self, batch: &Batch) -> Tensor<2> {
-        // Which image a single stream reads is decided by the loader's caller (see `reads`).
+        // A depth stage puts the normals in the `rgb` slot (`stage::for_stage`).
         self.forward(batch.rgb.clone())
     }
 
@@ -184,7 +181,7 @@ impl Stepper {
             alpha: t.alpha,
             epsilon: t.epsilon,
             momentum: t.momentum,
-            weight_decay: t.weight_decay.max(0.0),
+            weight_decay: t.weight_decay,
         });
         Self {
             optim,
@@ -326,73 +323,15 @@ fn shard(batch: &Batch, devices: &[Device]) -> Vec<(Device, Batch)> {
         .collect()
 }
 
-/// Median-ready pairs/s of `steps` training steps of the configured fusion network on random
-/// inputs, after one warm-up step: the real step `train` takes (`frozen`: backbones frozen),
-/// over the configured training devices.
-pub fn time_steps(
-    config: &Config,
-    batch: usize,
-    steps: usize,
-    classes: usize,
-    frozen: bool,
-) -> Result<Vec<f64>> {
-    let devices = training_devices(config);
-    let device = devices[0].clone();
-    let model_config = crate::config::ModelConfig {
-        modality: Modality::Rgbd,
-        ..config.model.clone()
-    };
-    let Network::Fusion(mut model) = NetworkConfig::new(model_config, classes).init(&device)?
-    else {
-        unreachable!("an rgbd config builds a fusion network")
-    };
-    if frozen {
-        model = model.freeze_backbones();
-    }
-    let size = config.model.image_size;
-    let input = || {
-        Tensor::<4>::random(
-            [batch, 3, size, size],
-            burn::tensor::Distribution::Normal(0.0, 1.0),
-            &device,
-        )
-    };
-    let labels: Vec<i64> = (0..batch as i64).map(|i| i % classes as i64).collect();
-    let batch_data = Batch {
-        rgb: input(),
-        normals: input(),
-        labels: Tensor::from_data(burn::tensor::TensorData::new(labels, [batch]), &device),
-        indices: (0..batch).collect(),
-    };
-    let mut stepper = Stepper::new(&config.train, devices);
-    let mut rates = Vec::with_capacity(steps);
-    for i in 0..=steps.max(1) {
-        let start = Instant::now();
-        let (m, _, _) = stepper.step(model, &batch_data, config.train.learning_rate)?;
-        model = m;
-        if i > 0 {
-            rates.push(batch as f64 / start.elapsed().as_secs_f64());
-        }
-    }
-    Ok(rates)
-}
-
-/// The configured training devices, as autodiff devices, the main one first.
-pub fn training_devices(config: &Config) -> Vec<Device> {
-    config
-        .training_devices()
-        .into_iter()
-        .map(|d| backend::of(d).autodiff())
-        .collect()
-}
 #[cfg(test)]
 pub(super) mod tests {
     use super::*;
+    use crate::backend;
 
     /// A small RGB model on a flex autodiff device.
-    pub(crate) fn rgb_stream() -> (crate::config::ModelConfig, SingleStream, Device) {
-        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
-        let cfg = crate::config::ModelConfig {
+    pub(crate) fn rgb_stream() -> (crate::model::ModelConfig, SingleStream, Device) {
+        let device = backend::device(crate::backend::BackendKind::Flex).autodiff();
+        let cfg = crate::model::ModelConfig {
             modality: Modality::Rgb,
             image_size: 32,
             ..Default::default()
@@ -403,8 +342,8 @@ pub(super) mod tests {
 
     #[test]
     fn frozen_backbones_stay_put_while_the_heads_learn() {
-        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
-        let cfg = crate::config::ModelConfig {
+        let device = backend::device(crate::backend::BackendKind::Flex).autodiff();
+        let cfg = crate::model::ModelConfig {
             projection_dim: 4,
             memory: 3,
             image_size: 32,
@@ -476,7 +415,7 @@ pub(super) mod tests {
 
     #[test]
     fn the_max_norm_constraint_caps_columns_and_keeps_weights_trainable() {
-        let device = backend::device(crate::config::BackendKind::Flex).autodiff();
+        let device = backend::device(crate::backend::BackendKind::Flex).autodiff();
         let weight = Tensor::<2>::from_data([[3.0f32, 0.1], [4.0, 0.2]], &device).require_grad();
         let constrained = max_norm(Param::from_tensor(weight), 2.0).val();
         assert!(constrained.is_require_grad());
@@ -490,9 +429,9 @@ pub(super) mod tests {
 
     #[test]
     fn a_step_shared_over_two_devices_adds_up_what_each_share_gives() {
-        let flex = backend::device(crate::config::BackendKind::Flex).autodiff();
-        let ndarray = backend::device(crate::config::BackendKind::Ndarray).autodiff();
-        let cfg = crate::config::ModelConfig {
+        let flex = backend::device(crate::backend::BackendKind::Flex).autodiff();
+        let ndarray = backend::device(crate::backend::BackendKind::Ndarray).autodiff();
+        let cfg = crate::model::ModelConfig {
             projection_dim: 4,
             memory: 3,
             image_size: 64,
@@ -555,7 +494,7 @@ pub(super) mod tests {
         let weight = model.proj_rgb[0].spatial.weight.val();
         assert_eq!(weight.device(), flex);
         assert_ne!(values(weight), before);
-        let plain = backend::device(crate::config::BackendKind::Flex);
+        let plain = backend::device(crate::backend::BackendKind::Flex);
         let logits = model.valid().forward(
             batch.rgb.clone().to_device(&plain),
             batch.normals.clone().to_device(&plain),

@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use rcfusion::config::ModelConfig;
+use rcfusion::model::ModelConfig;
 use serde::Deserialize;
 
 pub fn fixtures() -> PathBuf {

@@ -351,26 +351,76 @@ fn col2im_add(
     });
 }
 
-/// A `[rows, columns]` matrix in memory, by its row stride (columns are contiguous).
+/// A matrix in a slice: element `(r, c)` at `r * row_stride + c * col_stride`.
 #[derive(Clone, Copy)]
-struct Matrix {
-    ptr: *const f32,
+struct View<'a> {
+    data: &'a [f32],
     row_stride: usize,
+    col_stride: usize,
 }
 
-/// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]` on one thread; strides in elements.
-#[allow(clippy::too_many_arguments)]
+impl<'a> View<'a> {
+    /// A matrix whose rows are `row_stride` apart and whose columns are contiguous.
+    fn rows(data: &'a [f32], row_stride: usize) -> Self {
+        Self {
+            data,
+            row_stride,
+            col_stride: 1,
+        }
+    }
+
+    /// The transpose of [`View::rows`]: columns `col_stride` apart, rows contiguous.
+    fn columns(data: &'a [f32], col_stride: usize) -> Self {
+        Self {
+            data,
+            row_stride: 1,
+            col_stride,
+        }
+    }
+
+    /// Checks that the slice holds every element of a `rows × columns` matrix.
+    fn check(&self, rows: usize, columns: usize) {
+        let last = (rows.max(1) - 1) * self.row_stride + (columns.max(1) - 1) * self.col_stride;
+        assert!(
+            rows == 0 || columns == 0 || last < self.data.len(),
+            "a {rows}×{columns} operand does not fit its buffer"
+        );
+    }
+}
+
+/// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]` on one thread, into a buffer of its own; `dst`'s rows
+/// are `dst_rs` apart.
 fn matmul(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: View,
+    rhs: View,
+) {
+    View::rows(dst, dst_rs).check(m, n);
+    // SAFETY: `dst` holds every element written (checked just above) and is borrowed
+    // exclusively, so no other thread touches it.
+    unsafe { matmul_raw((m, n, k), dst.as_mut_ptr(), dst_rs, accumulate, lhs, rhs) }
+}
+
+/// [`matmul`] into memory that other threads write other parts of.
+///
+/// # Safety
+/// `dst` must be valid for reads and writes at `i * dst_rs + j` for every `i < m` and
+/// `j < n`, and no other thread may access those elements during the call.
+unsafe fn matmul_raw(
     (m, n, k): (usize, usize, usize),
     dst: *mut f32,
     dst_rs: usize,
     accumulate: bool,
-    lhs: *const f32,
-    (lhs_rs, lhs_cs): (usize, usize),
-    rhs: *const f32,
-    (rhs_rs, rhs_cs): (usize, usize),
+    lhs: View,
+    rhs: View,
 ) {
-    // SAFETY: every caller passes pointers into live buffers sized for these shapes and strides.
+    lhs.check(m, k);
+    rhs.check(k, n);
+    // SAFETY: `lhs` and `rhs` hold every element gemm reads (checked above); `dst` is valid and
+    // unshared for every element gemm writes, by this function's contract.
     unsafe {
         gemm::gemm(
             m,
@@ -380,12 +430,12 @@ fn matmul(
             1,
             dst_rs as isize,
             accumulate,
-            lhs,
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs,
-            rhs_cs as isize,
-            rhs_rs as isize,
+            lhs.data.as_ptr(),
+            lhs.col_stride as isize,
+            lhs.row_stride as isize,
+            rhs.data.as_ptr(),
+            rhs.col_stride as isize,
+            rhs.row_stride as isize,
             1.0f32,
             1.0f32,
             false,
@@ -396,30 +446,63 @@ fn matmul(
     }
 }
 
-/// A raw pointer that may cross threads: each chunk writes its own disjoint part.
+/// An output buffer that the threads of a parallel loop write disjoint elements of: each
+/// output position belongs to exactly one chunk of the plan
+/// (`plans_cover_every_output_once_in_even_parts`).
 #[derive(Clone, Copy)]
-struct Shared(*mut f32);
+struct Shared {
+    ptr: *mut f32,
+    len: usize,
+}
+
+// SAFETY: a `Shared` is made from a `&mut [f32]` that outlives the parallel loop it is used in,
+// and it writes only through `matmul_raw` and `Shared::slice_mut`, whose callers keep the
+// threads to disjoint elements; moving the pointer to another thread races with nothing.
 unsafe impl Send for Shared {}
+// SAFETY: as for `Send`: a shared `Shared` gives out only pointers and checked slices.
 unsafe impl Sync for Shared {}
 
 impl Shared {
-    /// The pointer `offset` elements on (a method, so closures capture the whole `Shared`).
-    fn at(self, offset: usize) -> *mut f32 {
-        // SAFETY: callers stay inside the buffer the pointer came from.
-        unsafe { self.0.add(offset) }
+    fn new(buffer: &mut [f32]) -> Self {
+        Self {
+            ptr: buffer.as_mut_ptr(),
+            len: buffer.len(),
+        }
+    }
+
+    /// The address of element `offset` for `rows` rows of `columns` elements, `stride` apart,
+    /// checked to lie inside the buffer.
+    fn strided(self, offset: usize, rows: usize, columns: usize, stride: usize) -> *mut f32 {
+        let end = offset + (rows.max(1) - 1) * stride + columns;
+        assert!(end <= self.len, "rows {offset}..{end} outside a buffer of {}", self.len);
+        // SAFETY: `offset ≤ end ≤ len`, so the pointer stays inside the buffer.
+        unsafe { self.ptr.add(offset) }
+    }
+
+    /// Elements `offset..offset + len` as a slice.
+    ///
+    /// # Safety
+    /// No other thread may access those elements while the slice lives.
+    unsafe fn slice_mut<'a>(self, offset: usize, len: usize) -> &'a mut [f32] {
+        let start = self.strided(offset, 1, len, 0);
+        // SAFETY: inside the buffer (checked by `strided`), and unshared by the caller's
+        // contract.
+        unsafe { std::slice::from_raw_parts_mut(start, len) }
     }
 }
 
 /// The chunk's columns of a `[batch, out_channels, positions]` tensor as a `[out_channels,
 /// columns]` matrix: in place for one image, gathered into `scratch` for several.
-fn chunk_columns(t: &[f32], g: &Geometry, chunk: &Chunk, scratch: &mut Vec<f32>) -> Matrix {
+fn chunk_columns<'a>(
+    t: &'a [f32],
+    g: &Geometry,
+    chunk: &Chunk,
+    scratch: &'a mut Vec<f32>,
+) -> View<'a> {
     let positions = g.positions();
     if chunk.images == 1 {
         let start = chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
-        return Matrix {
-            ptr: t[start..].as_ptr(),
-            row_stride: positions,
-        };
+        return View::rows(&t[start..], positions);
     }
     let columns = chunk.columns(g.out_width());
     scratch.clear();
@@ -430,10 +513,7 @@ fn chunk_columns(t: &[f32], g: &Geometry, chunk: &Chunk, scratch: &mut Vec<f32>)
             scratch[o * columns + i * positions..][..positions].copy_from_slice(src);
         }
     }
-    Matrix {
-        ptr: scratch.as_ptr(),
-        row_stride: columns,
-    }
+    View::rows(scratch, columns)
 }
 
 fn all_chunks(plan: &Plan) -> Vec<&Chunk> {
@@ -515,7 +595,7 @@ fn forward_with(
     let k = g.patch_len();
     let source = Source::new(x, g);
     let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
-    let out = Shared(y.as_mut_ptr());
+    let out = Shared::new(&mut y);
     let plan = plan(g, cuts.columns, rayon::current_num_threads());
     all_chunks(&plan).into_par_iter().for_each_init(
         || (Vec::new(), Vec::new()),
@@ -523,13 +603,9 @@ fn forward_with(
             let columns = chunk.columns(g.out_width());
             let multi = chunk.images > 1;
             let start = chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
-            let (dst, dst_rs) = if multi {
+            if multi {
                 scratch.resize(g.out_channels * columns, 0.0);
-                (scratch.as_mut_ptr(), columns)
-            } else {
-                // This chunk's columns of `y` belong to it alone.
-                (out.at(start), positions)
-            };
+            }
             for Block {
                 channels,
                 first,
@@ -538,23 +614,24 @@ fn forward_with(
             {
                 col.resize(rows * columns, 0.0);
                 im2col(&source, g, chunk, channels, col);
-                matmul(
-                    (g.out_channels, columns, rows),
-                    dst,
-                    dst_rs,
-                    first > 0,
-                    w[first..].as_ptr(),
-                    (k, 1),
-                    col.as_ptr(),
-                    (columns, 1),
-                );
+                let dims = (g.out_channels, columns, rows);
+                let (lhs, rhs) = (View::rows(&w[first..], k), View::rows(col, columns));
+                if multi {
+                    matmul(dims, scratch, columns, first > 0, lhs, rhs);
+                } else {
+                    let dst = out.strided(start, g.out_channels, columns, positions);
+                    // SAFETY: `dst` is checked to hold the chunk's columns of `y` for every
+                    // output channel, and those belong to this chunk alone (the plan covers
+                    // each output once), so no other thread touches them.
+                    unsafe { matmul_raw(dims, dst, positions, first > 0, lhs, rhs) };
+                }
             }
             if !multi {
                 if let Some(e) = &epilogue {
                     for o in 0..g.out_channels {
                         let at = start + o * positions;
-                        // SAFETY: as above, and inside `y`.
-                        let row = unsafe { std::slice::from_raw_parts_mut(out.at(at), columns) };
+                        // SAFETY: the chunk's own columns of `y`, as for the product above.
+                        let row = unsafe { out.slice_mut(at, columns) };
                         e.apply(o, row, at);
                     }
                 }
@@ -566,10 +643,9 @@ fn forward_with(
                         if let Some(e) = &epilogue {
                             e.apply(o, src, start);
                         }
-                        // SAFETY: as above; `src` and the destination do not overlap.
-                        unsafe {
-                            std::ptr::copy_nonoverlapping(src.as_ptr(), out.at(start), positions)
-                        };
+                        // SAFETY: image `image`'s plane `o` of `y` belongs to this chunk alone
+                        // (the plan covers each output once).
+                        unsafe { out.slice_mut(start, positions) }.copy_from_slice(src);
                     }
                 }
             }
@@ -621,16 +697,9 @@ fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> 
                 {
                     col.resize(rows * columns, 0.0);
                     // col[rows, columns] = wᵀ[rows, out_channels] · dy[out_channels, columns]
-                    matmul(
-                        (rows, columns, g.out_channels),
-                        col.as_mut_ptr(),
-                        columns,
-                        false,
-                        w[first..].as_ptr(),
-                        (1, k),
-                        dy.ptr,
-                        (dy.row_stride, 1),
-                    );
+                    let dims = (rows, columns, g.out_channels);
+                    let weight = View::columns(&w[first..], k);
+                    matmul(dims, col, columns, false, weight, dy);
                     col2im_add(col, g, chunk, channels, unit.images.start, dx);
                 }
             }
@@ -672,16 +741,9 @@ fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32>
                     col.resize(rows * columns, 0.0);
                     im2col(&source, g, chunk, channels, &mut col);
                     // dw[out_channels, rows] += dy[out_channels, columns] · colᵀ[columns, rows]
-                    matmul(
-                        (g.out_channels, rows, columns),
-                        dw[first..].as_mut_ptr(),
-                        k,
-                        true,
-                        dy.ptr,
-                        (dy.row_stride, 1),
-                        col.as_ptr(),
-                        (1, columns),
-                    );
+                    let dims = (g.out_channels, rows, columns);
+                    let patches = View::columns(&col, columns);
+                    matmul(dims, &mut dw[first..], k, true, dy, patches);
                 }
             }
             dw

@@ -1,7 +1,7 @@
 //! Class probabilities for image pairs, from a native checkpoint or an imported PyTorch state
 //! dict.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
@@ -9,12 +9,39 @@ use burn::tensor::activation::softmax;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::config::{Config, DataConfig, Modality, ModelConfig};
-use crate::data::dataset::{DepthSource, Location, RawSample, read_classes};
+use crate::data::DataConfig;
+use crate::model::{Modality, ModelConfig};
+use crate::data::dataset::{DepthSource, RawSample, read_classes};
 use crate::data::image::{batch, normalised_chw, read_rgb};
 use crate::data::preprocess::{Settings, encode_pair};
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig, import};
+
+mod output;
+mod pairs;
+
+pub use output::{print_many, print_one};
+pub use pairs::{DepthInput, Pair, pairs_in_dir, pairs_in_list};
+
+/// What a PyTorch state dict does not say itself: the `[model]` settings it was built with
+/// and the `[data]` settings its inputs are prepared with.
+#[derive(Debug, Clone, Copy)]
+pub struct StateDictSettings<'a> {
+    pub model: &'a ModelConfig,
+    pub data: &'a DataConfig,
+}
+
+/// [`import_network`], with the preprocessing settings a checkpoint records.
+pub fn import_state_dict(
+    weights: &Path,
+    settings: StateDictSettings,
+    classes: Vec<String>,
+    device: &Device,
+) -> Result<(Network, CheckpointInfo)> {
+    let (network, mut info) = import_network(weights, settings.model, classes, device)?;
+    info.preprocessing = Some(Settings::new(settings.data, settings.model.image_size));
+    Ok((network, info))
+}
 
 /// Builds a network from `model` and fills it from a PyTorch state dict, checking every name.
 pub fn import_network(
@@ -64,7 +91,7 @@ impl Predictor {
     /// which case `model` and `classes` must say what it is.
     pub fn open(
         weights: &Path,
-        config: Option<&Config>,
+        state_dict: Option<StateDictSettings>,
         classes: Option<&Path>,
         device: Device,
     ) -> Result<Self> {
@@ -86,7 +113,7 @@ impl Predictor {
             }
             (network, info)
         } else {
-            let config = config.with_context(|| {
+            let settings = state_dict.with_context(|| {
                 format!(
                     "{} is a PyTorch state dict: pass --config with its [model] settings",
                     weights.display()
@@ -98,10 +125,7 @@ impl Predictor {
                     weights.display()
                 )
             })?;
-            let (network, mut info) =
-                import_network(weights, &config.model, read_classes(classes)?, &device)?;
-            info.preprocessing = Some(Settings::new(&config.data, config.model.image_size));
-            (network, info)
+            import_state_dict(weights, settings, read_classes(classes)?, &device)?
         };
         Ok(Self {
             network,
@@ -226,186 +250,6 @@ impl Predictor {
             .map(<[f32]>::to_vec)
             .collect())
     }
-}
-
-/// One image pair to classify.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Pair {
-    pub rgb: Option<PathBuf>,
-    pub depth: Option<DepthInput>,
-}
-
-impl Pair {
-    /// The files of the pair, for messages and output.
-    pub fn describe(&self) -> (Option<&Path>, Option<&Path>) {
-        let depth = self.depth.as_ref().map(|d| match d {
-            DepthInput::Encoded(p) => p.as_path(),
-            DepthInput::Raw { depth, .. } => depth.as_path(),
-        });
-        (self.rgb.as_deref(), depth)
-    }
-}
-
-/// The depth side of a pair.
-#[derive(Debug, Clone, PartialEq)]
-pub enum DepthInput {
-    /// An already encoded image (surface normals, or jet).
-    Encoded(PathBuf),
-    /// A raw 16-bit millimetre depth crop, and where the crop sits in the frame.
-    Raw {
-        depth: PathBuf,
-        loc: Option<Location>,
-    },
-}
-
-impl DepthInput {
-    /// A raw depth crop located by `--loc x,y`, or by the `_loc.txt` beside a
-    /// `_depthcrop.png` when there is one.
-    pub fn raw(depth: &Path, loc: Option<&str>) -> Result<Self> {
-        let loc = match loc {
-            Some(text) => {
-                let (x, y) = text
-                    .split_once(',')
-                    .and_then(|(x, y)| Some((x.trim().parse().ok()?, y.trim().parse().ok()?)))
-                    .with_context(|| {
-                        format!(
-                            "--loc expects x,y (the crop's 1-based top-left corner), got {text:?}"
-                        )
-                    })?;
-                Some(Location::Corner(x, y))
-            }
-            None => {
-                let name = depth.file_name().and_then(|n| n.to_str()).unwrap_or("");
-                name.strip_suffix("_depthcrop.png")
-                    .map(|stem| depth.with_file_name(format!("{stem}_loc.txt")))
-                    .filter(|p| p.is_file())
-                    .map(Location::File)
-            }
-        };
-        Ok(DepthInput::Raw {
-            depth: depth.to_path_buf(),
-            loc,
-        })
-    }
-
-    /// A depth file whose kind is read from the file itself: single-channel 16-bit is raw
-    /// depth (located as [`DepthInput::raw`] does), anything else an encoded image. A file
-    /// whose header cannot be read is taken as encoded: reading it then names the problem.
-    pub fn detect(path: &Path, loc: Option<&str>) -> Result<Self> {
-        let color = image::ImageReader::open(path)
-            .ok()
-            .and_then(|r| r.with_guessed_format().ok())
-            .and_then(|r| r.into_decoder().ok())
-            .map(|d| image::ImageDecoder::color_type(&d));
-        if color == Some(image::ColorType::L16) {
-            Self::raw(path, loc)
-        } else if loc.is_some() {
-            bail!(
-                "{} is an encoded depth image: a crop location applies only to raw 16-bit depth",
-                path.display()
-            )
-        } else {
-            Ok(DepthInput::Encoded(path.to_path_buf()))
-        }
-    }
-}
-
-/// The pairs in a folder (searched recursively, in path order): Washington RGB-D crops
-/// (`X_crop.png` with `X_depthcrop.png` and its `X_loc.txt`), and `X_rgb.png` with
-/// `X_normals.png` or `X_depth.png`. An RGB image with no depth partner is a pair without
-/// depth (enough for an RGB model; an error for the others).
-pub fn pairs_in_dir(dir: &Path) -> Result<Vec<Pair>> {
-    if !dir.is_dir() {
-        bail!("{} is not a folder", dir.display());
-    }
-    let mut files = Vec::new();
-    let mut pending = vec![dir.to_path_buf()];
-    while let Some(d) = pending.pop() {
-        for entry in
-            std::fs::read_dir(&d).with_context(|| format!("cannot list {}", d.display()))?
-        {
-            let path = entry?.path();
-            if path.is_dir() {
-                pending.push(path);
-            } else {
-                files.push(path);
-            }
-        }
-    }
-    files.sort();
-    let mut pairs = Vec::new();
-    for rgb in files {
-        let Some(name) = rgb.file_name().and_then(|n| n.to_str()) else {
-            continue;
-        };
-        let partners = if let Some(stem) = name.strip_suffix("_crop.png") {
-            vec![format!("{stem}_depthcrop.png")]
-        } else if let Some(stem) = name.strip_suffix("_rgb.png") {
-            vec![format!("{stem}_normals.png"), format!("{stem}_depth.png")]
-        } else {
-            continue;
-        };
-        let depth = partners
-            .iter()
-            .map(|p| rgb.with_file_name(p))
-            .find(|p| p.is_file())
-            .map(|p| DepthInput::detect(&p, None))
-            .transpose()?;
-        pairs.push(Pair {
-            rgb: Some(rgb),
-            depth,
-        });
-    }
-    if pairs.is_empty() {
-        bail!(
-            "{} holds no image pairs (expected X_crop.png + X_depthcrop.png, or X_rgb.png + X_normals.png / X_depth.png)",
-            dir.display()
-        );
-    }
-    Ok(pairs)
-}
-
-/// The pairs of a list file: one pair per line, `rgb,depth` (comma or tab separated; a third
-/// field `x y` or `x;y` gives a raw crop's corner), paths relative to the list's folder; blank
-/// lines, `#` comments and a header line starting with `rgb` are skipped. An empty depth field
-/// is a pair without depth.
-pub fn pairs_in_list(list: &Path) -> Result<Vec<Pair>> {
-    let text =
-        std::fs::read_to_string(list).with_context(|| format!("cannot read {}", list.display()))?;
-    let base = list.parent().unwrap_or(Path::new("."));
-    let mut pairs = Vec::new();
-    for (n, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') || (n == 0 && line.starts_with("rgb")) {
-            continue;
-        }
-        let at = || format!("{} line {}", list.display(), n + 1);
-        let fields: Vec<&str> = line
-            .split(if line.contains('\t') { '\t' } else { ',' })
-            .map(str::trim)
-            .collect();
-        if fields.is_empty() || fields.len() > 3 || fields[0].is_empty() {
-            bail!("{}: expected rgb,depth[,x y], got {line:?}", at());
-        }
-        let loc = fields.get(2).filter(|f| !f.is_empty()).map(|f| {
-            f.split([' ', ';', ','])
-                .filter(|s| !s.is_empty())
-                .collect::<Vec<_>>()
-                .join(",")
-        });
-        let depth = match fields.get(1).filter(|f| !f.is_empty()) {
-            Some(d) => Some(DepthInput::detect(&base.join(d), loc.as_deref()).with_context(at)?),
-            None => None,
-        };
-        pairs.push(Pair {
-            rgb: Some(base.join(fields[0])),
-            depth,
-        });
-    }
-    if pairs.is_empty() {
-        bail!("{} lists no image pairs", list.display());
-    }
-    Ok(pairs)
 }
 
 /// Orders classes by probability (ties keep class-index order).

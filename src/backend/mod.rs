@@ -1,0 +1,182 @@
+//! The one place where a configured backend becomes a burn device: the `backend` and
+//! `devices` settings, the devices they name, and the extension through which flex runs this
+//! crate's kernels.
+
+pub mod extension;
+
+use anyhow::{Result, bail};
+use burn::tensor::{Device, DeviceKind};
+use serde::{Deserialize, Serialize};
+
+/// Which burn backend runs the tensors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendKind {
+    /// burn's fast pure-Rust CPU backend.
+    #[default]
+    Flex,
+    /// The ndarray CPU backend (slower; kept because users ask for it by name).
+    Ndarray,
+    /// GPUs through wgpu (Vulkan, Metal, DirectX), or a software Vulkan driver.
+    Wgpu,
+}
+
+impl BackendKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendKind::Flex => "flex",
+            BackendKind::Ndarray => "ndarray",
+            BackendKind::Wgpu => "wgpu",
+        }
+    }
+}
+
+/// Which wgpu adapter a device names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Adapter {
+    /// The one wgpu picks (a high-power GPU where there is one).
+    Default,
+    /// The n-th discrete GPU.
+    Discrete(usize),
+    /// The n-th integrated GPU.
+    Integrated(usize),
+    /// A software (CPU) adapter.
+    Cpu,
+}
+
+/// One entry of `devices`: `flex`, `ndarray`, `wgpu` (the default adapter), `wgpu:N` (the N-th
+/// discrete GPU), `wgpu:integrated:N` or `wgpu:cpu`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct DeviceSpec {
+    pub backend: BackendKind,
+    /// Always `Default` for the CPU backends.
+    pub adapter: Adapter,
+}
+
+impl DeviceSpec {
+    /// The backend's default device.
+    pub fn of(backend: BackendKind) -> Self {
+        Self {
+            backend,
+            adapter: Adapter::Default,
+        }
+    }
+}
+
+impl TryFrom<String> for DeviceSpec {
+    type Error = String;
+
+    fn try_from(text: String) -> std::result::Result<Self, String> {
+        let index = |n: &str| {
+            n.parse::<usize>()
+                .map_err(|_| format!("device `{text}`: `{n}` is not an adapter index"))
+        };
+        let unknown = || {
+            format!(
+                "unknown device `{text}`: expected flex, ndarray, wgpu, wgpu:N, wgpu:integrated:N or wgpu:cpu"
+            )
+        };
+        let parts: Vec<&str> = text.split(':').collect();
+        let backend = [BackendKind::Flex, BackendKind::Ndarray, BackendKind::Wgpu]
+            .into_iter()
+            .find(|b| b.name() == parts[0])
+            .ok_or_else(unknown)?;
+        let adapter = match (backend, &parts[1..]) {
+            (_, []) => Adapter::Default,
+            (BackendKind::Wgpu, ["cpu"]) => Adapter::Cpu,
+            (BackendKind::Wgpu, ["integrated", n]) => Adapter::Integrated(index(n)?),
+            (BackendKind::Wgpu, [n]) => Adapter::Discrete(index(n)?),
+            _ => return Err(unknown()),
+        };
+        Ok(Self { backend, adapter })
+    }
+}
+
+impl From<DeviceSpec> for String {
+    fn from(d: DeviceSpec) -> String {
+        d.to_string()
+    }
+}
+
+impl std::fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let name = self.backend.name();
+        match self.adapter {
+            Adapter::Default => write!(f, "{name}"),
+            Adapter::Discrete(n) => write!(f, "{name}:{n}"),
+            Adapter::Integrated(n) => write!(f, "{name}:integrated:{n}"),
+            Adapter::Cpu => write!(f, "{name}:cpu"),
+        }
+    }
+}
+
+
+/// The inference device for `kind`. Training asks for `.autodiff()` on top of it.
+pub fn device(kind: BackendKind) -> Device {
+    of(DeviceSpec::of(kind))
+}
+
+/// The device a `devices` entry names.
+pub fn of(spec: DeviceSpec) -> Device {
+    match spec.backend {
+        BackendKind::Flex => Device::flex(),
+        #[allow(deprecated)] // ndarray is deprecated upstream but our users ask for it
+        BackendKind::Ndarray => Device::ndarray(),
+        BackendKind::Wgpu => Device::wgpu(match spec.adapter {
+            Adapter::Default => DeviceKind::DefaultDevice,
+            Adapter::Discrete(n) => DeviceKind::DiscreteGpu(n),
+            Adapter::Integrated(n) => DeviceKind::IntegratedGpu(n),
+            Adapter::Cpu => DeviceKind::Cpu,
+        }),
+    }
+}
+
+/// Keeps freed memory in the heap for the next allocation. Tensors of tens to hundreds of
+/// megabytes are allocated and freed many times a step; glibc serves those above its mmap
+/// threshold with fresh mappings and returns them to the kernel when freed, so every step would
+/// fault their pages in again. Raising the threshold and never trimming the heap costs a few
+/// percent of peak memory (docs/performance.md has the figures).
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt takes plain integers and only changes allocator parameters; glibc
+    // serialises it against allocations, so calling it at any time is sound.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
+/// Checks a `devices` list against the `backend`: the first device keeps the model, so it
+/// must be of that backend, and no device may be listed twice.
+pub fn check_devices(backend: BackendKind, devices: &[DeviceSpec]) -> Result<()> {
+    if let Some(first) = devices.first()
+        && first.backend != backend
+    {
+        bail!(
+            "devices: the first device ({first}) keeps the model, so it must be of backend {}",
+            backend.name()
+        );
+    }
+    for (i, d) in devices.iter().enumerate() {
+        if devices[..i].contains(d) {
+            bail!("devices: {d} is listed twice");
+        }
+    }
+    Ok(())
+}
+
+/// The training devices: `devices`, or the backend's default device when none are listed.
+pub fn training_specs(backend: BackendKind, devices: &[DeviceSpec]) -> Vec<DeviceSpec> {
+    if devices.is_empty() {
+        vec![DeviceSpec::of(backend)]
+    } else {
+        devices.to_vec()
+    }
+}
+
+/// The devices `specs` name, as autodiff devices, in order (the main one first).
+pub fn autodiff_devices(specs: &[DeviceSpec]) -> Vec<Device> {
+    specs.iter().map(|&d| of(d).autodiff()).collect()
+}

@@ -1,0 +1,40 @@
+//! `rcfusion bench`.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+use rcfusion::bench;
+use rcfusion::config::Config;
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// TOML config (backend, [model], [data]).
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    #[arg(long, value_enum, default_value = "infer")]
+    mode: bench::Mode,
+    /// Pairs per step (infer, load); crops per run (preprocess).
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Timed steps after the warm-up.
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// Class count of the benchmarked network.
+    #[arg(long, default_value_t = 51)]
+    classes: usize,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn exec(args: BenchArgs) -> Result<()> {
+    let config = Config::load(&args.config)?;
+    let report = bench::run(&config, args.mode, args.batch, args.steps, args.classes)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!("{report}");
+    }
+    Ok(())
+}

@@ -1,0 +1,47 @@
+//! `rcfusion import`.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use rcfusion::backend::{self, BackendKind};
+use rcfusion::config::Config;
+use rcfusion::data::dataset::read_classes;
+use rcfusion::model::checkpoint;
+use rcfusion::predict::{StateDictSettings, import_state_dict};
+
+#[derive(Args)]
+pub struct ImportArgs {
+    /// PyTorch state dict (.pth, .pt or .safetensors).
+    #[arg(long, value_name = "FILE")]
+    weights: PathBuf,
+    /// TOML config whose [model] section describes the state dict.
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    /// Class names, one per line in class-index order.
+    #[arg(long, value_name = "FILE")]
+    classes: PathBuf,
+    /// Where to write the native checkpoint (.bpk).
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
+}
+
+pub fn exec(args: ImportArgs) -> Result<()> {
+    let config = Config::load(&args.config)?;
+    let classes = read_classes(&args.classes)?;
+    let device = backend::device(BackendKind::Flex);
+    let settings = StateDictSettings {
+        model: &config.model,
+        data: &config.data,
+    };
+    let (network, info) = import_state_dict(&args.weights, settings, classes, &device)?;
+    checkpoint::save(&network, &info, &args.out)
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    println!(
+        "wrote {} ({} model, {} classes)",
+        args.out.display(),
+        info.network.model.modality.name(),
+        info.classes.len()
+    );
+    Ok(())
+}

@@ -1,0 +1,10 @@
+//! One file per subcommand: its arguments and the library call that carries it out.
+
+pub mod bench;
+pub mod demo;
+pub mod eval;
+pub mod import;
+pub mod predict;
+pub mod preprocess;
+pub mod synth;
+pub mod train;

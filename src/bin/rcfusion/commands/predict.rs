@@ -1,0 +1,100 @@
+//! `rcfusion predict`.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use clap::Args;
+use rcfusion::backend::{self, BackendKind};
+use rcfusion::config::Config;
+use rcfusion::predict::{
+    DepthInput, Pair, Predictor, StateDictSettings, pairs_in_dir, pairs_in_list, print_many,
+    print_one,
+};
+
+#[derive(Args)]
+pub struct PredictArgs {
+    /// Native checkpoint (.bpk), or a PyTorch state dict (.pth, .safetensors).
+    #[arg(long, value_name = "FILE")]
+    checkpoint: PathBuf,
+    /// TOML config: its [model] section describes a PyTorch state dict, and its backend is used.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Class names, one per line in class-index order (for a PyTorch state dict).
+    #[arg(long, value_name = "FILE")]
+    classes: Option<PathBuf>,
+    /// The RGB image (any size; resized to the model's input size).
+    #[arg(long, value_name = "PNG")]
+    rgb: Option<PathBuf>,
+    /// The surface-normal image of the same crop.
+    #[arg(long, value_name = "PNG", conflicts_with = "depth")]
+    normals: Option<PathBuf>,
+    /// Or the raw 16-bit millimetre depth crop: encoded, squared and resized as `preprocess`
+    /// does, with the checkpoint's settings.
+    #[arg(long, value_name = "PNG")]
+    depth: Option<PathBuf>,
+    /// With --depth: the crop's 1-based top-left corner x,y in the full frame (default: the
+    /// _loc.txt beside a _depthcrop.png).
+    #[arg(long, value_name = "X,Y", requires = "depth")]
+    loc: Option<String>,
+    /// Or every pair in a folder (recursively): X_crop.png + X_depthcrop.png (+ X_loc.txt),
+    /// or X_rgb.png + X_normals.png / X_depth.png. 16-bit depth is taken as raw.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["rgb", "normals", "depth", "list"])]
+    input_dir: Option<PathBuf>,
+    /// Or the pairs of a list file: one `rgb,depth[,x y]` line per pair, paths relative to
+    /// the list (tab-separated works too).
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["rgb", "normals", "depth"])]
+    list: Option<PathBuf>,
+    /// Pairs per forward pass with --input-dir / --list.
+    #[arg(long, default_value_t = 16, value_name = "N")]
+    batch: usize,
+    /// How many of the most probable classes to list.
+    #[arg(long, default_value_t = 5, value_name = "N")]
+    top_k: usize,
+    /// Print JSON: {"top": [{"label", "probability"}], "probabilities": [...]}; with
+    /// --input-dir / --list one line per pair, with "rgb" and "depth" (or "error").
+    #[arg(long)]
+    json: bool,
+    /// Backend, overriding the config's: flex, ndarray or wgpu.
+    #[arg(long, value_enum)]
+    backend: Option<BackendKind>,
+}
+
+pub fn exec(args: PredictArgs) -> Result<()> {
+    let config = args.config.as_deref().map(Config::load).transpose()?;
+    let kind = args
+        .backend
+        .or(config.as_ref().map(|c| c.backend))
+        .unwrap_or_default();
+    let state_dict = config.as_ref().map(|c| StateDictSettings {
+        model: &c.model,
+        data: &c.data,
+    });
+    let predictor = Predictor::open(
+        &args.checkpoint,
+        state_dict,
+        args.classes.as_deref(),
+        backend::device(kind),
+    )?;
+    let pairs = match (&args.input_dir, &args.list) {
+        (Some(dir), _) => pairs_in_dir(dir)?,
+        (None, Some(list)) => pairs_in_list(list)?,
+        (None, None) => {
+            let depth = match (&args.depth, &args.normals) {
+                (Some(d), _) => Some(DepthInput::raw(d, args.loc.as_deref())?),
+                (None, Some(n)) => Some(DepthInput::Encoded(n.clone())),
+                (None, None) => None,
+            };
+            let pair = Pair {
+                rgb: args.rgb.clone(),
+                depth,
+            };
+            return print_one(&predictor.predict(&pair, args.top_k)?, args.json);
+        }
+    };
+    let answers = predictor.predict_many(&pairs, args.top_k, args.batch);
+    let failed = print_many(&pairs, answers, args.json)?;
+    if failed > 0 {
+        bail!("{failed} of {} pairs could not be predicted", pairs.len());
+    }
+    Ok(())
+}

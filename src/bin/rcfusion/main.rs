@@ -1,0 +1,106 @@
+//! The `rcfusion` command line: parses the arguments and hands each subcommand to its file in
+//! `commands/`, which calls the library.
+
+mod commands;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// RCFusion: RGB-D object recognition with recurrent convolutional fusion.
+///
+/// Two ResNet-18 streams (RGB, and depth as a surface-normal image) are read at nine levels;
+/// each level is projected to a vector, the RGB and depth vectors are concatenated, and the
+/// nine-step sequence goes through a GRU whose last state is classified.
+#[derive(Parser)]
+#[command(name = "rcfusion", version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Classify an RGB image and its surface-normal image.
+    ///
+    /// With a native checkpoint (.bpk) nothing else is needed. With a PyTorch state dict
+    /// (.pth or .safetensors, names as in the README) pass --config for the [model] settings
+    /// and --classes for the class names.
+    ///
+    /// Example: rcfusion predict --checkpoint model.bpk --rgb mug_crop.png --normals mug_normals.png
+    Predict(commands::predict::PredictArgs),
+    /// Convert a PyTorch RCFusion state dict into a native checkpoint.
+    ///
+    /// Every tensor is checked: a missing, unexpected or wrongly shaped one is an error that
+    /// lists them all.
+    ///
+    /// Example: rcfusion import --weights rcfusion.pth --config configs/wrgbd.toml
+    /// --classes classes.txt --out rcfusion.bpk
+    Import(commands::import::ImportArgs),
+    /// Generate the built-in synthetic RGB-D dataset in the Washington RGB-D layout.
+    ///
+    /// Categories cross colours with surface profiles under one silhouette, so RGB alone and
+    /// depth alone cannot tell them apart and both together can.
+    ///
+    /// Example: rcfusion synth --out data/synthetic --categories 4 --instances 4 --frames 12
+    Synth(commands::synth::SynthArgs),
+    /// Encode depth, square and resize a dataset into a training-ready processed set.
+    ///
+    /// Writes [data] processed: image pairs, manifest.json, classes.txt, splits.json, stats.json
+    /// and report.json (every skipped sample with the reason). A second run only redoes what is
+    /// missing or changed.
+    ///
+    /// Example: rcfusion preprocess --config configs/wrgbd.toml --json
+    Preprocess(commands::preprocess::PreprocessArgs),
+    /// Train the configured stages (rgb, depth, fusion) on one or more splits.
+    ///
+    /// Each stage keeps its validation-selected checkpoint and its per-epoch metrics
+    /// (metrics.jsonl, metrics.csv) in [train] output/split_<N>/<stage>/. With
+    /// `devices = ["wgpu:0", "wgpu:1"]` (top level of the config) every batch is shared over the
+    /// listed devices, data-parallel; the first keeps the model.
+    ///
+    /// Example: rcfusion train --config configs/wrgbd.toml --splits 1-10
+    Train(commands::train::TrainArgs),
+    /// Test accuracy of every trained stage per split, with mean ± std (the paper's Table I).
+    ///
+    /// Prints the table and writes eval.md and eval.json into [train] output, with figures:
+    /// report/ there holds the per-class accuracy chart (Fig. 4), a confusion matrix per
+    /// stage and confused.md (Table III: each class's most confused class); split_<N>/report/
+    /// holds report.json (per-class accuracy and confusion counts), curves.svg (training
+    /// curves) and tsne_<stage>.svg (Fig. 5: the test features embedded by t-SNE).
+    ///
+    /// Example: rcfusion eval --config configs/wrgbd.toml --splits 1-10 --json
+    Eval(commands::eval::EvalArgs),
+    /// Run the main job on the built-in synthetic dataset: synth, preprocess, train the three
+    /// stages on split 1, evaluate, and print the RGB / Depth / RGB-D table.
+    Demo(commands::demo::DemoArgs),
+    /// Time the real code paths: inference, training steps, preprocessing, loading.
+    ///
+    /// Reports the median and spread of pairs/s (crops/s for preprocess) after one warm-up
+    /// step, GFLOP/s from the analytic FLOP count, and peak resident memory. infer, train and
+    /// train-frozen need no dataset: they run on random inputs of the configured size.
+    ///
+    /// Example: rcfusion bench --config configs/wrgbd.toml --mode infer --batch 8 --steps 5
+    Bench(commands::bench::BenchArgs),
+}
+
+fn main() -> ExitCode {
+    rcfusion::backend::keep_freed_memory();
+    let result = match Cli::parse().command {
+        Command::Predict(args) => commands::predict::exec(args),
+        Command::Import(args) => commands::import::exec(args),
+        Command::Synth(args) => commands::synth::exec(args),
+        Command::Preprocess(args) => commands::preprocess::exec(args),
+        Command::Train(args) => commands::train::exec(args),
+        Command::Eval(args) => commands::eval::exec(args),
+        Command::Demo(args) => commands::demo::exec(args),
+        Command::Bench(args) => commands::bench::exec(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

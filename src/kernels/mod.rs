@@ -1,0 +1,7 @@
+//! CPU kernels on plain `f32` slices, with no burn types: what flex runs for the ResNet streams'
+//! convolutions, batch norms and max pool, forward and backward. `backend::extension` hands
+//! them burn's tensors; each kernel's tests hold it against the f64 definition.
+
+pub mod conv;
+pub mod norm;
+pub mod pool;

@@ -1,0 +1,108 @@
+//! `[model]`: the network's shape, with the paper's values as defaults (Section IV.C).
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+
+/// How the per-level vectors of the two streams are fused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Fusion {
+    /// The paper's recurrent fusion: the 9-step sequence through a GRU.
+    #[default]
+    Gru,
+    /// "RCFusion - fc": the concatenated vectors through one fully connected layer.
+    Fc,
+}
+
+/// Which levels of the streams feed the fusion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Levels {
+    /// All nine levels (conv1 and the eight residual blocks).
+    #[default]
+    All,
+    /// "RCFusion - res5": only the last residual block.
+    Last,
+}
+
+/// Which inputs the network sees.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Modality {
+    /// RCFusion over both streams.
+    #[default]
+    Rgbd,
+    /// One ResNet-18 on the RGB image.
+    Rgb,
+    /// One ResNet-18 on the surface-normal image.
+    Depth,
+}
+
+impl Modality {
+    pub fn name(self) -> &'static str {
+        match self {
+            Modality::Rgbd => "rgbd",
+            Modality::Rgb => "rgb",
+            Modality::Depth => "depth",
+        }
+    }
+}
+
+/// `[model]`: the network's shape. Defaults follow the paper (Section IV.C).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// D: the length of each projected level vector.
+    pub projection_dim: usize,
+    /// M: the number of GRU units (or of the fc fusion layer).
+    pub memory: usize,
+    pub fusion: Fusion,
+    pub levels: Levels,
+    pub modality: Modality,
+    /// Dropout probability on the fused state before the classifier (training only).
+    pub dropout: f64,
+    /// S: input images are S×S; a multiple of 32, at least 32.
+    pub image_size: usize,
+    /// torchvision ResNet-18 state dict for the RGB stream (optional).
+    pub rgb_weights: Option<PathBuf>,
+    /// torchvision ResNet-18 state dict for the depth stream (optional).
+    pub depth_weights: Option<PathBuf>,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            projection_dim: 512,
+            memory: 50,
+            fusion: Fusion::Gru,
+            levels: Levels::All,
+            modality: Modality::Rgbd,
+            dropout: 0.4,
+            image_size: 224,
+            rgb_weights: None,
+            depth_weights: None,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// Checks the values that serde cannot: sizes and probabilities.
+    pub fn validate(&self) -> Result<()> {
+        let s = self.image_size;
+        if s < 32 || !s.is_multiple_of(32) {
+            bail!("model.image_size must be a multiple of 32 and at least 32, got {s}");
+        }
+        if self.projection_dim == 0 {
+            bail!("model.projection_dim must be at least 1");
+        }
+        if self.memory == 0 {
+            bail!("model.memory must be at least 1");
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            bail!("model.dropout must be in [0, 1), got {}", self.dropout);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,154 @@
+//! `[train]`: the stages, the optimizer and the schedule, with the paper's values as defaults
+//! (Section IV.C).
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+
+use crate::runs::Stage;
+
+/// `[train]`. Defaults follow the paper (Section IV.C).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub stages: Vec<Stage>,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub momentum: f32,
+    pub alpha: f32,
+    pub epsilon: f32,
+    pub weight_decay: f32,
+    /// Fraction of the epochs after which the learning rate is multiplied by `lr_decay`.
+    pub lr_decay_at: f64,
+    pub lr_decay: f64,
+    /// Max-norm weight constraint on the GRU and classifier weights, applied after each step.
+    pub max_norm: Option<f64>,
+    /// Rescales the gradients so that their global L2 norm (over all trained parameters) is at
+    /// most this, before each step.
+    pub clip_grad_norm: Option<f64>,
+    /// Initialisations of the non-pretrained parts tried for one epoch each; the best on
+    /// validation goes on (the paper's multi-start). 1 trains a single initialisation.
+    pub multi_start: usize,
+    /// In the fusion stage, train only the projection blocks, fusion and classifier, keeping
+    /// the streams the rgb and depth stages fine-tuned (the authors' released code).
+    pub freeze_backbones: bool,
+    /// Run folder: one sub-folder per split and stage.
+    pub output: PathBuf,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            stages: Stage::ALL.to_vec(),
+            epochs: 10,
+            batch_size: 64,
+            learning_rate: 1e-3,
+            momentum: 0.9,
+            alpha: 0.99,
+            epsilon: 1e-5,
+            weight_decay: 2e-4,
+            lr_decay_at: 0.5,
+            lr_decay: 0.1,
+            max_norm: Some(4.0),
+            clip_grad_norm: None,
+            multi_start: 1,
+            freeze_backbones: false,
+            output: PathBuf::from("runs/wrgbd"),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks the values that serde cannot: counts, rates and fractions.
+    pub fn validate(&self) -> Result<()> {
+        if self.stages.is_empty() {
+            bail!("train.stages is empty: name at least one of \"rgb\", \"depth\", \"fusion\"");
+        }
+        for (i, stage) in self.stages.iter().enumerate() {
+            if self.stages[..i].contains(stage) {
+                bail!("train.stages lists \"{}\" twice", stage.name());
+            }
+        }
+        for (name, value) in [
+            ("epochs", self.epochs),
+            ("batch_size", self.batch_size),
+            ("multi_start", self.multi_start),
+        ] {
+            if value == 0 {
+                bail!("train.{name} must be at least 1");
+            }
+        }
+        let positive = [
+            ("learning_rate", Some(self.learning_rate)),
+            ("lr_decay", Some(self.lr_decay)),
+            ("epsilon", Some(self.epsilon as f64)),
+            ("max_norm", self.max_norm),
+            ("clip_grad_norm", self.clip_grad_norm),
+        ];
+        for (name, value) in positive {
+            if let Some(v) = value
+                && !(v.is_finite() && v > 0.0)
+            {
+                bail!("train.{name} must be a positive number, got {v}");
+            }
+        }
+        let fractions = [
+            ("lr_decay_at", self.lr_decay_at, true),
+            ("momentum", self.momentum as f64, false),
+            ("alpha", self.alpha as f64, false),
+        ];
+        for (name, v, closed) in fractions {
+            let inside = if closed {
+                (0.0..=1.0).contains(&v)
+            } else {
+                (0.0..1.0).contains(&v)
+            };
+            if !inside {
+                let range = if closed { "[0, 1]" } else { "[0, 1)" };
+                bail!("train.{name} must be in {range}, got {v}");
+            }
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            bail!(
+                "train.weight_decay must be zero or positive, got {}",
+                self.weight_decay
+            );
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_defaults_are_valid_and_every_out_of_range_value_is_named() {
+        TrainConfig::default().validate().unwrap();
+        type Spoil = fn(&mut TrainConfig);
+        let cases: [(&str, Spoil); 14] = [
+            ("stages is empty", |t| t.stages.clear()),
+            ("lists \"rgb\" twice", |t| t.stages = vec![Stage::Rgb, Stage::Rgb]),
+            ("epochs must be at least 1", |t| t.epochs = 0),
+            ("batch_size must be at least 1", |t| t.batch_size = 0),
+            ("multi_start must be at least 1", |t| t.multi_start = 0),
+            ("learning_rate must be a positive", |t| t.learning_rate = 0.0),
+            ("learning_rate must be a positive", |t| t.learning_rate = f64::NAN),
+            ("lr_decay must be a positive", |t| t.lr_decay = -0.1),
+            ("epsilon must be a positive", |t| t.epsilon = 0.0),
+            ("max_norm must be a positive", |t| t.max_norm = Some(0.0)),
+            ("clip_grad_norm must be a positive", |t| t.clip_grad_norm = Some(-1.0)),
+            ("lr_decay_at must be in [0, 1]", |t| t.lr_decay_at = 1.5),
+            ("alpha must be in [0, 1)", |t| t.alpha = 1.0),
+            ("weight_decay must be zero or positive", |t| t.weight_decay = -1e-4),
+        ];
+        for (expected, spoil) in cases {
+            let mut t = TrainConfig::default();
+            spoil(&mut t);
+            let err = t.validate().expect_err(expected);
+            assert!(err.to_string().contains(expected), "{expected}: {err}");
+        }
+    }
+}

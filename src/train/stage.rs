@@ -1,0 +1,397 @@
+//! One stage of one split: its epochs, the paper's multi-start, validation-based model
+//! selection and the checkpoints `--resume` continues from.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+
+use super::state::{StageState, epoch_seed, param_ids, read_state, with_param_ids};
+use super::{Setup, Stepper, Trainable};
+use crate::data::loader::{Batch, Loader, LoaderOptions, ProcessedSet, Subset};
+use crate::inference::accuracy;
+use crate::model::checkpoint::{self, CheckpointInfo};
+use crate::model::{Network, NetworkConfig};
+use crate::runs::{self, EpochMetrics, RunDir, Stage};
+use crate::{atomic, backend, progress};
+
+/// A depth-only batch is fed to the single stream through its `rgb` slot.
+fn for_stage(batch: Batch, stage: Stage) -> Batch {
+    match stage {
+        Stage::Depth => Batch {
+            rgb: batch.normals.clone(),
+            ..batch
+        },
+        _ => batch,
+    }
+}
+
+/// One stage of one split, as `train_split` asks for it.
+pub(super) struct StageRun<'a> {
+    pub setup: &'a Setup<'a>,
+    pub set: &'a ProcessedSet,
+    pub split: u32,
+    pub stage: Stage,
+    pub progress: bool,
+    pub resume: bool,
+}
+
+/// What every epoch of a stage reads.
+struct EpochInputs {
+    dir: PathBuf,
+    train_ix: Vec<usize>,
+    val_ix: Vec<usize>,
+    options: LoaderOptions,
+    /// Training happens on `devices` (autodiff, the main one first), validation on `plain`
+    /// (the main device without autodiff).
+    devices: Vec<Device>,
+    plain: Device,
+}
+
+/// One epoch's training figures, before validation.
+struct EpochFigures {
+    loss: f64,
+    accuracy: f64,
+    pairs_per_s: f64,
+}
+
+/// A model after one epoch of training.
+struct Epoch<M> {
+    model: M,
+    figures: EpochFigures,
+    validation: f64,
+    /// `model` in evaluation mode, as a checkpoint holds it.
+    network: Network,
+}
+
+/// The multi-start initialisation that goes on.
+struct Winner<M> {
+    epoch: Epoch<M>,
+    /// Every start's validation accuracy after its first epoch, in order.
+    starts: Vec<f64>,
+    /// Its optimizer.
+    stepper: Stepper,
+}
+
+impl StageRun<'_> {
+    fn label(&self) -> String {
+        format!("split {} {}", self.split, self.stage.name())
+    }
+
+    /// Trains the stage; `init(start)` builds start `start`'s network (start 0 unless
+    /// multi-start tries several). Returns the best validation accuracy.
+    pub(super) fn train<M: Trainable>(&self, init: impl Fn(usize) -> Result<M>) -> Result<f64> {
+        let t = self.setup.train;
+        let runs = RunDir::new(&t.output);
+        let dir = runs.stage_dir(self.split, self.stage);
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        let plain = backend::of(self.setup.devices[0]);
+        let inputs = EpochInputs {
+            train_ix: self
+                .set
+                .subset(self.split, Subset::Train, self.setup.seed)?,
+            val_ix: self
+                .set
+                .subset(self.split, Subset::Validation, self.setup.seed)?,
+            options: LoaderOptions {
+                batch_size: t.batch_size,
+                shuffle: true,
+                augment: Some(self.setup.data.augment.clone()),
+                seed: self.setup.seed,
+                prefetch: 2,
+            },
+            devices: backend::autodiff_devices(&self.setup.devices),
+            plain,
+            dir,
+        };
+        if inputs.train_ix.is_empty() || inputs.val_ix.is_empty() {
+            bail!(
+                "split {}: {} training and {} validation samples; both must be non-empty",
+                self.split,
+                inputs.train_ix.len(),
+                inputs.val_ix.len()
+            );
+        }
+        let fresh = |start: usize| -> Result<M> {
+            let model = init(start)?;
+            Ok(if t.freeze_backbones {
+                model.freeze_backbones()
+            } else {
+                model
+            })
+        };
+        let info = CheckpointInfo {
+            network: NetworkConfig::for_modality(
+                self.setup.model,
+                self.stage.modality(),
+                self.set.classes.len(),
+            ),
+            classes: self.set.classes.clone(),
+            preprocessing: Some(self.set.settings.clone()),
+        };
+        let dir = &inputs.dir;
+        let decay_epoch = (t.epochs as f64 * t.lr_decay_at).round() as usize;
+        let state_path = runs.state(self.split, self.stage);
+        let mut state = if self.resume && state_path.is_file() {
+            read_state(&state_path)?
+        } else {
+            StageState {
+                best_validation: f64::NEG_INFINITY,
+                ..StageState::default()
+            }
+        };
+        // A resumed stage, finished or not, must be the network the config describes now.
+        if let Some(weights) = &state.weights {
+            let path = dir.join(weights);
+            let saved = checkpoint::read_info(&path)?;
+            let changed = saved.network.differences(&info.network);
+            if !changed.is_empty() {
+                bail!(
+                    "cannot resume {}: {} was trained with other [model] settings ({}, checkpoint → config); restore them, or train without --resume",
+                    self.label(),
+                    path.display(),
+                    changed.join(", ")
+                );
+            }
+            if saved.classes != info.classes {
+                bail!(
+                    "{} was trained on other classes than the processed set's: train without --resume",
+                    path.display()
+                );
+            }
+        }
+        if state.finished {
+            return Ok(state.best_validation);
+        }
+        let mut stepper = Stepper::new(t, inputs.devices.clone());
+        let mut model = None;
+        if let (Some(weights), Some(optimizer)) = (&state.weights, &state.optimizer) {
+            let mut resumed = fresh(0)?;
+            checkpoint::fill(&mut resumed, &dir.join(weights))?;
+            let resumed = with_param_ids(resumed, &state.param_ids)
+                .with_context(|| format!("{}", state_path.display()))?;
+            let path = dir.join(optimizer);
+            stepper.optim = stepper.optim.load(&path).map_err(|e| {
+                anyhow::anyhow!("cannot read optimizer state {}: {e:?}", path.display())
+            })?;
+            model = Some(resumed);
+            if self.progress {
+                eprintln!(
+                    "{}: resuming after epoch {}",
+                    self.label(),
+                    state.epochs_done
+                );
+            }
+        }
+        for epoch in state.epochs_done..t.epochs {
+            let lr = if epoch >= decay_epoch {
+                t.learning_rate * t.lr_decay
+            } else {
+                t.learning_rate
+            };
+            let Epoch {
+                model: trained,
+                figures,
+                validation: val_acc,
+                network,
+            } = if model.is_none() && t.multi_start > 1 {
+                let winner = self.multi_start(&fresh, &inputs, lr)?;
+                stepper = winner.stepper;
+                state.starts = winner.starts;
+                winner.epoch
+            } else {
+                let start = match model.take() {
+                    Some(m) => m,
+                    None => fresh(0)?,
+                };
+                self.epoch(start, &mut stepper, &inputs, epoch, lr, "")?
+            };
+            let m = EpochMetrics {
+                epoch: epoch + 1,
+                learning_rate: lr,
+                train_loss: figures.loss,
+                train_accuracy: figures.accuracy,
+                validation_accuracy: val_acc,
+                pairs_per_s: figures.pairs_per_s,
+            };
+            state.history.push(m.clone());
+            runs::write_metrics(dir, &state.history)?;
+            if self.progress {
+                eprintln!(
+                    "{} epoch {}/{}: loss {:.3}, train {:.1}%, validation {:.1}%, {:.1} pairs/s",
+                    self.label(),
+                    m.epoch,
+                    t.epochs,
+                    m.train_loss,
+                    100.0 * m.train_accuracy,
+                    100.0 * val_acc,
+                    m.pairs_per_s
+                );
+            }
+            if val_acc > state.best_validation {
+                state.best_validation = val_acc;
+                checkpoint::save(&network, &info, &dir.join("best.bpk"))?;
+            }
+            let weights = format!("epoch_{}.bpk", epoch + 1);
+            let optimizer = format!("epoch_{}.optim.bpk", epoch + 1);
+            checkpoint::save(&network, &info, &dir.join(&weights))?;
+            atomic::write_with(&dir.join(&optimizer), |tmp| {
+                stepper.optim.save(tmp).map_err(|e| {
+                    anyhow::anyhow!("cannot write optimizer state {}: {e:?}", tmp.display())
+                })
+            })?;
+            let previous = [
+                state.weights.replace(weights),
+                state.optimizer.replace(optimizer),
+            ];
+            state.epochs_done = epoch + 1;
+            state.param_ids = param_ids(&trained);
+            state.finished = state.epochs_done == t.epochs;
+            atomic::write(
+                &state_path,
+                serde_json::to_string_pretty(&state)?.as_bytes(),
+            )?;
+            for old in previous.into_iter().flatten() {
+                let _ = std::fs::remove_file(dir.join(old));
+            }
+            model = Some(trained);
+        }
+        Ok(state.best_validation)
+    }
+
+    /// The paper's multi-start: each initialisation trains for the first epoch with its own
+    /// optimizer, and the best on validation goes on.
+    fn multi_start<M: Trainable>(
+        &self,
+        fresh: &impl Fn(usize) -> Result<M>,
+        inputs: &EpochInputs,
+        lr: f64,
+    ) -> Result<Winner<M>> {
+        let t = self.setup.train;
+        let mut starts = Vec::with_capacity(t.multi_start);
+        let mut best: Option<(Epoch<M>, Stepper)> = None;
+        for start in 0..t.multi_start {
+            let mut stepper = Stepper::new(t, inputs.devices.clone());
+            let tag = format!(" start {}/{}", start + 1, t.multi_start);
+            let epoch = self.epoch(fresh(start)?, &mut stepper, inputs, 0, lr, &tag)?;
+            if self.progress {
+                eprintln!(
+                    "{}{tag}: validation {:.1}% after one epoch",
+                    self.label(),
+                    100.0 * epoch.validation
+                );
+            }
+            starts.push(epoch.validation);
+            if best
+                .as_ref()
+                .is_none_or(|(b, _)| epoch.validation > b.validation)
+            {
+                best = Some((epoch, stepper));
+            }
+        }
+        let (epoch, stepper) = best.context("multi_start must be at least 1")?;
+        if self.progress {
+            let chosen = starts
+                .iter()
+                .position(|&v| v == epoch.validation)
+                .unwrap_or(0);
+            eprintln!("{}: start {} goes on", self.label(), chosen + 1);
+        }
+        Ok(Winner {
+            epoch,
+            starts,
+            stepper,
+        })
+    }
+
+    /// Trains `model` for one epoch (epoch index `epoch`, 0-based).
+    fn epoch<M: Trainable>(
+        &self,
+        mut model: M,
+        stepper: &mut Stepper,
+        inputs: &EpochInputs,
+        epoch: usize,
+        lr: f64,
+        tag: &str,
+    ) -> Result<Epoch<M>> {
+        let t = self.setup.train;
+        let seed = epoch_seed(self.setup.seed, self.stage, epoch);
+        for (i, device) in inputs.devices.iter().enumerate() {
+            // Each device draws its own dropout masks; the main one as a single device would.
+            device.seed(seed.wrapping_add((i as u64) << 56));
+        }
+        let bar = progress::bar(
+            inputs.train_ix.len() as u64,
+            self.progress,
+            "{prefix} {bar:30} {pos}/{len} {msg} eta {eta}",
+        );
+        bar.set_prefix(format!(
+            "{}{tag} epoch {}/{}",
+            self.label(),
+            epoch + 1,
+            t.epochs
+        ));
+        let start = Instant::now();
+        let (mut loss_sum, mut correct, mut seen) = (0.0, 0usize, 0usize);
+        let batches = Loader::new(
+            self.set,
+            &inputs.train_ix,
+            &inputs.options,
+            epoch as u64,
+            &inputs.devices[0],
+        );
+        for batch in batches {
+            if super::interrupted() {
+                bail!(
+                    "interrupted in epoch {} of {}; `rcfusion train --resume` continues after the last finished epoch",
+                    epoch + 1,
+                    self.label()
+                );
+            }
+            let batch = for_stage(batch?, self.stage);
+            let n = batch.indices.len();
+            let (stepped, loss_value, right) =
+                stepper.step(model, &batch, lr).with_context(|| {
+                    format!(
+                        "{} epoch {}: the last good checkpoint is {}",
+                        self.label(),
+                        epoch + 1,
+                        inputs.dir.join("best.bpk").display()
+                    )
+                })?;
+            model = stepped;
+            correct += right;
+            loss_sum += loss_value * n as f64;
+            seen += n;
+            bar.inc(n as u64);
+            bar.set_message(format!(
+                "loss {:.3} acc {:.1}% {:.1} pairs/s",
+                loss_sum / seen as f64,
+                100.0 * correct as f64 / seen as f64,
+                seen as f64 / start.elapsed().as_secs_f64()
+            ));
+        }
+        bar.finish_and_clear();
+        let figures = EpochFigures {
+            loss: loss_sum / seen.max(1) as f64,
+            accuracy: correct as f64 / seen.max(1) as f64,
+            pairs_per_s: seen as f64 / start.elapsed().as_secs_f64(),
+        };
+        let network = model.valid().into_network(self.stage.modality());
+        let validation = accuracy(
+            &network,
+            self.set,
+            &inputs.val_ix,
+            t.batch_size,
+            &inputs.plain,
+        )?;
+        Ok(Epoch {
+            model,
+            figures,
+            validation,
+            network,
+        })
+    }
+}
