@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use crate::backend::{self, BackendKind, DeviceSpec};
 use crate::config::Config;
-use crate::data::loader::{Batch, Loader, LoaderOptions, ProcessedSet, Subset};
+use crate::data::loader::{Augment, Batch, Loader, LoaderOptions, ProcessedSet, Subset};
 use crate::data::preprocess::{self, Options};
 use crate::data::synth::{SynthSpec, generate};
 use crate::data::{DataConfig, DataFormat};
@@ -27,7 +27,8 @@ pub enum Mode {
     TrainFrozen,
     /// Depth encoding, squaring and resizing of Washington-sized crops (crops/s).
     Preprocess,
-    /// The loader with augmentation over a processed set (pairs/s).
+    /// The loader with augmentation (`[data.augment]`, else the paper's) over a processed set
+    /// (pairs/s).
     Load,
 }
 
@@ -189,7 +190,7 @@ pub fn run(
             let options = LoaderOptions {
                 batch_size: batch,
                 shuffle: true,
-                augment: Some(config.data.augment.clone()),
+                augment: Some(config.data.augment.clone().unwrap_or_else(Augment::paper)),
                 seed: config.seed,
                 prefetch: 2,
             };
@@ -226,7 +227,7 @@ pub fn run(
 /// Median-ready pairs/s of `steps` training steps of the configured fusion network on random
 /// inputs, after one warm-up step: the real step `train` takes (`frozen`: backbones frozen),
 /// over the configured training devices.
-fn time_steps(
+pub fn time_steps(
     config: &Config,
     batch: usize,
     steps: usize,

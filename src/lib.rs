@@ -9,7 +9,8 @@
 //! - [`runs`] — the run folder's layout, which train writes and eval and predict read;
 //! - [`train`] — the stages, the epoch loop, the optimizer (`[train]`);
 //! - [`eval`], [`predict`] — test accuracy with the paper's figures; classifying new pairs;
-//! - [`bench`](mod@bench), [`demo`] — timing the real code paths; the whole pipeline on synthetic data.
+//! - [`check`], [`bench`](mod@bench), [`demo`] — the preflight before a run; timing the real
+//!   code paths; the whole pipeline on synthetic data.
 //!
 //! Beside them: [`config`] composes the sections into the configuration file, [`backend`]
 //! turns the configured backend into a device (and holds the burn extension flex runs
@@ -20,6 +21,7 @@
 pub mod atomic;
 pub mod backend;
 pub mod bench;
+pub mod check;
 pub mod config;
 pub mod data;
 pub mod demo;

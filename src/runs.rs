@@ -11,10 +11,11 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
 use crate::atomic;
+use crate::data::loader::Validation;
 use crate::model::Modality;
 
 /// One training stage.
@@ -106,7 +107,8 @@ pub struct EpochMetrics {
     pub learning_rate: f64,
     pub train_loss: f64,
     pub train_accuracy: f64,
-    pub validation_accuracy: f64,
+    /// None with `validation = "none"`.
+    pub validation_accuracy: Option<f64>,
     pub pairs_per_s: f64,
 }
 
@@ -125,7 +127,8 @@ pub fn write_metrics(stage_dir: &Path, history: &[EpochMetrics]) -> Result<()> {
             m.learning_rate,
             m.train_loss,
             m.train_accuracy,
-            m.validation_accuracy,
+            m.validation_accuracy
+                .map_or(String::new(), |v| v.to_string()),
             m.pairs_per_s
         ));
     }
@@ -149,4 +152,122 @@ pub fn read_metrics(path: &Path) -> Result<Option<Vec<EpochMetrics>>> {
         })
         .collect::<Result<Vec<_>>>()
         .map(Some)
+}
+
+/// How a stage's validation subset was chosen, as its `state.json` records it (`instances`
+/// for a state written before the setting existed); none when the stage has no state.
+pub fn recorded_validation(state: &Path) -> Result<Option<Validation>> {
+    #[derive(Deserialize)]
+    struct Recorded {
+        #[serde(default)]
+        validation: Validation,
+    }
+    if !state.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(state)
+        .with_context(|| format!("cannot read {}", state.display()))?;
+    let recorded: Recorded = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a training state", state.display()))?;
+    Ok(Some(recorded.validation))
+}
+
+/// Who holds a split's lock: written into `split_<N>/train.lock`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Holder {
+    pid: u32,
+    host: String,
+}
+
+/// The machine's name, as locks record it.
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// Whether process `pid` of this machine is still running (where that can be told; otherwise
+/// it is taken to be).
+fn alive(pid: u32) -> bool {
+    let proc = Path::new("/proc");
+    !proc.is_dir() || proc.join(pid.to_string()).exists()
+}
+
+/// A split held for training by this process: a second `train` of the same split, here or on
+/// another machine sharing the folder, is refused while it lives. Removed on drop; one left
+/// by a process that died on this machine is taken over.
+#[derive(Debug)]
+pub struct SplitLock {
+    path: PathBuf,
+}
+
+impl RunDir {
+    /// Takes split `split`'s lock, or says who holds it.
+    pub fn lock_split(&self, split: u32) -> Result<SplitLock> {
+        let dir = self.split_dir(split);
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        let path = dir.join("train.lock");
+        let me = Holder {
+            pid: std::process::id(),
+            host: host_name(),
+        };
+        let text = serde_json::to_string(&me)?;
+        for _ in 0..2 {
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(mut file) => {
+                    use std::io::Write;
+                    file.write_all(text.as_bytes())
+                        .and_then(|()| file.sync_all())
+                        .with_context(|| format!("cannot write {}", path.display()))?;
+                    return Ok(SplitLock { path });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+                Err(e) => {
+                    return Err(e).with_context(|| format!("cannot create {}", path.display()));
+                }
+            }
+            let held = std::fs::read_to_string(&path).unwrap_or_default();
+            let holder: Option<Holder> = serde_json::from_str(&held).ok();
+            match holder {
+                Some(h) if h.host == me.host && !alive(h.pid) => {
+                    eprintln!(
+                        "split {split}: taking over {} from process {} on {}, which is no longer running",
+                        path.display(),
+                        h.pid,
+                        h.host
+                    );
+                    std::fs::remove_file(&path)
+                        .with_context(|| format!("cannot remove the stale {}", path.display()))?;
+                }
+                Some(h) => bail!(
+                    "split {split} is being trained by process {} on {} ({} holds it); wait for it, or remove the file if that process is gone",
+                    h.pid,
+                    h.host,
+                    path.display()
+                ),
+                None => bail!(
+                    "{} is not a lock this tool wrote; remove it if no `rcfusion train` of split {split} is running",
+                    path.display()
+                ),
+            }
+        }
+        bail!(
+            "cannot take {}: another process took it at the same time",
+            path.display()
+        )
+    }
+}
+
+impl Drop for SplitLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
 }

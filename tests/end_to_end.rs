@@ -54,7 +54,10 @@ fn config(dir: &Path, image_size: usize, train: &str) -> String {
         &path,
         format!(
             "seed = 3\n[model]\nprojection_dim = 32\nmemory = 16\nimage_size = {image_size}\ndropout = 0.2\n\
-             [data]\nroot = \"raw\"\nprocessed = \"processed\"\n[train]\noutput = \"runs\"\n{train}"
+             from_scratch = true\n\
+             [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
+             [data.augment]\nflip_horizontal = true\nflip_vertical = true\nrotate90 = true\nscale = [0.8, 1.25]\n\
+             [train]\noutput = \"runs\"\n{train}"
         ),
     )
     .unwrap();
@@ -412,8 +415,9 @@ fn a_list_dataset_with_one_split_trains_and_evaluates() {
     std::fs::write(
         &path,
         "seed = 1\ndevices = [\"flex\", \"ndarray\"]\n\
-         [model]\nimage_size = 32\nprojection_dim = 8\nmemory = 4\n\
+         [model]\nimage_size = 32\nprojection_dim = 8\nmemory = 4\nfrom_scratch = true\n\
          [data]\nformat = \"list\"\nroot = \".\"\nlist = \"list.csv\"\nprocessed = \"processed\"\n\
+         [data.augment]\nflip_horizontal = true\nflip_vertical = true\nrotate90 = true\nscale = [0.8, 1.25]\n\
          [train]\nepochs = 1\nbatch_size = 8\nfreeze_backbones = true\noutput = \"runs\"\n",
     )
     .unwrap();

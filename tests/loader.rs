@@ -4,10 +4,10 @@ use burn::tensor::Tensor;
 use rcfusion::backend;
 use rcfusion::backend::BackendKind;
 use rcfusion::config::Config;
-use rcfusion::model::ModelConfig;
 use rcfusion::data::loader::{Augment, Loader, LoaderOptions, ProcessedSet, Subset};
 use rcfusion::data::preprocess::{self, Options};
 use rcfusion::data::synth::{SynthSpec, generate};
+use rcfusion::model::ModelConfig;
 use rcfusion::model::NetworkConfig;
 
 fn processed(dir: &std::path::Path, instances: usize) -> ProcessedSet {
@@ -33,7 +33,7 @@ fn options(seed: u64) -> LoaderOptions {
     LoaderOptions {
         batch_size: 5,
         shuffle: true,
-        augment: Some(Augment::default()),
+        augment: Some(Augment::paper()),
         seed,
         prefetch: 2,
     }

@@ -174,3 +174,65 @@ fn instance_lists_need_a_trials_file() {
     );
     assert_eq!(run(&c).unwrap().splits, 10);
 }
+
+/// The decoded normal images of a processed set, sorted (the readers name samples apart).
+fn normal_images(set_dir: &Path) -> Vec<Vec<u8>> {
+    let set = ProcessedSet::open(set_dir).unwrap();
+    let mut images: Vec<Vec<u8>> = set
+        .samples
+        .iter()
+        .map(|s| {
+            image::open(set_dir.join(&s.normals))
+                .unwrap()
+                .to_rgb8()
+                .into_raw()
+        })
+        .collect();
+    images.sort();
+    images
+}
+
+#[test]
+fn list_locations_back_project_raw_depth_as_washington_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let plain = synthetic_list(dir.path(), ",", "");
+    // The same rows with each crop's corner, from its _loc.txt.
+    let mut located = String::from("rgb,depth,label,split,x,y\n");
+    for line in plain.lines().filter(|l| l.starts_with("raw/")) {
+        let rgb = line.split(',').next().unwrap();
+        let loc =
+            std::fs::read_to_string(dir.path().join(rgb.replace("_crop.png", "_loc.txt"))).unwrap();
+        let (x, y) = loc.trim().split_once(',').unwrap();
+        located.push_str(&format!("{line},{x},{y}\n"));
+    }
+    let first = plain.lines().find(|l| l.starts_with("raw/")).unwrap();
+    located.push_str(&format!("{},left,3\n", first.replace("_1_crop", "_9_crop")));
+    std::fs::write(dir.path().join("plain.csv"), &plain).unwrap();
+    std::fs::write(dir.path().join("located.csv"), &located).unwrap();
+
+    let list = |name: &str, out: &str| {
+        let c = write_config(
+            dir.path(),
+            &format!("format = \"list\"\nlist = \"{name}\"\nlist_depth = \"raw\"\n"),
+        );
+        let mut c = c;
+        c.data.processed = dir.path().join(out);
+        run(&c).unwrap()
+    };
+    let summary = list("located.csv", "out_located");
+    assert_eq!(summary.samples, 8);
+    let report = std::fs::read_to_string(dir.path().join("out_located/report.json")).unwrap();
+    assert!(report.contains("x, y must be numbers"), "{report}");
+    list("plain.csv", "out_plain");
+    let mut washington = write_config(dir.path(), "root = \"raw\"\n");
+    washington.data.processed = dir.path().join("out_washington");
+    run(&washington).unwrap();
+
+    let washington = normal_images(&dir.path().join("out_washington"));
+    assert_eq!(normal_images(&dir.path().join("out_located")), washington);
+    assert_ne!(
+        normal_images(&dir.path().join("out_plain")),
+        washington,
+        "without x, y the crops are back-projected from the frame's corner"
+    );
+}

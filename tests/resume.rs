@@ -29,8 +29,9 @@ fn prepare(dir: &Path) -> String {
     let config = dir.join("c.toml");
     std::fs::write(
         &config,
-        "seed = 5\n[model]\nimage_size = 64\nprojection_dim = 8\nmemory = 4\n\
+        "seed = 5\n[model]\nimage_size = 64\nprojection_dim = 8\nmemory = 4\nfrom_scratch = true\n\
          [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
+         [data.augment]\nflip_horizontal = true\nflip_vertical = true\nrotate90 = true\nscale = [0.8, 1.25]\n\
          [train]\nstages = [\"rgb\"]\nepochs = 4\nbatch_size = 8\noutput = \"runs\"\n\
          multi_start = 2\nclip_grad_norm = 5.0\n",
     )

@@ -111,7 +111,6 @@ impl std::fmt::Display for DeviceSpec {
     }
 }
 
-
 /// The inference device for `kind`. Training asks for `.autodiff()` on top of it.
 pub fn device(kind: BackendKind) -> Device {
     of(DeviceSpec::of(kind))

@@ -56,8 +56,8 @@ pub struct DataConfig {
     /// Paint depth outside the object mask with the neutral colour.
     pub use_mask: bool,
     pub square: Square,
-    /// Training-time augmentation (`[data.augment]`).
-    pub augment: Augment,
+    /// Training-time augmentation (`[data.augment]`); none when the section is absent.
+    pub augment: Option<Augment>,
     /// `format = "ocid"`: the layout under `root` (`[data.ocid]`).
     pub ocid: OcidLayout,
     /// `format = "list"`: the list file.
@@ -84,7 +84,7 @@ impl Default for DataConfig {
             cy: k.cy,
             use_mask: false,
             square: Square::Pad,
-            augment: Augment::default(),
+            augment: None,
             ocid: OcidLayout::default(),
             list: None,
             list_depth: ListDepth::Raw,

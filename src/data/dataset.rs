@@ -5,8 +5,8 @@ use std::path::{Component, Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
-use super::{lists, wrgbd};
 use super::config::{DataConfig, DataFormat};
+use super::{lists, wrgbd};
 
 /// Where a sample's depth image comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -84,6 +84,8 @@ pub struct Dataset {
     pub samples: Vec<RawSample>,
     pub skips: Vec<Skip>,
     pub trials: Vec<Trial>,
+    /// Complete pairs found before `every_nth` kept every n-th of them.
+    pub found: usize,
 }
 
 /// Reads the dataset `data` describes.

@@ -7,9 +7,11 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
-use super::dataset::{Dataset, DepthSource, RawSample, Skip, Trial, id_from_path, inside};
-use super::wrgbd::read_trials;
 use super::config::DataConfig;
+use super::dataset::{
+    Dataset, DepthSource, Location, RawSample, Skip, Trial, id_from_path, inside,
+};
+use super::wrgbd::read_trials;
 
 /// `[data.ocid]`: where the OCID crops keep what, relative to `root` (defaults: the authors'
 /// distribution).
@@ -76,8 +78,13 @@ fn fixed_split(samples: &[RawSample]) -> Vec<Trial> {
     }]
 }
 
-/// Drops samples whose files are missing (a skip each) and keeps every n-th of the rest.
-fn existing(candidates: Vec<RawSample>, every_nth: usize, skips: &mut Vec<Skip>) -> Vec<RawSample> {
+/// Drops samples whose files are missing (a skip each) and keeps every n-th of the rest;
+/// returns them with the number found before that.
+fn existing(
+    candidates: Vec<RawSample>,
+    every_nth: usize,
+    skips: &mut Vec<Skip>,
+) -> (Vec<RawSample>, usize) {
     let mut kept = Vec::new();
     for s in candidates {
         match s.inputs().into_iter().find(|p| !p.is_file()) {
@@ -88,7 +95,8 @@ fn existing(candidates: Vec<RawSample>, every_nth: usize, skips: &mut Vec<Skip>)
             None => kept.push(s),
         }
     }
-    kept.into_iter().step_by(every_nth.max(1)).collect()
+    let found = kept.len();
+    (kept.into_iter().step_by(every_nth.max(1)).collect(), found)
 }
 
 /// The RCFusion authors' OCID crops: an RGB tree and a surface-normal tree with the same
@@ -133,17 +141,20 @@ pub fn read_ocid(data: &DataConfig) -> Result<Dataset> {
             });
         }
     }
-    let samples = existing(candidates, data.every_nth, &mut skips);
+    let (samples, found) = existing(candidates, data.every_nth, &mut skips);
     let trials = fixed_split(&samples);
     Ok(Dataset {
         samples,
         skips,
         trials,
+        found,
     })
 }
 
-/// A generic list: `rgb, depth, label, split-or-instance` per line (comma- or tab-separated,
-/// `#` comments, an optional header), paths relative to the list file.
+/// A generic list: `rgb, depth, label, split-or-instance[, x, y]` per line (comma- or
+/// tab-separated, `#` comments, an optional header), paths relative to the list file; `x, y`
+/// is the crop's 1-based top-left corner in the full frame, which raw depth is back-projected
+/// from with `[data]`'s intrinsics (without it, the crop is taken to start at the corner).
 pub fn read_list(data: &DataConfig) -> Result<Dataset> {
     let Some(list_path) = &data.list else {
         bail!("format = \"list\" needs data.list, the path of the list file");
@@ -165,19 +176,33 @@ pub fn read_list(data: &DataConfig) -> Result<Dataset> {
         }
         .map(str::trim)
         .collect();
-        if cols.len() == 4 && cols[2].eq_ignore_ascii_case("label") {
+        if matches!(cols.len(), 4 | 6) && cols[2].eq_ignore_ascii_case("label") {
             continue; // header
         }
-        if cols.len() != 4 {
+        if !matches!(cols.len(), 4 | 6) {
             skips.push(Skip {
                 item: here,
                 reason: format!(
-                    "expected 4 columns (rgb, depth, label, split or instance), found {}",
+                    "expected 4 columns (rgb, depth, label, split or instance) or 6 (and x, y), found {}",
                     cols.len()
                 ),
             });
             continue;
         }
+        // The crop's 1-based top-left corner in the full frame, as in Washington's _loc.txt.
+        let loc = match cols.get(4..6) {
+            Some([x, y]) => match (x.parse::<f64>(), y.parse::<f64>()) {
+                (Ok(x), Ok(y)) if x.is_finite() && y.is_finite() => Some(Location::Corner(x, y)),
+                _ => {
+                    skips.push(Skip {
+                        item: here,
+                        reason: format!("x, y must be numbers, found {x:?}, {y:?}"),
+                    });
+                    continue;
+                }
+            },
+            _ => None,
+        };
         let (label, group) = (cols[2], cols[3]);
         let instance = match data.list_group {
             ListGroup::Split => match group.to_ascii_lowercase().as_str() {
@@ -213,13 +238,13 @@ pub fn read_list(data: &DataConfig) -> Result<Dataset> {
                 ListDepth::Raw => DepthSource::Raw {
                     depth: depth_path,
                     mask: None,
-                    loc: None,
+                    loc,
                 },
                 ListDepth::Encoded => DepthSource::Encoded(depth_path),
             },
         });
     }
-    let samples = existing(candidates, data.every_nth, &mut skips);
+    let (samples, found) = existing(candidates, data.every_nth, &mut skips);
     let trials = match data.list_group {
         ListGroup::Split => fixed_split(&samples),
         ListGroup::Instance => match &data.splits {
@@ -236,5 +261,6 @@ pub fn read_list(data: &DataConfig) -> Result<Dataset> {
         samples,
         skips,
         trials,
+        found,
     })
 }

@@ -17,6 +17,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::dataset::{Trial, read_classes};
+use super::depth::DepthEncoding;
 use super::image::{batch, normalised_chw};
 use super::preprocess::{Sample, Settings};
 
@@ -31,7 +32,34 @@ pub enum Subset {
     Test,
 }
 
-/// Training-time augmentation, drawn per sample and shared by both images of a pair.
+/// How the validation subset is carved out of a trial's training instances (`[train]
+/// validation`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Validation {
+    /// Per category, one whole training instance where the category has at least three, else
+    /// a tenth of its training frames.
+    #[default]
+    Instances,
+    /// Per category, a tenth of its training frames (seen instances, unseen frames).
+    Frames,
+    /// None: every training instance trains, and the last epoch is kept (no model selection).
+    None,
+}
+
+impl Validation {
+    pub fn name(self) -> &'static str {
+        match self {
+            Validation::Instances => "instances",
+            Validation::Frames => "frames",
+            Validation::None => "none",
+        }
+    }
+}
+
+/// Training-time augmentation (`[data.augment]`), drawn per sample and shared by both images
+/// of a pair. A key left out is off; a surface-normal image has its normals turned with its
+/// pixels, so that it stays the normal image of the transformed surface.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Augment {
@@ -44,6 +72,18 @@ pub struct Augment {
 
 impl Default for Augment {
     fn default() -> Self {
+        Self {
+            flip_horizontal: false,
+            flip_vertical: false,
+            rotate90: false,
+            scale: [1.0, 1.0],
+        }
+    }
+}
+
+impl Augment {
+    /// What the paper uses on JHUIT-50 and OCID: scaling, both flips and 90° rotations.
+    pub fn paper() -> Self {
         Self {
             flip_horizontal: true,
             flip_vertical: true,
@@ -82,7 +122,35 @@ impl Augment {
     }
 }
 
-fn apply(img: &RgbImage, d: &Draw, pad: [u8; 3]) -> RgbImage {
+/// How an image's colours follow a geometric transform.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Colours {
+    /// Unchanged (RGB, jet-coded depth).
+    Kept,
+    /// Surface normals, `(n + 1) / 2 · 255` with x right and y down: a mirror negates the
+    /// component across it and a quarter turn turns (n_x, n_y) with the pixels.
+    Normals,
+}
+
+/// `255 − c` is the colour of the negated component: (−n + 1) / 2 · 255 = 255 − (n + 1) / 2 · 255.
+fn turn_normals(img: &mut RgbImage, d: &Draw) {
+    for pixel in img.pixels_mut() {
+        let [mut r, mut g, b] = pixel.0;
+        if d.flip_h {
+            r = 255 - r;
+        }
+        if d.flip_v {
+            g = 255 - g;
+        }
+        // A clockwise quarter turn (x right, y down) takes (n_x, n_y) to (−n_y, n_x).
+        for _ in 0..d.quarter_turns {
+            (r, g) = (255 - g, r);
+        }
+        pixel.0 = [r, g, b];
+    }
+}
+
+fn apply(img: &RgbImage, d: &Draw, pad: [u8; 3], colours: Colours) -> RgbImage {
     let mut img = img.clone();
     if d.flip_h {
         imageops::flip_horizontal_in_place(&mut img);
@@ -96,6 +164,9 @@ fn apply(img: &RgbImage, d: &Draw, pad: [u8; 3]) -> RgbImage {
         3 => imageops::rotate270(&img),
         _ => img,
     };
+    if colours == Colours::Normals {
+        turn_normals(&mut img, d);
+    }
     let side = img.width();
     if (d.zoom - 1.0).abs() < 1e-6 {
         return img;
@@ -169,10 +240,21 @@ impl ProcessedSet {
             })
     }
 
-    /// Sample indices of `subset` in trial `trial`. Validation holds out, per category, one
-    /// training instance where the category has at least three, else 10% of its training
-    /// frames; the choice is seeded.
+    /// Sample indices of `subset` in trial `trial`, with validation carved out of the training
+    /// instances one instance per category ([`Validation::Instances`]).
     pub fn subset(&self, trial: u32, subset: Subset, seed: u64) -> Result<Vec<usize>> {
+        self.subset_with(trial, subset, seed, Validation::Instances)
+    }
+
+    /// Sample indices of `subset` in trial `trial`, with validation carved out as `mode` says;
+    /// the choice is seeded.
+    pub fn subset_with(
+        &self,
+        trial: u32,
+        subset: Subset,
+        seed: u64,
+        mode: Validation,
+    ) -> Result<Vec<usize>> {
         let held: BTreeSet<&str> = self
             .trial(trial)?
             .test_instances
@@ -199,7 +281,10 @@ impl ProcessedSet {
                 .collect::<BTreeSet<_>>()
                 .into_iter()
                 .collect();
-            if instances.len() >= 3 {
+            if mode == Validation::None {
+                continue;
+            }
+            if mode == Validation::Instances && instances.len() >= 3 {
                 let pick = instances[rng.random_range(0..instances.len())];
                 validation.extend(
                     indices
@@ -289,6 +374,10 @@ impl Loader {
         let samples: Vec<Sample> = order.iter().map(|&i| set.samples[i].clone()).collect();
         let size = set.settings.image_size;
         let pad = set.settings.depth_encoding.padding();
+        let depth_colours = match set.settings.depth_encoding {
+            DepthEncoding::SurfaceNormals => Colours::Normals,
+            DepthEncoding::Jet => Colours::Kept,
+        };
         let augment = options.augment.clone();
         let batch_size = options.batch_size.max(1);
         let worker = std::thread::spawn(move || {
@@ -306,8 +395,8 @@ impl Loader {
                                 epoch_seed ^ (index as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9),
                             );
                             let d = aug.draw(&mut rng);
-                            rgb = apply(&rgb, &d, [0, 0, 0]);
-                            normals = apply(&normals, &d, pad);
+                            rgb = apply(&rgb, &d, [0, 0, 0], Colours::Kept);
+                            normals = apply(&normals, &d, pad, depth_colours);
                         }
                         Ok((normalised_chw(&rgb, size), normalised_chw(&normals, size)))
                     })
@@ -371,12 +460,12 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let aug = Augment {
             scale: [1.0, 1.0],
-            ..Augment::default()
+            ..Augment::paper()
         };
         for _ in 0..16 {
             let d = aug.draw(&mut rng);
-            let a = apply(&img, &d, [0, 0, 0]);
-            let b = apply(&img, &d, [128, 128, 255]);
+            let a = apply(&img, &d, [0, 0, 0], Colours::Kept);
+            let b = apply(&img, &d, [128, 128, 255], Colours::Kept);
             assert_eq!(a, b, "{d:?}");
         }
     }
@@ -390,8 +479,83 @@ mod tests {
             quarter_turns: 0,
             zoom: 0.5,
         };
-        let out = apply(&img, &d, [128, 128, 255]);
+        let out = apply(&img, &d, [128, 128, 255], Colours::Kept);
         assert_eq!(out.get_pixel(0, 0).0, [128, 128, 255]);
         assert_eq!(out.get_pixel(16, 16).0, [10, 20, 30]);
     }
+
+    /// Flipping or turning a surface-normal image must give the normal image of the flipped
+    /// or turned surface. The crop is centred on the principal point, so that a mirror or a
+    /// quarter turn of the crop is one of the scene; the scene, a sphere off the axis, is not
+    /// symmetric, so every transform moves it.
+    #[test]
+    fn transformed_normals_are_the_normals_of_the_transformed_surface() {
+        use crate::data::depth::{DepthMap, Intrinsics, encode};
+        use image::{ImageBuffer, Luma};
+
+        let n = 48u32;
+        let k = Intrinsics::default();
+        let half = (n as f64 - 1.0) / 2.0;
+        let offset = (k.cx - half, k.cy - half);
+        let (centre, radius) = ([25.0f64, -15.0, 600.0], 150.0f64);
+        let depth: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_fn(n, n, |x, y| {
+            // The nearest intersection of the pixel's ray t·(rx, ry, 1) with the sphere.
+            let (rx, ry) = (
+                (offset.0 + x as f64 - k.cx) / k.fx,
+                (offset.1 + y as f64 - k.cy) / k.fy,
+            );
+            let a = rx * rx + ry * ry + 1.0;
+            let b = rx * centre[0] + ry * centre[1] + centre[2];
+            let c = centre.iter().map(|v| v * v).sum::<f64>() - radius * radius;
+            let t = (b - (b * b - a * c).sqrt()) / a;
+            Luma([t.round() as u16])
+        });
+        let normals_of = |d: &ImageBuffer<Luma<u16>, Vec<u16>>| {
+            let map = DepthMap::new(n as usize, n as usize, d.as_raw().clone());
+            encode(&map, offset, &k, DepthEncoding::SurfaceNormals, None).unwrap()
+        };
+        let original = normals_of(&depth);
+        let largest_difference = |a: &RgbImage, b: &RgbImage| {
+            a.as_raw()
+                .iter()
+                .zip(b.as_raw())
+                .map(|(&p, &q)| (p as i32 - q as i32).abs())
+                .max()
+                .unwrap()
+        };
+        for draw in 0..16u8 {
+            let d = Draw {
+                flip_h: draw & 1 != 0,
+                flip_v: draw & 2 != 0,
+                quarter_turns: draw >> 2,
+                zoom: 1.0,
+            };
+            let mut surface = depth.clone();
+            if d.flip_h {
+                imageops::flip_horizontal_in_place(&mut surface);
+            }
+            if d.flip_v {
+                imageops::flip_vertical_in_place(&mut surface);
+            }
+            let surface = match d.quarter_turns {
+                1 => imageops::rotate90(&surface),
+                2 => imageops::rotate180(&surface),
+                3 => imageops::rotate270(&surface),
+                _ => surface,
+            };
+            let want = normals_of(&surface);
+            let got = apply(&original, &d, NEUTRAL, Colours::Normals);
+            // Rounding (n + 1) / 2 · 255 and 255 minus it may part by one level.
+            let e = largest_difference(&got, &want);
+            assert!(e <= 1, "{d:?}: colours differ by up to {e}");
+            // Moving the pixels alone is not enough, and the test can tell (both flips and a
+            // half turn move nothing).
+            let moved = apply(&original, &d, NEUTRAL, Colours::Kept);
+            if moved != original {
+                assert!(largest_difference(&moved, &want) > 20, "{d:?}");
+            }
+        }
+    }
+
+    const NEUTRAL: [u8; 3] = [128, 128, 255];
 }

@@ -16,9 +16,9 @@ use image::{DynamicImage, GrayImage, ImageFormat, RgbImage};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::config::{DataConfig, Square};
 use super::dataset::{self, Dataset, DepthSource, Location, RawSample, Skip};
 use super::depth::{DepthEncoding, DepthMap, Intrinsics, encode};
-use super::config::{DataConfig, Square};
 use crate::{atomic, progress};
 
 /// Everything that decides the bytes of an output image; a change reprocesses everything.
@@ -85,14 +85,28 @@ pub struct Summary {
     pub processed: String,
     /// Pairs written by this run (the rest were up to date).
     pub written: usize,
+    /// Complete pairs found in the dataset, and how many of them `every_nth` selected
+    /// (`samples` is what is left of those after the skips).
+    pub found: usize,
+    pub selected: usize,
+    pub every_nth: usize,
 }
 
 impl std::fmt::Display for Summary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{} pairs in {} classes, {} trials, {} skipped ({} written now) -> {}",
-            self.samples, self.classes, self.splits, self.skipped, self.written, self.processed
+            "{} pairs in {} classes, {} trials, {} skipped ({} written now) -> {}\n\
+             every_nth = {} selected {} of the {} complete pairs found",
+            self.samples,
+            self.classes,
+            self.splits,
+            self.skipped,
+            self.written,
+            self.processed,
+            self.every_nth,
+            self.selected,
+            self.found
         )
     }
 }
@@ -371,6 +385,7 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
         samples: raw,
         mut skips,
         trials,
+        found,
     } = dataset::read(data)?;
 
     let out = &data.processed;
@@ -476,6 +491,9 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
         splits: trials.len(),
         processed: out.display().to_string(),
         written,
+        found,
+        selected: raw.len(),
+        every_nth: data.every_nth,
     };
     if options.strict && !skips.is_empty() {
         bail!(

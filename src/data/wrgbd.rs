@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
+use super::config::DataConfig;
 use super::dataset::{Dataset, DepthSource, Location, RawSample, Skip, Trial};
 use super::matfile;
-use super::config::DataConfig;
 
 const PARTS: [&str; 4] = ["_crop.png", "_depthcrop.png", "_maskcrop.png", "_loc.txt"];
 
@@ -36,12 +36,14 @@ fn name_of(p: &Path) -> String {
 
 /// Scans `root`. Incomplete tuples, unparsable names and empty category folders are skips;
 /// a missing or empty root is an error.
-pub fn scan(root: &Path, every_nth: usize) -> Result<(Vec<RawSample>, Vec<Skip>)> {
+/// Returns the samples kept, the skips and the number of complete pairs found before
+/// `every_nth`.
+pub fn scan(root: &Path, every_nth: usize) -> Result<(Vec<RawSample>, Vec<Skip>, usize)> {
     if !root.is_dir() {
         bail!("dataset root {} is not a folder", root.display());
     }
     let every_nth = every_nth.max(1);
-    let (mut samples, mut skips) = (Vec::new(), Vec::new());
+    let (mut samples, mut skips, mut found) = (Vec::new(), Vec::new(), 0);
     let categories = sorted_dirs(root)?;
     if categories.is_empty() {
         bail!("dataset root {} holds no category folders", root.display());
@@ -110,6 +112,7 @@ pub fn scan(root: &Path, every_nth: usize) -> Result<(Vec<RawSample>, Vec<Skip>)
                     });
                     continue;
                 }
+                found += 1;
                 if i % every_nth != 0 {
                     continue;
                 }
@@ -136,13 +139,13 @@ pub fn scan(root: &Path, every_nth: usize) -> Result<(Vec<RawSample>, Vec<Skip>)
             });
         }
     }
-    Ok((samples, skips))
+    Ok((samples, skips, found))
 }
 
 /// Reads a Washington-layout dataset and its trials; a trial naming an instance the dataset
 /// lacks is reported.
 pub fn read(data: &DataConfig) -> Result<Dataset> {
-    let (samples, mut skips) = scan(&data.root, data.every_nth)?;
+    let (samples, mut skips, found) = scan(&data.root, data.every_nth)?;
     let splits = data.splits_path();
     let trials = if splits
         .extension()
@@ -176,6 +179,7 @@ pub fn read(data: &DataConfig) -> Result<Dataset> {
         samples,
         skips,
         trials,
+        found,
     })
 }
 

@@ -253,28 +253,29 @@ pub fn training_curves(
             .map_err(plot_error)?;
         for (s, (name, history)) in stages.iter().enumerate() {
             let color = SERIES[s % SERIES.len()];
-            let points = |f: fn(&EpochMetrics) -> f64| {
+            // Epochs without the value (no validation) are left out.
+            let points = |f: fn(&EpochMetrics) -> Option<f64>| {
                 history
                     .iter()
-                    .map(move |m| (m.epoch as f64, f(m)))
+                    .filter_map(move |m| Some((m.epoch as f64, f(m)?)))
                     .collect::<Vec<_>>()
             };
             loss.draw_series(LineSeries::new(
-                points(|m| m.train_loss),
+                points(|m| Some(m.train_loss)),
                 color.stroke_width(2),
             ))
             .map_err(plot_error)?
             .label(*name)
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(2)));
             acc.draw_series(LineSeries::new(
-                points(|m| 100.0 * m.validation_accuracy),
+                points(|m| m.validation_accuracy.map(|v| 100.0 * v)),
                 color.stroke_width(2),
             ))
             .map_err(plot_error)?
             .label(format!("{name} validation"))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(2)));
             acc.draw_series(LineSeries::new(
-                points(|m| 100.0 * m.train_accuracy),
+                points(|m| Some(100.0 * m.train_accuracy)),
                 color.mix(0.35).stroke_width(1),
             ))
             .map_err(plot_error)?

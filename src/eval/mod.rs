@@ -5,7 +5,7 @@
 pub mod charts;
 pub mod embedding;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -15,10 +15,10 @@ use serde::Serialize;
 use crate::atomic;
 use crate::backend;
 use crate::config::Config;
-use crate::data::loader::{ProcessedSet, Subset};
-use crate::model::checkpoint;
+use crate::data::loader::{ProcessedSet, Subset, Validation};
 use crate::inference::{Inference, infer};
-use crate::runs::{RunDir, Stage, read_metrics};
+use crate::model::checkpoint;
+use crate::runs::{RunDir, Stage, read_metrics, recorded_validation};
 
 /// Column names of the table, per stage.
 fn column(stage: Stage) -> &'static str {
@@ -138,6 +138,9 @@ pub struct EvalReport {
     pub splits: Vec<SplitResult>,
     pub mean: BTreeMap<&'static str, f64>,
     pub std: BTreeMap<&'static str, f64>,
+    /// How the evaluated checkpoints were selected, as their training states record it: each
+    /// `[train] validation` setting that occurs (`none`: the last epoch, no model selection).
+    pub validation: BTreeSet<&'static str>,
 }
 
 /// Parses `1-10`, `3` or `1,4,7`.
@@ -171,6 +174,7 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
     let set = ProcessedSet::open(&config.data.processed)?;
     let device = backend::device(config.backend);
     let runs = RunDir::new(&config.train.output);
+    let mut validation = BTreeSet::new();
     let k = set.classes.len();
     let mut results = Vec::new();
     let mut summed: BTreeMap<&'static str, Vec<Vec<usize>>> = BTreeMap::new();
@@ -222,6 +226,9 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
             )?;
             let acc = inference.accuracy(&set);
             accuracy_by_stage.insert(column(stage), acc);
+            if let Some(v) = recorded_validation(&runs.state(split, stage))? {
+                validation.insert(v.name());
+            }
             if !figures.enabled {
                 continue;
             }
@@ -303,6 +310,7 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
         splits: results,
         mean,
         std,
+        validation,
     };
     let out = runs.root();
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
@@ -439,6 +447,12 @@ pub fn table(report: &EvalReport) -> String {
         })
         .collect();
     let _ = writeln!(s, "| mean ± std | {} |", cells.join(" | "));
+    if report.validation.contains(Validation::None.name()) {
+        let _ = writeln!(
+            s,
+            "\nTrained with validation = \"none\": each stage kept its last epoch; no model selection was done."
+        );
+    }
     s
 }
 

@@ -474,7 +474,11 @@ impl Shared {
     /// checked to lie inside the buffer.
     fn strided(self, offset: usize, rows: usize, columns: usize, stride: usize) -> *mut f32 {
         let end = offset + (rows.max(1) - 1) * stride + columns;
-        assert!(end <= self.len, "rows {offset}..{end} outside a buffer of {}", self.len);
+        assert!(
+            end <= self.len,
+            "rows {offset}..{end} outside a buffer of {}",
+            self.len
+        );
         // SAFETY: `offset ≤ end ≤ len`, so the pointer stays inside the buffer.
         unsafe { self.ptr.add(offset) }
     }

@@ -65,10 +65,19 @@ pub struct ModelConfig {
     pub dropout: f64,
     /// S: input images are S×S; a multiple of 32, at least 32.
     pub image_size: usize,
-    /// torchvision ResNet-18 state dict for the RGB stream (optional).
+    /// Input dropout of the GRU: one mask per sequence on the projected vectors (training only;
+    /// the authors' code used 0.4).
+    pub gru_dropout: f64,
+    /// Recurrent dropout of the GRU: one mask per sequence on the state it reads (training
+    /// only; the authors' code used 0.4).
+    pub gru_recurrent_dropout: f64,
+    /// torchvision ResNet-18 state dict for the RGB stream (`resnet18-f37072fd.pth`).
     pub rgb_weights: Option<PathBuf>,
-    /// torchvision ResNet-18 state dict for the depth stream (optional).
+    /// torchvision ResNet-18 state dict for the depth stream.
     pub depth_weights: Option<PathBuf>,
+    /// Let `train` start a stream from random weights when no state dict is given. Off, a
+    /// stream without weights is an error: the paper starts both from ImageNet.
+    pub from_scratch: bool,
 }
 
 impl Default for ModelConfig {
@@ -81,8 +90,11 @@ impl Default for ModelConfig {
             modality: Modality::Rgbd,
             dropout: 0.4,
             image_size: 224,
+            gru_dropout: 0.0,
+            gru_recurrent_dropout: 0.0,
             rgb_weights: None,
             depth_weights: None,
+            from_scratch: false,
         }
     }
 }
@@ -100,8 +112,14 @@ impl ModelConfig {
         if self.memory == 0 {
             bail!("model.memory must be at least 1");
         }
-        if !(0.0..1.0).contains(&self.dropout) {
-            bail!("model.dropout must be in [0, 1), got {}", self.dropout);
+        for (name, p) in [
+            ("dropout", self.dropout),
+            ("gru_dropout", self.gru_dropout),
+            ("gru_recurrent_dropout", self.gru_recurrent_dropout),
+        ] {
+            if !(0.0..1.0).contains(&p) {
+                bail!("model.{name} must be in [0, 1), got {p}");
+            }
         }
         Ok(())
     }

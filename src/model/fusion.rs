@@ -5,10 +5,10 @@ use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use super::config::{Fusion, Levels, ModelConfig};
 use super::gru::PaperGru;
 use super::projection::{ProjectionBlock, XAVIER};
 use super::resnet::{FEATURE_DIM, LEVEL_CHANNELS, LEVEL_STRIDES, ResNet18};
-use super::config::{Fusion, Levels, ModelConfig};
 
 fn classifier(d_in: usize, classes: usize, device: &Device) -> Linear {
     LinearConfig::new(d_in, classes)
@@ -42,6 +42,9 @@ pub struct RcFusion {
     /// The "RCFusion - fc" alternative to the GRU.
     pub fc: Option<Linear>,
     pub dropout: Dropout,
+    /// The GRU's input and recurrent dropout (`gru_dropout`, `gru_recurrent_dropout`).
+    pub gru_input_dropout: Dropout,
+    pub gru_recurrent_dropout: Dropout,
     pub classifier: Linear,
     /// "RCFusion - res5": only the deepest level feeds the fusion.
     pub last_only: bool,
@@ -73,6 +76,8 @@ impl RcFusion {
             gru,
             fc,
             dropout: DropoutConfig::new(config.dropout).init(),
+            gru_input_dropout: DropoutConfig::new(config.gru_dropout).init(),
+            gru_recurrent_dropout: DropoutConfig::new(config.gru_recurrent_dropout).init(),
             classifier: classifier(m, classes, device),
             last_only,
         }
@@ -103,7 +108,19 @@ impl RcFusion {
 
         let (states, fused) = match (&self.gru, &self.fc) {
             (Some(gru), _) => {
-                let states = gru.forward(sequence);
+                let [_, _, width] = sequence.dims();
+                let device = sequence.device();
+                // A mask per sequence, drawn only where dropout is active (training on an
+                // autodiff device): the ones it scales stay ones otherwise.
+                let mask = |dropout: &Dropout, width: usize| {
+                    (device.is_autodiff() && dropout.prob > 0.0)
+                        .then(|| dropout.forward(Tensor::ones([batch, width], &device)))
+                };
+                let states = gru.forward_masked(
+                    sequence,
+                    mask(&self.gru_input_dropout, width),
+                    mask(&self.gru_recurrent_dropout, gru.units),
+                );
                 let m = gru.units;
                 let last = states
                     .clone()
@@ -158,5 +175,73 @@ impl SingleStream {
             .classifier
             .forward(self.dropout.forward(features.clone()));
         (features, logits)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Distribution, Tensor};
+
+    use super::*;
+    use crate::backend::{self, BackendKind};
+
+    fn values(t: Tensor<2>) -> Vec<f32> {
+        t.into_data().convert::<f32>().try_to_vec().unwrap()
+    }
+
+    /// GRU dropout as the authors ran it: active in training only, one mask per sequence on
+    /// the inputs and one on the state, and no change at all to evaluation.
+    #[test]
+    fn gru_dropout_masks_training_and_leaves_evaluation_alone() {
+        let device = backend::device(BackendKind::Flex).autodiff();
+        let config = ModelConfig {
+            projection_dim: 4,
+            memory: 3,
+            image_size: 32,
+            dropout: 0.0,
+            gru_dropout: 0.5,
+            gru_recurrent_dropout: 0.5,
+            ..ModelConfig::default()
+        };
+        let net = RcFusion::new(&config, 2, &device);
+        let input = || Tensor::<4>::random([2, 3, 32, 32], Distribution::Normal(0.0, 1.0), &device);
+        let (rgb, normals) = (input(), input());
+        let a = values(net.forward(rgb.clone(), normals.clone()));
+        let b = values(net.forward(rgb.clone(), normals.clone()));
+        assert_ne!(a, b, "training draws new masks");
+
+        // Evaluation: no dropout, the same as a network built without it.
+        let plain = crate::backend::device(BackendKind::Flex);
+        let eval = net.clone().valid();
+        let without = RcFusion {
+            gru_input_dropout: DropoutConfig::new(0.0).init(),
+            gru_recurrent_dropout: DropoutConfig::new(0.0).init(),
+            ..net.valid()
+        };
+        let (rgb, normals) = (rgb.to_device(&plain), normals.to_device(&plain));
+        assert_eq!(
+            values(eval.forward(rgb.clone(), normals.clone())),
+            values(without.forward(rgb, normals))
+        );
+
+        // The masks are the same at every step: zeroing input j at every step is zeroing
+        // column j of the input weights.
+        let gru = eval.gru.unwrap();
+        let sequence = Tensor::<3>::random([2, 5, 8], Distribution::Normal(0.0, 1.0), &plain);
+        let mut mask = vec![1.0f32; 2 * 8];
+        mask[3] = 0.0;
+        mask[8 + 3] = 0.0;
+        let mask = Tensor::<2>::from_data(burn::tensor::TensorData::new(mask, [2, 8]), &plain);
+        let masked = gru.forward_masked(sequence.clone(), Some(mask), None);
+        let mut zeroed = gru.clone();
+        let w = zeroed.input.weight.val();
+        let keep = Tensor::<2>::ones([8, 9], &plain)
+            .slice_assign([3..4, 0..9], Tensor::zeros([1, 9], &plain));
+        zeroed.input.weight = burn::module::Param::from_tensor(w * keep);
+        let expected = zeroed.forward(sequence);
+        let flat = |t: Tensor<3>| t.flatten::<2>(0, 1);
+        for (x, y) in values(flat(masked)).iter().zip(values(flat(expected))) {
+            assert!((x - y).abs() < 1e-6, "{x} vs {y}");
+        }
     }
 }

@@ -37,8 +37,24 @@ impl PaperGru {
 
     /// `[B, T, In]` → all states `[B, T, M]`, starting from h_0 = 0.
     pub fn forward(&self, sequence: Tensor<3>) -> Tensor<3> {
+        self.forward_masked(sequence, None, None)
+    }
+
+    /// [`PaperGru::forward`] with dropout as Keras' GRU applies it: `input_mask` `[B, In]`
+    /// multiplies every step's input and `recurrent_mask` `[B, M]` the state every step's
+    /// gates read, the same masks at each step (the update itself keeps the unmasked state).
+    pub fn forward_masked(
+        &self,
+        sequence: Tensor<3>,
+        input_mask: Option<Tensor<2>>,
+        recurrent_mask: Option<Tensor<2>>,
+    ) -> Tensor<3> {
         let [batch, steps, _] = sequence.dims();
         let m = self.units;
+        let sequence = match input_mask {
+            Some(mask) => sequence * mask.unsqueeze_dim::<3>(1),
+            None => sequence,
+        };
         // The input contributions of every step in one matmul.
         let gates_in = self.input.forward(sequence);
         let w = self.hidden.weight.val();
@@ -66,14 +82,18 @@ impl PaperGru {
                 .clone()
                 .slice([0..batch, t..t + 1, 0..3 * m])
                 .flatten(1, 2);
+            let read = match &recurrent_mask {
+                Some(mask) => h.clone() * mask.clone(),
+                None => h.clone(),
+            };
             let rz = sigmoid(
                 g.clone().slice([0..batch, 0..2 * m])
-                    + add_bias(h.clone().matmul(w_rz.clone()), &b_rz),
+                    + add_bias(read.clone().matmul(w_rz.clone()), &b_rz),
             );
             let r = rz.clone().slice([0..batch, 0..m]);
             let z = rz.slice([0..batch, m..2 * m]);
             let n = (g.slice([0..batch, 2 * m..3 * m])
-                + add_bias((r * h.clone()).matmul(w_n.clone()), &b_n))
+                + add_bias((r * read).matmul(w_n.clone()), &b_n))
             .tanh();
             h = h.clone() + z * (n - h);
             states.push(h.clone());

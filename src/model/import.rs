@@ -16,6 +16,9 @@ use burn::store::{
 use super::fusion::RcFusion;
 use super::resnet::ResNet18;
 
+/// torchvision's ImageNet ResNet-18, which the paper starts both streams from.
+pub const TORCHVISION_RESNET18: &str = "resnet18-f37072fd.pth";
+
 /// torchvision's `downsample` Sequential indices onto our named fields.
 const TORCHVISION: &[(&str, &str)] = &[
     (r"downsample\.0\.", "downsample.conv."),
@@ -211,11 +214,52 @@ fn is_batch_counter(name: &str) -> bool {
 /// `.safetensors`, optionally under `backbone.` or `module.`) into one stream. `fc.*` and
 /// `num_batches_tracked` are ignored.
 pub fn load_backbone(stream: &mut ResNet18, path: &Path) -> Result<LoadReport> {
+    verify_named_hash(path)?;
     let mut remaps = vec![(WRAPPER_PREFIXES, "")];
     remaps.extend_from_slice(TORCHVISION);
     load_checked(stream, path, &remaps, |name| {
         name.starts_with("fc.") || is_batch_counter(name)
     })
+}
+
+/// The start of a SHA-256 that a torchvision-style file name carries (`resnet18-f37072fd.pth`:
+/// `f37072fd`), where it has one.
+pub fn named_hash(path: &Path) -> Option<String> {
+    let stem = path.file_stem()?.to_str()?;
+    let (_, hash) = stem.rsplit_once('-')?;
+    let hex = hash.len() >= 6 && hash.bytes().all(|b| b.is_ascii_hexdigit());
+    hex.then(|| hash.to_ascii_lowercase())
+}
+
+/// The file's SHA-256, in lowercase hex.
+pub fn sha256(path: &Path) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let mut file =
+        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut file, &mut hasher)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
+}
+
+/// Refuses a file whose name carries the start of a SHA-256 that its contents do not have: a
+/// partial or wrong download.
+pub fn verify_named_hash(path: &Path) -> Result<()> {
+    let Some(named) = named_hash(path) else {
+        return Ok(());
+    };
+    let actual = sha256(path)?;
+    if !actual.starts_with(&named) {
+        bail!(
+            "{}: its name says its SHA-256 starts with {named}, but the file's SHA-256 is {actual}: a partial or wrong download; download it again",
+            path.display()
+        );
+    }
+    Ok(())
 }
 
 /// Loads a whole RCFusion state dict with the names documented in the README (`rgb.*`,

@@ -11,8 +11,8 @@ use burn::nn::pool::MaxPool2d;
 use burn::nn::{BatchNorm, PaddingConfig2d};
 use burn::tensor::{Device, Tensor, activation};
 
-use burn::backend::Dispatch;
 use crate::backend::extension::{ConvOptions, KernelOps, Residual};
+use burn::backend::Dispatch;
 
 /// `conv → bn`.
 pub fn conv_bn(conv: &Conv2d, bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {

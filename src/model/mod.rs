@@ -95,6 +95,7 @@ impl NetworkConfig {
         let mut config = self.clone();
         config.model.rgb_weights = None;
         config.model.depth_weights = None;
+        config.model.from_scratch = false;
         config
     }
 
@@ -104,10 +105,18 @@ impl NetworkConfig {
         let fields = |c: &NetworkConfig| {
             let mut v = serde_json::to_value(&c.model).unwrap_or_default();
             if let Some(map) = v.as_object_mut() {
-                map.remove("rgb_weights");
-                map.remove("depth_weights");
+                for key in ["rgb_weights", "depth_weights", "from_scratch"] {
+                    map.remove(key);
+                }
                 if c.model.modality != Modality::Rgbd {
-                    for key in ["projection_dim", "memory", "fusion", "levels"] {
+                    for key in [
+                        "projection_dim",
+                        "memory",
+                        "fusion",
+                        "levels",
+                        "gru_dropout",
+                        "gru_recurrent_dropout",
+                    ] {
                         map.remove(key);
                     }
                 }

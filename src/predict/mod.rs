@@ -10,11 +10,11 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::data::DataConfig;
-use crate::model::{Modality, ModelConfig};
 use crate::data::dataset::{DepthSource, RawSample, read_classes};
 use crate::data::image::{batch, normalised_chw, read_rgb};
 use crate::data::preprocess::{Settings, encode_pair};
 use crate::model::checkpoint::{self, CheckpointInfo};
+use crate::model::{Modality, ModelConfig};
 use crate::model::{Network, NetworkConfig, import};
 
 mod output;

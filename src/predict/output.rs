@@ -43,11 +43,7 @@ struct Line<'a> {
 
 /// One line per pair (the best class, or the JSON line); a pair that failed is reported on
 /// stderr, or as a JSON line with `error`. Returns how many failed.
-pub fn print_many(
-    pairs: &[Pair],
-    answers: Vec<Result<Prediction>>,
-    json: bool,
-) -> Result<usize> {
+pub fn print_many(pairs: &[Pair], answers: Vec<Result<Prediction>>, json: bool) -> Result<usize> {
     let mut failed = 0;
     for (pair, answer) in pairs.iter().zip(answers) {
         let (rgb, depth) = pair.describe();

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
+use crate::data::loader::Validation;
 use crate::runs::Stage;
 
 /// `[train]`. Defaults follow the paper (Section IV.C).
@@ -34,6 +35,12 @@ pub struct TrainConfig {
     /// In the fusion stage, train only the projection blocks, fusion and classifier, keeping
     /// the streams the rgb and depth stages fine-tuned (the authors' released code).
     pub freeze_backbones: bool,
+    /// From the learning-rate decay on, leave the projection blocks as they are (the authors'
+    /// released code sets their learning rate to 0 after half the epochs).
+    pub freeze_projections_at_decay: bool,
+    /// How the validation subset that selects the best epoch is carved out of the training
+    /// instances: `instances`, `frames`, or `none` (train on all, keep the last epoch).
+    pub validation: Validation,
     /// Run folder: one sub-folder per split and stage.
     pub output: PathBuf,
 }
@@ -55,6 +62,8 @@ impl Default for TrainConfig {
             clip_grad_norm: None,
             multi_start: 1,
             freeze_backbones: false,
+            freeze_projections_at_decay: false,
+            validation: Validation::Instances,
             output: PathBuf::from("runs/wrgbd"),
         }
     }
@@ -130,19 +139,29 @@ mod tests {
         type Spoil = fn(&mut TrainConfig);
         let cases: [(&str, Spoil); 14] = [
             ("stages is empty", |t| t.stages.clear()),
-            ("lists \"rgb\" twice", |t| t.stages = vec![Stage::Rgb, Stage::Rgb]),
+            ("lists \"rgb\" twice", |t| {
+                t.stages = vec![Stage::Rgb, Stage::Rgb]
+            }),
             ("epochs must be at least 1", |t| t.epochs = 0),
             ("batch_size must be at least 1", |t| t.batch_size = 0),
             ("multi_start must be at least 1", |t| t.multi_start = 0),
-            ("learning_rate must be a positive", |t| t.learning_rate = 0.0),
-            ("learning_rate must be a positive", |t| t.learning_rate = f64::NAN),
+            ("learning_rate must be a positive", |t| {
+                t.learning_rate = 0.0
+            }),
+            ("learning_rate must be a positive", |t| {
+                t.learning_rate = f64::NAN
+            }),
             ("lr_decay must be a positive", |t| t.lr_decay = -0.1),
             ("epsilon must be a positive", |t| t.epsilon = 0.0),
             ("max_norm must be a positive", |t| t.max_norm = Some(0.0)),
-            ("clip_grad_norm must be a positive", |t| t.clip_grad_norm = Some(-1.0)),
+            ("clip_grad_norm must be a positive", |t| {
+                t.clip_grad_norm = Some(-1.0)
+            }),
             ("lr_decay_at must be in [0, 1]", |t| t.lr_decay_at = 1.5),
             ("alpha must be in [0, 1)", |t| t.alpha = 1.0),
-            ("weight_decay must be zero or positive", |t| t.weight_decay = -1e-4),
+            ("weight_decay must be zero or positive", |t| {
+                t.weight_decay = -1e-4
+            }),
         ];
         for (expected, spoil) in cases {
             let mut t = TrainConfig::default();

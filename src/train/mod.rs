@@ -28,6 +28,7 @@ use crate::backend::{self, DeviceSpec};
 use crate::data::DataConfig;
 use crate::data::loader::ProcessedSet;
 use crate::model::checkpoint;
+use crate::model::import::TORCHVISION_RESNET18;
 use crate::model::resnet::ResNet18;
 use crate::model::{ModelConfig, Network, NetworkConfig, RcFusion, SingleStream};
 use crate::runs::{RunDir, Stage};
@@ -71,13 +72,50 @@ fn stream_from_stage(path: &Path, device: &Device) -> Result<ResNet18> {
     }
 }
 
-/// Trains the configured stages on one split; returns each stage's best validation accuracy.
+/// Refuses a stage whose network would start a stream from random weights, unless
+/// `[model] from_scratch` allows it. A fusion stream starts from its stage's checkpoint when
+/// there is one (or will be: the stage runs first), else from its state dict.
+pub fn check_pretrained(setup: &Setup, split: u32, stage: Stage) -> Result<()> {
+    let model = setup.model;
+    if model.from_scratch {
+        return Ok(());
+    }
+    let runs = RunDir::new(&setup.train.output);
+    let streams = match stage {
+        Stage::Rgb => vec![Stage::Rgb],
+        Stage::Depth => vec![Stage::Depth],
+        Stage::Fusion => vec![Stage::Rgb, Stage::Depth],
+    };
+    for stream in streams {
+        let (weights, key, name) = match stream {
+            Stage::Depth => (&model.depth_weights, "depth_weights", "depth"),
+            _ => (&model.rgb_weights, "rgb_weights", "RGB"),
+        };
+        let from_stage = stage == Stage::Fusion
+            && (setup.train.stages.contains(&stream)
+                || runs.best_checkpoint(split, stream).is_file());
+        if weights.is_none() && !from_stage {
+            bail!(
+                "split {split} {}: the {name} stream would start from random weights. The paper starts \
+                 both streams from ImageNet: get torchvision's {TORCHVISION_RESNET18} (published by \
+                 PyTorch; f37072fd is the start of its SHA-256) and set [model] {key} to it (the \
+                 shipped configs expect weights/{TORCHVISION_RESNET18} in the repository), or set \
+                 [model] from_scratch = true to train from random initialisation",
+                stage.name()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Trains the configured stages on one split; returns each stage's best validation accuracy
+/// (none with `validation = "none"`, where the last epoch is kept).
 pub fn train_split(
     setup: &Setup,
     split: u32,
     progress: bool,
     resume: bool,
-) -> Result<Vec<(Stage, f64)>> {
+) -> Result<Vec<(Stage, Option<f64>)>> {
     let set = ProcessedSet::open(&setup.data.processed)?;
     if set.settings.image_size != setup.model.image_size {
         bail!(
@@ -87,8 +125,12 @@ pub fn train_split(
             setup.model.image_size
         );
     }
-    let device = backend::autodiff_devices(&setup.devices).swap_remove(0);
+    for &stage in &setup.train.stages {
+        check_pretrained(setup, split, stage)?;
+    }
     let runs = RunDir::new(&setup.train.output);
+    let _lock = runs.lock_split(split)?;
+    let device = backend::autodiff_devices(&setup.devices).swap_remove(0);
     let mut results = Vec::new();
     for &stage in &setup.train.stages {
         let run = StageRun {

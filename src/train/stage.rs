@@ -9,7 +9,7 @@ use burn::tensor::Device;
 
 use super::state::{StageState, epoch_seed, param_ids, read_state, with_param_ids};
 use super::{Setup, Stepper, Trainable};
-use crate::data::loader::{Batch, Loader, LoaderOptions, ProcessedSet, Subset};
+use crate::data::loader::{Batch, Loader, LoaderOptions, ProcessedSet, Subset, Validation};
 use crate::inference::accuracy;
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig};
@@ -60,15 +60,24 @@ struct EpochFigures {
 struct Epoch<M> {
     model: M,
     figures: EpochFigures,
-    validation: f64,
+    /// Accuracy on the validation subset; none with `validation = "none"`.
+    validation: Option<f64>,
     /// `model` in evaluation mode, as a checkpoint holds it.
     network: Network,
+}
+
+impl<M> Epoch<M> {
+    /// What multi-start ranks starts by: validation accuracy, or without validation the
+    /// negated training loss.
+    fn score(&self) -> f64 {
+        self.validation.unwrap_or(-self.figures.loss)
+    }
 }
 
 /// The multi-start initialisation that goes on.
 struct Winner<M> {
     epoch: Epoch<M>,
-    /// Every start's validation accuracy after its first epoch, in order.
+    /// Every start's score after its first epoch ([`Epoch::score`]), in order.
     starts: Vec<f64>,
     /// Its optimizer.
     stepper: Stepper,
@@ -80,8 +89,12 @@ impl StageRun<'_> {
     }
 
     /// Trains the stage; `init(start)` builds start `start`'s network (start 0 unless
-    /// multi-start tries several). Returns the best validation accuracy.
-    pub(super) fn train<M: Trainable>(&self, init: impl Fn(usize) -> Result<M>) -> Result<f64> {
+    /// multi-start tries several). Returns the best validation accuracy (none without
+    /// validation).
+    pub(super) fn train<M: Trainable>(
+        &self,
+        init: impl Fn(usize) -> Result<M>,
+    ) -> Result<Option<f64>> {
         let t = self.setup.train;
         let runs = RunDir::new(&t.output);
         let dir = runs.stage_dir(self.split, self.stage);
@@ -89,16 +102,22 @@ impl StageRun<'_> {
             .with_context(|| format!("cannot create {}", dir.display()))?;
         let plain = backend::of(self.setup.devices[0]);
         let inputs = EpochInputs {
-            train_ix: self
-                .set
-                .subset(self.split, Subset::Train, self.setup.seed)?,
-            val_ix: self
-                .set
-                .subset(self.split, Subset::Validation, self.setup.seed)?,
+            train_ix: self.set.subset_with(
+                self.split,
+                Subset::Train,
+                self.setup.seed,
+                t.validation,
+            )?,
+            val_ix: self.set.subset_with(
+                self.split,
+                Subset::Validation,
+                self.setup.seed,
+                t.validation,
+            )?,
             options: LoaderOptions {
                 batch_size: t.batch_size,
                 shuffle: true,
-                augment: Some(self.setup.data.augment.clone()),
+                augment: self.setup.data.augment.clone(),
                 seed: self.setup.seed,
                 prefetch: 2,
             },
@@ -106,12 +125,14 @@ impl StageRun<'_> {
             plain,
             dir,
         };
-        if inputs.train_ix.is_empty() || inputs.val_ix.is_empty() {
+        let validates = t.validation != Validation::None;
+        if inputs.train_ix.is_empty() || (validates && inputs.val_ix.is_empty()) {
             bail!(
-                "split {}: {} training and {} validation samples; both must be non-empty",
+                "split {}: {} training and {} validation samples (validation = \"{}\"); both must be non-empty",
                 self.split,
                 inputs.train_ix.len(),
-                inputs.val_ix.len()
+                inputs.val_ix.len(),
+                t.validation.name()
             );
         }
         let fresh = |start: usize| -> Result<M> {
@@ -138,10 +159,19 @@ impl StageRun<'_> {
             read_state(&state_path)?
         } else {
             StageState {
-                best_validation: f64::NEG_INFINITY,
+                validation: t.validation,
                 ..StageState::default()
             }
         };
+        if state.validation != t.validation {
+            bail!(
+                "cannot resume {}: {} was trained with validation = \"{}\", the config says \"{}\"; restore it, or train without --resume",
+                self.label(),
+                state_path.display(),
+                state.validation.name(),
+                t.validation.name()
+            );
+        }
         // A resumed stage, finished or not, must be the network the config describes now.
         if let Some(weights) = &state.weights {
             let path = dir.join(weights);
@@ -165,6 +195,9 @@ impl StageRun<'_> {
         if state.finished {
             return Ok(state.best_validation);
         }
+        let hold = |epoch: usize, stepper: &mut Stepper| {
+            stepper.hold_projections = t.freeze_projections_at_decay && epoch >= decay_epoch;
+        };
         let mut stepper = Stepper::new(t, inputs.devices.clone());
         let mut model = None;
         if let (Some(weights), Some(optimizer)) = (&state.weights, &state.optimizer) {
@@ -197,7 +230,7 @@ impl StageRun<'_> {
                 validation: val_acc,
                 network,
             } = if model.is_none() && t.multi_start > 1 {
-                let winner = self.multi_start(&fresh, &inputs, lr)?;
+                let winner = self.multi_start(&fresh, &inputs, lr, &hold)?;
                 stepper = winner.stepper;
                 state.starts = winner.starts;
                 winner.epoch
@@ -206,6 +239,7 @@ impl StageRun<'_> {
                     Some(m) => m,
                     None => fresh(0)?,
                 };
+                hold(epoch, &mut stepper);
                 self.epoch(start, &mut stepper, &inputs, epoch, lr, "")?
             };
             let m = EpochMetrics {
@@ -219,18 +253,25 @@ impl StageRun<'_> {
             state.history.push(m.clone());
             runs::write_metrics(dir, &state.history)?;
             if self.progress {
+                let validation = val_acc.map_or("no validation".into(), |v| {
+                    format!("validation {:.1}%", 100.0 * v)
+                });
                 eprintln!(
-                    "{} epoch {}/{}: loss {:.3}, train {:.1}%, validation {:.1}%, {:.1} pairs/s",
+                    "{} epoch {}/{}: loss {:.3}, train {:.1}%, {validation}, {:.1} pairs/s",
                     self.label(),
                     m.epoch,
                     t.epochs,
                     m.train_loss,
                     100.0 * m.train_accuracy,
-                    100.0 * val_acc,
                     m.pairs_per_s
                 );
             }
-            if val_acc > state.best_validation {
+            // Without validation the last epoch is the one kept.
+            let better = match (val_acc, state.best_validation) {
+                (Some(v), Some(best)) => v > best,
+                _ => true,
+            };
+            if better {
                 state.best_validation = val_acc;
                 checkpoint::save(&network, &info, &dir.join("best.bpk"))?;
             }
@@ -268,35 +309,33 @@ impl StageRun<'_> {
         fresh: &impl Fn(usize) -> Result<M>,
         inputs: &EpochInputs,
         lr: f64,
+        hold: &impl Fn(usize, &mut Stepper),
     ) -> Result<Winner<M>> {
         let t = self.setup.train;
         let mut starts = Vec::with_capacity(t.multi_start);
-        let mut best: Option<(Epoch<M>, Stepper)> = None;
+        let mut best: Option<(Epoch<M>, Stepper, f64)> = None;
         for start in 0..t.multi_start {
             let mut stepper = Stepper::new(t, inputs.devices.clone());
+            hold(0, &mut stepper);
             let tag = format!(" start {}/{}", start + 1, t.multi_start);
             let epoch = self.epoch(fresh(start)?, &mut stepper, inputs, 0, lr, &tag)?;
+            let score = epoch.score();
             if self.progress {
-                eprintln!(
-                    "{}{tag}: validation {:.1}% after one epoch",
-                    self.label(),
-                    100.0 * epoch.validation
-                );
+                let after = epoch
+                    .validation
+                    .map_or(format!("training loss {:.3}", epoch.figures.loss), |v| {
+                        format!("validation {:.1}%", 100.0 * v)
+                    });
+                eprintln!("{}{tag}: {after} after one epoch", self.label());
             }
-            starts.push(epoch.validation);
-            if best
-                .as_ref()
-                .is_none_or(|(b, _)| epoch.validation > b.validation)
-            {
-                best = Some((epoch, stepper));
+            starts.push(score);
+            if best.as_ref().is_none_or(|(_, _, b)| score > *b) {
+                best = Some((epoch, stepper, score));
             }
         }
-        let (epoch, stepper) = best.context("multi_start must be at least 1")?;
+        let (epoch, stepper, score) = best.context("multi_start must be at least 1")?;
         if self.progress {
-            let chosen = starts
-                .iter()
-                .position(|&v| v == epoch.validation)
-                .unwrap_or(0);
+            let chosen = starts.iter().position(|&v| v == score).unwrap_or(0);
             eprintln!("{}: start {} goes on", self.label(), chosen + 1);
         }
         Ok(Winner {
@@ -380,13 +419,17 @@ impl StageRun<'_> {
             pairs_per_s: seen as f64 / start.elapsed().as_secs_f64(),
         };
         let network = model.valid().into_network(self.stage.modality());
-        let validation = accuracy(
-            &network,
-            self.set,
-            &inputs.val_ix,
-            t.batch_size,
-            &inputs.plain,
-        )?;
+        let validation = if inputs.val_ix.is_empty() {
+            None
+        } else {
+            Some(accuracy(
+                &network,
+                self.set,
+                &inputs.val_ix,
+                t.batch_size,
+                &inputs.plain,
+            )?)
+        };
         Ok(Epoch {
             model,
             figures,

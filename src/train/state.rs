@@ -9,6 +9,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
+use crate::data::loader::Validation;
 use crate::runs::{EpochMetrics, Stage};
 
 /// Where a stage stands, committed after each epoch (the file names it points to are written
@@ -16,7 +17,11 @@ use crate::runs::{EpochMetrics, Stage};
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct StageState {
     pub epochs_done: usize,
-    pub best_validation: f64,
+    /// The best validation accuracy so far; none without validation.
+    pub best_validation: Option<f64>,
+    /// How the validation subset was chosen.
+    #[serde(default)]
+    pub validation: Validation,
     pub history: Vec<EpochMetrics>,
     /// Weights and optimizer state after the last finished epoch (file names in the stage folder).
     pub weights: Option<String>,
@@ -24,7 +29,8 @@ pub struct StageState {
     /// Parameter identities of the model the optimizer state belongs to.
     pub param_ids: Vec<u64>,
     pub finished: bool,
-    /// Validation accuracy after the first epoch of each multi-start initialisation.
+    /// Each multi-start initialisation's score after its first epoch: its validation accuracy,
+    /// or without validation its negated training loss.
     #[serde(default)]
     pub starts: Vec<f64>,
 }

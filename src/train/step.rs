@@ -42,6 +42,20 @@ pub trait Trainable: Module + Sized {
     fn freeze_backbones(self) -> Self;
     fn into_network(self, modality: Modality) -> Network;
     fn from_network(network: Network) -> Result<Self>;
+    /// Removes the projection blocks' gradients, so that the step leaves them as they are
+    /// (`freeze_projections_at_decay`); a network without projection blocks has none.
+    fn hold_projections(&self, _grads: &mut GradientsParams) {}
+}
+
+/// Removes from `grads` every gradient of `module`'s parameters.
+fn remove_grads<M: Module>(module: &M, grads: &mut GradientsParams) {
+    struct Remove<'a>(&'a mut GradientsParams);
+    impl ModuleVisitor for Remove<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.remove::<D>(param.id);
+        }
+    }
+    module.visit(&mut Remove(grads));
 }
 
 impl Trainable for RcFusion {
@@ -73,6 +87,12 @@ impl Trainable for RcFusion {
         match network {
             Network::Fusion(net) => Ok(net),
             Network::Single { .. } => bail!("expected a fusion network, got a single stream"),
+        }
+    }
+
+    fn hold_projections(&self, grads: &mut GradientsParams) {
+        for block in self.proj_rgb.iter().chain(&self.proj_depth) {
+            remove_grads(block, grads);
         }
     }
 }
@@ -167,6 +187,8 @@ pub struct Stepper {
     devices: Vec<Device>,
     max_norm: Option<f64>,
     clip_grad_norm: Option<f64>,
+    /// Leave the projection blocks as they are (their learning rate at 0).
+    pub hold_projections: bool,
 }
 
 /// One device's part of a step: its gradients (on the main device), its share of the batch
@@ -189,6 +211,7 @@ impl Stepper {
             devices,
             max_norm: t.max_norm,
             clip_grad_norm: t.clip_grad_norm,
+            hold_projections: false,
         }
     }
 
@@ -201,6 +224,9 @@ impl Stepper {
         lr: f64,
     ) -> Result<(M, f64, usize)> {
         let (mut grads, value, correct) = self.gradients(&model, batch)?;
+        if self.hold_projections {
+            model.hold_projections(&mut grads);
+        }
         if let Some(max) = self.clip_grad_norm {
             clip_global_norm(&model, &mut grads, max)?;
         }

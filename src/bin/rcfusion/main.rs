@@ -74,6 +74,15 @@ enum Command {
     /// Run the main job on the built-in synthetic dataset: synth, preprocess, train the three
     /// stages on split 1, evaluate, and print the RGB / Depth / RGB-D table.
     Demo(commands::demo::DemoArgs),
+    /// Check a config before a long run: dataset, skips, weights, processed set, output
+    /// folder, devices, and the time an epoch will take.
+    ///
+    /// Reads everything preprocess, train and eval will need, without training; exits 0 only
+    /// when the run can start. The epoch estimate comes from one timed training step at the
+    /// configured batch (--no-timing skips it).
+    ///
+    /// Example: rcfusion check --config configs/wrgbd.toml
+    Check(commands::check::CheckArgs),
     /// Time the real code paths: inference, training steps, preprocessing, loading.
     ///
     /// Reports the median and spread of pairs/s (crops/s for preprocess) after one warm-up
@@ -94,6 +103,7 @@ fn main() -> ExitCode {
         Command::Train(args) => commands::train::exec(args),
         Command::Eval(args) => commands::eval::exec(args),
         Command::Demo(args) => commands::demo::exec(args),
+        Command::Check(args) => commands::check::exec(args),
         Command::Bench(args) => commands::bench::exec(args),
     };
     match result {

@@ -1,6 +1,7 @@
 //! One file per subcommand: its arguments and the library call that carries it out.
 
 pub mod bench;
+pub mod check;
 pub mod demo;
 pub mod eval;
 pub mod import;

@@ -12,7 +12,8 @@ pub struct PreprocessArgs {
     /// TOML config with a [data] section.
     #[arg(long, value_name = "FILE")]
     config: PathBuf,
-    /// Print one JSON object: {"samples", "classes", "skipped", "splits", "processed"}.
+    /// Print one JSON object: {"samples", "classes", "skipped", "splits", "processed",
+    /// "written", "found", "selected", "every_nth"}.
     #[arg(long)]
     json: bool,
     /// Fail if anything is skipped.

@@ -26,11 +26,17 @@ pub fn exec(args: TrainArgs) -> Result<()> {
     train::install_interrupt_handler()?;
     for split in parse_splits(&args.splits)? {
         for (stage, best) in train::train_split(&config.training(), split, true, args.resume)? {
-            println!(
-                "split {split} {}: best validation accuracy {:.1}%",
-                stage.name(),
-                100.0 * best
-            );
+            match best {
+                Some(best) => println!(
+                    "split {split} {}: best validation accuracy {:.1}%",
+                    stage.name(),
+                    100.0 * best
+                ),
+                None => println!(
+                    "split {split} {}: trained without validation; the last epoch is kept",
+                    stage.name()
+                ),
+            }
         }
     }
     Ok(())

@@ -1,0 +1,567 @@
+//! `rcfusion check`: the preflight before a days-long job. It reads everything `preprocess`,
+//! `train` and `eval` will need and reports, check by check, what is there and what is missing,
+//! without training: the dataset, what `preprocess` would skip, the stream weights, the
+//! processed set, the output folder, the devices, and the time an epoch will take.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use burn::module::Module;
+use serde::Serialize;
+
+use crate::backend::{self, BackendKind, DeviceSpec};
+use crate::bench;
+use crate::config::Config;
+use crate::data::DataFormat;
+use crate::data::dataset::{self, Dataset};
+use crate::data::loader::{ProcessedSet, Subset};
+use crate::data::preprocess::Settings;
+use crate::model::import::{self, TORCHVISION_RESNET18};
+use crate::model::resnet::ResNet18;
+use crate::model::{Modality, NetworkConfig};
+use crate::runs::Stage;
+use crate::train;
+
+/// The Washington RGB-D evaluation set as distributed (`rgbd-dataset_eval`): crops,
+/// categories, instances, trials.
+pub const WASHINGTON_EVAL: [usize; 4] = [41_877, 51, 300, 10];
+
+/// How one check came out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Status {
+    Ok,
+    /// Worth a look; the run can start.
+    Warning,
+    /// The run cannot start (or would fail) until this is fixed.
+    Fail,
+}
+
+/// One check: what was looked at, how it came out, and what was found.
+#[derive(Debug, Clone, Serialize)]
+pub struct Check {
+    pub name: &'static str,
+    pub status: Status,
+    pub message: String,
+}
+
+/// Every check, and whether the run can start (no check failed).
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub ok: bool,
+    pub checks: Vec<Check>,
+}
+
+impl std::fmt::Display for Report {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for c in &self.checks {
+            let status = match c.status {
+                Status::Ok => "ok",
+                Status::Warning => "warning",
+                Status::Fail => "FAIL",
+            };
+            writeln!(f, "{status:<8} {:<10} {}", c.name, c.message)?;
+        }
+        if self.ok {
+            write!(f, "the run can start")
+        } else {
+            write!(f, "the run cannot start: fix the checks marked FAIL")
+        }
+    }
+}
+
+/// What `check` may skip.
+#[derive(Debug, Clone, Copy)]
+pub struct Options {
+    /// Time one training step to estimate an epoch.
+    pub timing: bool,
+}
+
+/// Runs every check on `config`.
+pub fn run(config: &Config, options: Options) -> Report {
+    let mut checks = Vec::new();
+    let dataset = dataset_checks(config, &mut checks);
+    checks.extend(weights_checks(config));
+    checks.push(processed_check(config, dataset.as_ref()));
+    let network = NetworkConfig::for_modality(
+        &config.model,
+        Modality::Rgbd,
+        classes(config, dataset.as_ref()),
+    );
+    checks.push(output_check(config, &network, dataset.as_ref()));
+    checks.push(devices_check(config));
+    if options.timing {
+        checks.push(timing_check(config, &network, dataset.as_ref()));
+    }
+    let ok = checks.iter().all(|c| c.status != Status::Fail);
+    Report { ok, checks }
+}
+
+fn check(name: &'static str, status: Status, message: impl Into<String>) -> Check {
+    Check {
+        name,
+        status,
+        message: message.into(),
+    }
+}
+
+/// The class count the run will have: the dataset's categories, else the paper's 51.
+fn classes(config: &Config, dataset: Option<&Dataset>) -> usize {
+    dataset
+        .map(|d| {
+            d.samples
+                .iter()
+                .map(|s| s.category.as_str())
+                .collect::<BTreeSet<_>>()
+                .len()
+        })
+        .filter(|&k| k > 0)
+        .unwrap_or(match config.data.format {
+            DataFormat::Ocid => 49,
+            _ => WASHINGTON_EVAL[1],
+        })
+}
+
+/// `dataset`: what the reader finds; `skips`: what `preprocess` would skip and why.
+fn dataset_checks(config: &Config, checks: &mut Vec<Check>) -> Option<Dataset> {
+    let data = &config.data;
+    let set = match dataset::read(data) {
+        Ok(set) => set,
+        Err(e) => {
+            checks.push(check("dataset", Status::Fail, format!("{e:#}")));
+            return None;
+        }
+    };
+    let categories: BTreeSet<&str> = set.samples.iter().map(|s| s.category.as_str()).collect();
+    let instances: BTreeSet<&str> = set.samples.iter().map(|s| s.instance.as_str()).collect();
+    let counts = [
+        set.samples.len(),
+        categories.len(),
+        instances.len(),
+        set.trials.len(),
+    ];
+    let mut message = format!(
+        "{} pairs (every_nth = {} selected them of {} complete pairs found), {} categories, {} instances, {} trials in {}",
+        counts[0],
+        data.every_nth,
+        set.found,
+        counts[1],
+        counts[2],
+        counts[3],
+        data.root.display()
+    );
+    let mut status = if set.samples.is_empty() {
+        Status::Fail
+    } else {
+        Status::Ok
+    };
+    if data.format == DataFormat::Wrgbd {
+        let [crops, cats, insts, trials] = WASHINGTON_EVAL;
+        message +=
+            &format!("; the Washington evaluation set has {crops} / {cats} / {insts} / {trials}");
+        if counts[1..] != WASHINGTON_EVAL[1..] || set.found != crops {
+            status = status.max_with(Status::Warning);
+            message += " (this is not all of it)";
+        } else if counts[0] != crops {
+            status = status.max_with(Status::Warning);
+            message += &format!(
+                " (every_nth = {} thins frames that are already every 5th video frame)",
+                data.every_nth
+            );
+        }
+    }
+    checks.push(check("dataset", status, message));
+    checks.push(skips_check(&set));
+    Some(set)
+}
+
+impl Status {
+    /// The worse of two.
+    fn max_with(self, other: Status) -> Status {
+        let rank = |s| match s {
+            Status::Ok => 0,
+            Status::Warning => 1,
+            Status::Fail => 2,
+        };
+        if rank(other) > rank(self) {
+            other
+        } else {
+            self
+        }
+    }
+}
+
+fn skips_check(set: &Dataset) -> Check {
+    if set.skips.is_empty() {
+        return check(
+            "skips",
+            Status::Ok,
+            "the reader skips nothing (images that do not decode are found by preprocess)",
+        );
+    }
+    let mut by_reason: BTreeMap<String, (usize, &str)> = BTreeMap::new();
+    for s in &set.skips {
+        // Reasons naming a file differ per item; group by their first words.
+        let key: String = s.reason.split(':').next().unwrap_or(&s.reason).to_string();
+        by_reason.entry(key).or_insert((0, &s.item)).0 += 1;
+    }
+    let reasons: Vec<String> = by_reason
+        .iter()
+        .map(|(reason, (n, first))| format!("{n} × {reason} (first: {first})"))
+        .collect();
+    check(
+        "skips",
+        Status::Warning,
+        format!(
+            "preprocess would skip {}: {}",
+            set.skips.len(),
+            reasons.join("; ")
+        ),
+    )
+}
+
+/// `weights`: each stream's state dict present, loadable and matching the hash in its name;
+/// or the refusal `train` would give.
+fn weights_checks(config: &Config) -> Vec<Check> {
+    let setup = config.training();
+    if let Some(e) = setup
+        .train
+        .stages
+        .iter()
+        .find_map(|&stage| train::check_pretrained(&setup, 1, stage).err())
+    {
+        return vec![check("weights", Status::Fail, format!("{e:#}"))];
+    }
+    let model = &config.model;
+    let mut paths: BTreeMap<&Path, Vec<&str>> = BTreeMap::new();
+    let needs = |stage: Stage| config.train.stages.contains(&stage);
+    for (path, stream, stage) in [
+        (&model.rgb_weights, "RGB", Stage::Rgb),
+        (&model.depth_weights, "depth", Stage::Depth),
+    ] {
+        if let Some(path) = path
+            && (needs(stage) || needs(Stage::Fusion))
+        {
+            paths.entry(path).or_default().push(stream);
+        }
+    }
+    if paths.is_empty() {
+        return vec![check(
+            "weights",
+            Status::Ok,
+            "from_scratch = true: the streams start from random weights",
+        )];
+    }
+    paths
+        .into_iter()
+        .map(|(path, streams)| {
+            let streams = streams.join(" and ");
+            match weights_file(path) {
+                Ok(found) => check(
+                    "weights",
+                    Status::Ok,
+                    format!("{streams} stream: {} ({found})", path.display()),
+                ),
+                Err(e) => check("weights", Status::Fail, format!("{streams} stream: {e:#}")),
+            }
+        })
+        .collect()
+}
+
+/// Loads a stream's state dict as `train` will; describes what was found.
+fn weights_file(path: &Path) -> Result<String> {
+    if !path.is_file() {
+        anyhow::bail!(
+            "{} does not exist: put torchvision's {TORCHVISION_RESNET18} there (published by PyTorch; f37072fd is the start of its SHA-256)",
+            path.display()
+        );
+    }
+    let size = std::fs::metadata(path)?.len();
+    let hash = import::sha256(path)?;
+    if let Some(named) = import::named_hash(path)
+        && !hash.starts_with(&named)
+    {
+        anyhow::bail!(
+            "{}: its name says its SHA-256 starts with {named}, but the file's SHA-256 is {hash}: a partial or wrong download",
+            path.display()
+        );
+    }
+    let mut stream = ResNet18::new(&backend::device(BackendKind::Flex));
+    let report = import::load_backbone(&mut stream, path)?;
+    Ok(format!(
+        "{:.1} MB, SHA-256 {}…, {} tensors loaded",
+        size as f64 / 1e6,
+        &hash[..16],
+        report.applied
+    ))
+}
+
+/// `processed`: missing, stale (other settings, or other pairs than the dataset's) or current.
+fn processed_check(config: &Config, dataset: Option<&Dataset>) -> Check {
+    let dir = &config.data.processed;
+    if !dir.join("manifest.json").is_file() {
+        return check(
+            "processed",
+            Status::Warning,
+            format!(
+                "{} holds no processed set yet: `rcfusion preprocess` writes it",
+                dir.display()
+            ),
+        );
+    }
+    let set = match ProcessedSet::open(dir) {
+        Ok(set) => set,
+        Err(e) => {
+            return check(
+                "processed",
+                Status::Fail,
+                format!("{e:#}: rerun `rcfusion preprocess`"),
+            );
+        }
+    };
+    let wanted = Settings::new(&config.data, config.model.image_size);
+    if set.settings != wanted {
+        return check(
+            "processed",
+            Status::Warning,
+            format!(
+                "{} is stale: made with other settings ({:?}; the config asks for {:?}); `rcfusion preprocess` redoes it",
+                dir.display(),
+                set.settings,
+                wanted
+            ),
+        );
+    }
+    if let Some(d) = dataset {
+        let have: BTreeSet<&str> = set.samples.iter().map(|s| s.id.as_str()).collect();
+        let missing = d
+            .samples
+            .iter()
+            .filter(|s| !have.contains(s.id.as_str()))
+            .count();
+        if missing > 0 {
+            return check(
+                "processed",
+                Status::Warning,
+                format!(
+                    "{} is stale: {missing} of the dataset's {} pairs are not in it; `rcfusion preprocess` adds them",
+                    dir.display(),
+                    d.samples.len()
+                ),
+            );
+        }
+    }
+    check(
+        "processed",
+        Status::Ok,
+        format!(
+            "{} is current: {} pairs, {} classes, {} trials",
+            dir.display(),
+            set.samples.len(),
+            set.classes.len(),
+            set.trials.len()
+        ),
+    )
+}
+
+/// `output`: the run folder writable, and room for what the run writes there.
+fn output_check(config: &Config, network: &NetworkConfig, dataset: Option<&Dataset>) -> Check {
+    let out = &config.train.output;
+    // The folder, or the nearest one above it that `train` would create it in: nothing is
+    // created, and a probe file is written and removed.
+    let existing = out
+        .ancestors()
+        .find(|p| p.exists())
+        .unwrap_or(Path::new("."));
+    let probe = || -> Result<()> {
+        if !existing.is_dir() {
+            anyhow::bail!(
+                "{} cannot be created: {} is not a folder",
+                out.display(),
+                existing.display()
+            );
+        }
+        let file = existing.join(format!(".rcfusion-check.{}", std::process::id()));
+        std::fs::write(&file, b"probe")
+            .with_context(|| format!("{} is not writable", existing.display()))?;
+        std::fs::remove_file(&file).with_context(|| format!("cannot remove {}", file.display()))
+    };
+    if let Err(e) = probe() {
+        return check("output", Status::Fail, format!("{e:#}"));
+    }
+    // Per stage and split: the best checkpoint, the last epoch's and its optimizer state
+    // (the squared averages, and the momentum buffers where momentum is on).
+    let params = |modality| -> usize {
+        let device = backend::device(BackendKind::Flex);
+        NetworkConfig::for_modality(&network.model, modality, network.num_classes)
+            .init(&device)
+            .map_or(0, |n| match n {
+                crate::model::Network::Fusion(net) => net.num_params(),
+                crate::model::Network::Single { net, .. } => net.num_params(),
+            })
+    };
+    let optimizer_copies = if config.train.momentum > 0.0 { 2 } else { 1 };
+    let stage_bytes: usize = config
+        .train
+        .stages
+        .iter()
+        .map(|s| params(s.modality()) * 4 * (2 + optimizer_copies))
+        .sum();
+    let splits = dataset.map_or(WASHINGTON_EVAL[3], |d| d.trials.len().max(1));
+    let needed = (stage_bytes * splits) as u64;
+    let gb = |b: u64| b as f64 / 1e9;
+    match free_bytes(existing) {
+        Some(free) if free < needed => check(
+            "output",
+            Status::Fail,
+            format!(
+                "{}: {:.1} GB free, the run writes about {:.1} GB ({} splits × the stages' checkpoints and optimizer state)",
+                out.display(),
+                gb(free),
+                gb(needed),
+                splits
+            ),
+        ),
+        Some(free) => check(
+            "output",
+            Status::Ok,
+            format!(
+                "{} is writable: {:.1} GB free, the run writes about {:.1} GB ({splits} splits)",
+                out.display(),
+                gb(free),
+                gb(needed)
+            ),
+        ),
+        None => check(
+            "output",
+            Status::Warning,
+            format!(
+                "{} is writable; its free space cannot be read here (the run writes about {:.1} GB)",
+                out.display(),
+                gb(needed)
+            ),
+        ),
+    }
+}
+
+#[cfg(unix)]
+fn free_bytes(path: &Path) -> Option<u64> {
+    let stat = rustix::fs::statvfs(path).ok()?;
+    Some(stat.f_bavail.saturating_mul(stat.f_frsize))
+}
+
+#[cfg(not(unix))]
+fn free_bytes(_: &Path) -> Option<u64> {
+    None
+}
+
+/// `devices`: each training device answers a small computation.
+fn devices_check(config: &Config) -> Check {
+    let specs = config.training_devices();
+    let mut failed = Vec::new();
+    for &spec in &specs {
+        if let Err(e) = probe_device(spec) {
+            failed.push(format!("{spec}: {e}"));
+        }
+    }
+    let names: Vec<String> = specs.iter().map(ToString::to_string).collect();
+    if failed.is_empty() {
+        check(
+            "devices",
+            Status::Ok,
+            format!("{} answer(s)", names.join(", ")),
+        )
+    } else {
+        check(
+            "devices",
+            Status::Fail,
+            format!("not available: {}", failed.join("; ")),
+        )
+    }
+}
+
+/// A device that has no adapter panics inside its backend; that is caught and reported.
+fn probe_device(spec: DeviceSpec) -> std::result::Result<(), String> {
+    let outcome = std::panic::catch_unwind(|| {
+        let device = backend::of(spec);
+        let x = burn::tensor::Tensor::<1>::from_floats([1.0, 2.0, 3.0], &device);
+        x.sum().into_scalar::<f32>()
+    });
+    match outcome {
+        Ok(sum) if (sum - 6.0).abs() < 1e-6 => Ok(()),
+        Ok(sum) => Err(format!("1 + 2 + 3 came out as {sum}")),
+        Err(panic) => Err(panic
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "the backend panicked".into())),
+    }
+}
+
+/// `epoch`: one timed training step of the fusion network at the configured batch, scaled to
+/// split 1's training subset.
+fn timing_check(config: &Config, network: &NetworkConfig, dataset: Option<&Dataset>) -> Check {
+    let batch = config.train.batch_size;
+    let pairs = ProcessedSet::open(&config.data.processed)
+        .ok()
+        .and_then(|set| {
+            set.subset_with(1, Subset::Train, config.seed, config.train.validation)
+                .ok()
+        })
+        .map(|ix| (ix.len(), "split 1's training pairs"))
+        .or(dataset.map(|d| {
+            (
+                d.samples.len(),
+                "all pairs, an upper bound until preprocessed",
+            )
+        }));
+    let start = Instant::now();
+    let rates = bench::time_steps(
+        config,
+        batch,
+        1,
+        network.num_classes,
+        config.train.freeze_backbones,
+    );
+    match (rates, pairs) {
+        (Ok(rates), Some((n, what))) => {
+            let rate = rates[0];
+            let seconds = n as f64 / rate;
+            check(
+                "epoch",
+                Status::Ok,
+                format!(
+                    "{rate:.2} pairs/s at batch {batch} on {} ({:.0} s to measure): a fusion epoch over {n} pairs ({what}) takes about {}",
+                    config.training_devices()[0],
+                    start.elapsed().as_secs_f64(),
+                    duration(seconds)
+                ),
+            )
+        }
+        (Ok(rates), None) => check(
+            "epoch",
+            Status::Warning,
+            format!(
+                "{:.2} pairs/s at batch {batch}; without a dataset the epoch cannot be sized",
+                rates[0]
+            ),
+        ),
+        (Err(e), _) => check(
+            "epoch",
+            Status::Fail,
+            format!("a training step failed: {e:#}"),
+        ),
+    }
+}
+
+fn duration(seconds: f64) -> String {
+    if seconds < 120.0 {
+        format!("{seconds:.0} s")
+    } else if seconds < 7200.0 {
+        format!("{:.0} min", seconds / 60.0)
+    } else {
+        format!("{:.1} h", seconds / 3600.0)
+    }
+}
