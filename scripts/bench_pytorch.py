@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from make_parity_fixtures import RCFusion  # noqa: E402
+from rcfusion_torch import RCFusion  # noqa: E402
 
 
 def main():

@@ -6,10 +6,11 @@ pillow:
 
     python3 scripts/make_parity_fixtures.py
 
-The model here is written from the paper's equations on top of torchvision's ResNet-18, with
-the state-dict names the README documents. Its weights are not stored: every tensor is filled by
-a counter-based generator (splitmix64 of the tensor's index and the element's index) that the Rust
-tests reimplement, so both sides build bit-identical weights from `parity.json`'s manifest
+The model (`scripts/rcfusion_torch.py`) is written from the paper's equations on top of
+torchvision's ResNet-18, with the state-dict names the README documents. Its weights are not
+stored: every tensor is filled by a counter-based generator (splitmix64 of the tensor's index and
+the element's index) that the Rust tests reimplement, so both sides build bit-identical weights
+from `parity.json`'s manifest
 (name, PyTorch shape, offset, scale). The images are written as PNGs and read back, so both sides
 start from the same bytes.
 """
@@ -21,15 +22,14 @@ import os
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 import torchvision
 from PIL import Image
+
+from rcfusion_torch import PaperGRU, RCFusion, Single
 
 OUT = os.path.join("tests", "fixtures", "parity")
 MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-LEVEL_CHANNELS = [64, 64, 64, 128, 128, 256, 256, 512, 512]
-LEVEL_STRIDES = [2, 4, 4, 8, 8, 16, 16, 32, 32]
 MASK64 = (1 << 64) - 1
 
 
@@ -48,110 +48,6 @@ def generated(seed, index, shape, offset, scale):
     u = (splitmix64(key + np.arange(n, dtype=np.uint64)) >> np.uint64(40)).astype(np.float64)
     u = u / float(1 << 24)
     return (offset + scale * (2.0 * u - 1.0)).astype(np.float32).reshape(shape)
-
-
-class Projection(nn.Module):
-    def __init__(self, channels, height, dim):
-        super().__init__()
-        k = min(7, height)
-        self.spatial = nn.Conv2d(channels, dim, k, stride=k, bias=False)
-        self.spatial_bn = nn.BatchNorm2d(dim)
-        self.point = nn.Conv2d(dim, dim, 1, bias=False)
-        self.point_bn = nn.BatchNorm2d(dim)
-
-    def forward(self, x):
-        x = F.relu(self.spatial_bn(self.spatial(x)))
-        x = F.relu(self.point_bn(self.point(x)))
-        return x.amax(dim=(2, 3))
-
-
-class PaperGRU(nn.Module):
-    """Equations (2)-(5): reset before the recurrent matmul, h' = (1 - z) h + z n."""
-
-    def __init__(self, d_in, units):
-        super().__init__()
-        self.units = units
-        self.weight_ih = nn.Parameter(torch.empty(3 * units, d_in))
-        self.weight_hh = nn.Parameter(torch.empty(3 * units, units))
-        self.bias_ih = nn.Parameter(torch.empty(3 * units))
-        self.bias_hh = nn.Parameter(torch.empty(3 * units))
-
-    def forward(self, seq):
-        m = self.units
-        w_ir, w_iz, w_in = self.weight_ih.split(m)
-        w_hr, w_hz, w_hn = self.weight_hh.split(m)
-        b_ir, b_iz, b_in = self.bias_ih.split(m)
-        b_hr, b_hz, b_hn = self.bias_hh.split(m)
-        h = seq.new_zeros(seq.shape[0], m)
-        states = []
-        for t in range(seq.shape[1]):
-            p = seq[:, t]
-            r = torch.sigmoid(p @ w_ir.T + b_ir + h @ w_hr.T + b_hr)
-            z = torch.sigmoid(p @ w_iz.T + b_iz + h @ w_hz.T + b_hz)
-            n = torch.tanh(p @ w_in.T + b_in + (r * h) @ w_hn.T + b_hn)
-            h = (1 - z) * h + z * n
-            states.append(h)
-        return torch.stack(states, 1)
-
-
-def stream():
-    net = torchvision.models.resnet18()
-    net.fc = nn.Identity()
-    return net
-
-
-def levels(net, x):
-    x = F.relu(net.bn1(net.conv1(x)))
-    out = [x]
-    x = net.maxpool(x)
-    for layer in (net.layer1, net.layer2, net.layer3, net.layer4):
-        for block in layer:
-            x = block(x)
-            out.append(x)
-    return out
-
-
-class RCFusion(nn.Module):
-    def __init__(self, size, dim, memory, classes, fusion, last_only):
-        super().__init__()
-        self.last_only = last_only
-        used = [8] if last_only else list(range(9))
-        self.rgb = stream()
-        self.depth = stream()
-        self.proj_rgb = nn.ModuleList(
-            Projection(LEVEL_CHANNELS[l], size // LEVEL_STRIDES[l], dim) for l in used)
-        self.proj_depth = nn.ModuleList(
-            Projection(LEVEL_CHANNELS[l], size // LEVEL_STRIDES[l], dim) for l in used)
-        if fusion == "gru":
-            self.gru = PaperGRU(2 * dim, memory)
-        else:
-            self.fc = nn.Linear(len(used) * 2 * dim, memory)
-        self.classifier = nn.Linear(memory, classes)
-
-    def forward(self, rgb, normals):
-        maps_rgb, maps_depth = levels(self.rgb, rgb), levels(self.depth, normals)
-        if self.last_only:
-            maps_rgb, maps_depth = maps_rgb[-1:], maps_depth[-1:]
-        p_rgb = [b(m) for b, m in zip(self.proj_rgb, maps_rgb)]
-        p_depth = [b(m) for b, m in zip(self.proj_depth, maps_depth)]
-        seq = torch.stack([torch.cat([r, d], 1) for r, d in zip(p_rgb, p_depth)], 1)
-        if hasattr(self, "gru"):
-            states = self.gru(seq)
-            fused = states[:, -1]
-        else:
-            states = None
-            fused = F.relu(self.fc(seq.flatten(1)))
-        return p_rgb, p_depth, states, self.classifier(fused)
-
-
-class Single(nn.Module):
-    def __init__(self, classes):
-        super().__init__()
-        self.backbone = stream()
-        self.classifier = nn.Linear(512, classes)
-
-    def forward(self, x):
-        return self.classifier(self.backbone(x))
 
 
 def calibrate(model, inputs):

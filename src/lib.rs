@@ -8,7 +8,8 @@
 //! - [`inference`] — a network run over a processed set (validation and eval);
 //! - [`runs`] — the run folder's layout, which train writes and eval and predict read;
 //! - [`train`] — the stages, the epoch loop, the optimizer (`[train]`);
-//! - [`eval`], [`predict`] — test accuracy with the paper's figures; classifying new pairs;
+//! - [`eval`], [`predict`], [`export`] — test accuracy with the paper's figures; classifying
+//!   new pairs; the network out to ONNX and PyTorch;
 //! - [`check`], [`bench`](mod@bench), [`demo`] — the preflight before a run; timing the real
 //!   code paths; the whole pipeline on synthetic data.
 //!
@@ -26,6 +27,7 @@ pub mod config;
 pub mod data;
 pub mod demo;
 pub mod eval;
+pub mod export;
 pub mod inference;
 pub mod kernels;
 pub mod model;

@@ -86,47 +86,56 @@ pub struct Predictor {
     device: Device,
 }
 
+/// A network and what it is, from a native checkpoint (`.bpk`) or a `.pth`/`.safetensors`
+/// state dict, for which `state_dict` and `classes` must say what it is. A class list given
+/// with a native checkpoint must agree with the one it carries.
+pub fn open_network(
+    weights: &Path,
+    state_dict: Option<StateDictSettings>,
+    classes: Option<&Path>,
+    device: &Device,
+) -> Result<(Network, CheckpointInfo)> {
+    if checkpoint::is_native(weights) {
+        let (network, info) = checkpoint::load(weights, device)?;
+        if let Some(list) = classes {
+            let given = read_classes(list)?;
+            if given != info.classes {
+                bail!(
+                    "{} lists {} classes, but {} was trained on {} ({}): leave --classes out for a native checkpoint",
+                    list.display(),
+                    given.len(),
+                    weights.display(),
+                    info.classes.len(),
+                    info.classes.join(", ")
+                );
+            }
+        }
+        return Ok((network, info));
+    }
+    let settings = state_dict.with_context(|| {
+        format!(
+            "{} is a PyTorch state dict: pass --config with its [model] settings",
+            weights.display()
+        )
+    })?;
+    let classes = classes.with_context(|| {
+        format!(
+            "{} is a PyTorch state dict: pass --classes with one class name per line",
+            weights.display()
+        )
+    })?;
+    import_state_dict(weights, settings, read_classes(classes)?, device)
+}
+
 impl Predictor {
-    /// Opens a native checkpoint (`.bpk`), or imports a `.pth`/`.safetensors` state dict, in
-    /// which case `model` and `classes` must say what it is.
+    /// Opens a network as [`open_network`] does, to predict on `device`.
     pub fn open(
         weights: &Path,
         state_dict: Option<StateDictSettings>,
         classes: Option<&Path>,
         device: Device,
     ) -> Result<Self> {
-        let (network, info) = if checkpoint::is_native(weights) {
-            let (network, info) = checkpoint::load(weights, &device)?;
-            // The checkpoint carries its class names; a list given anyway must agree with it.
-            if let Some(list) = classes {
-                let given = read_classes(list)?;
-                if given != info.classes {
-                    bail!(
-                        "{} lists {} classes, but {} was trained on {} ({}): leave --classes out for a native checkpoint",
-                        list.display(),
-                        given.len(),
-                        weights.display(),
-                        info.classes.len(),
-                        info.classes.join(", ")
-                    );
-                }
-            }
-            (network, info)
-        } else {
-            let settings = state_dict.with_context(|| {
-                format!(
-                    "{} is a PyTorch state dict: pass --config with its [model] settings",
-                    weights.display()
-                )
-            })?;
-            let classes = classes.with_context(|| {
-                format!(
-                    "{} is a PyTorch state dict: pass --classes with one class name per line",
-                    weights.display()
-                )
-            })?;
-            import_state_dict(weights, settings, read_classes(classes)?, &device)?
-        };
+        let (network, info) = open_network(weights, state_dict, classes, &device)?;
         Ok(Self {
             network,
             info,

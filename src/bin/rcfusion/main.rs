@@ -37,6 +37,17 @@ enum Command {
     /// Example: rcfusion import --weights rcfusion.pth --config configs/wrgbd.toml
     /// --classes classes.txt --out rcfusion.bpk
     Import(commands::import::ImportArgs),
+    /// Write a trained model as ONNX (for ONNX Runtime, TensorRT) or as a PyTorch state dict.
+    ///
+    /// ONNX: inputs `rgb` and `depth` (the surface-normal image; a single-modality model has
+    /// its stream's one), float32 [N, 3, S, S] with pixel values in [0, 1], the ImageNet
+    /// normalisation inside the graph; outputs `logits` and `probabilities`. safetensors: the
+    /// README's PyTorch names, read by scripts/rcfusion_torch.py. Both carry the class names
+    /// and the model and preprocessing settings as metadata.
+    ///
+    /// Example: rcfusion export --checkpoint runs/wrgbd/split_1/fusion/best.bpk --format onnx
+    /// --out rcfusion.onnx
+    Export(commands::export::ExportArgs),
     /// Generate the built-in synthetic RGB-D dataset in the Washington RGB-D layout.
     ///
     /// Categories cross colours with surface profiles under one silhouette, so RGB alone and
@@ -98,6 +109,7 @@ fn main() -> ExitCode {
     let result = match Cli::parse().command {
         Command::Predict(args) => commands::predict::exec(args),
         Command::Import(args) => commands::import::exec(args),
+        Command::Export(args) => commands::export::exec(args),
         Command::Synth(args) => commands::synth::exec(args),
         Command::Preprocess(args) => commands::preprocess::exec(args),
         Command::Train(args) => commands::train::exec(args),

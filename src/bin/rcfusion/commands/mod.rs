@@ -4,6 +4,7 @@ pub mod bench;
 pub mod check;
 pub mod demo;
 pub mod eval;
+pub mod export;
 pub mod import;
 pub mod predict;
 pub mod preprocess;
