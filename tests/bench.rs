@@ -3,7 +3,13 @@
 use std::process::Command;
 
 fn bench(mode: &str) -> serde_json::Value {
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/synthetic.toml");
+    bench_with(
+        concat!(env!("CARGO_MANIFEST_DIR"), "/configs/synthetic.toml"),
+        mode,
+    )
+}
+
+fn bench_with(config: &str, mode: &str) -> serde_json::Value {
     let out = Command::new(env!("CARGO_BIN_EXE_rcfusion"))
         .args([
             "bench", "--config", config, "--mode", mode, "--batch", "2", "--steps", "1", "--json",
@@ -32,5 +38,28 @@ fn bench_reports_every_mode_as_json() {
             !["preprocess", "load"].contains(&mode),
             "{v}"
         );
+    }
+}
+
+/// The train modes time the fusion network whatever `[model] modality` says, and count its
+/// FLOPs: the throughput in GFLOP/s is positive and the same kind of figure as for `rgbd`.
+#[test]
+fn train_modes_count_the_fusion_network_for_a_single_modality_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let synthetic = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/synthetic.toml"
+    ))
+    .unwrap();
+    let config = dir.path().join("rgb.toml");
+    std::fs::write(
+        &config,
+        synthetic.replace("[model]\n", "[model]\nmodality = \"rgb\"\n"),
+    )
+    .unwrap();
+    for mode in ["train", "train-frozen"] {
+        let v = bench_with(config.to_str().unwrap(), mode);
+        let gflops = v["gflops"].as_f64().unwrap();
+        assert!(gflops > 0.0, "{mode}: {v}");
     }
 }

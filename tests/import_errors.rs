@@ -77,6 +77,10 @@ fn wrong_class_count_is_a_shape_error() {
     }
     let msg = import_err(&dict, D8);
     assert!(
+        msg.contains("the state dict's classifier has 7 classes, but the class list has 5 names"),
+        "{msg}"
+    );
+    assert!(
         msg.contains("classifier.weight expected [5, 6], found [7, 6]"),
         "{msg}"
     );

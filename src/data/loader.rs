@@ -424,18 +424,27 @@ impl Loader {
     }
 }
 
+/// Waits for a finished worker thread; a panic in it is an error that says so.
+fn ended(worker: JoinHandle<()>) -> Result<()> {
+    worker.join().map_err(|panic| {
+        let why = panic
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "no message".into());
+        anyhow!("the loader's decoding thread panicked ({why}); the pass is incomplete")
+    })
+}
+
 impl Iterator for Loader {
     type Item = Result<Batch>;
 
     fn next(&mut self) -> Option<Self::Item> {
         let message = match self.receiver.recv() {
             Ok(m) => m,
-            Err(_) => {
-                if let Some(w) = self.worker.take() {
-                    let _ = w.join();
-                }
-                return None;
-            }
+            // The worker is done: at the end of the pass, or because it panicked, which must
+            // not pass for a short epoch.
+            Err(_) => return self.worker.take().and_then(|w| ended(w).err().map(Err)),
         };
         Some(message.map(|b| {
             let n = b.labels.len();
@@ -558,4 +567,15 @@ mod tests {
     }
 
     const NEUTRAL: [u8; 3] = [128, 128, 255];
+
+    #[test]
+    fn a_panicking_worker_ends_the_pass_with_an_error_not_a_short_epoch() {
+        let quiet = std::panic::take_hook();
+        std::panic::set_hook(Box::new(|_| {}));
+        let worker = std::thread::spawn(|| panic!("bad pixels"));
+        let err = ended(worker).unwrap_err();
+        std::panic::set_hook(quiet);
+        assert!(err.to_string().contains("bad pixels"), "{err}");
+        ended(std::thread::spawn(|| ())).unwrap();
+    }
 }

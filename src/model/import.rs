@@ -159,6 +159,17 @@ fn load_checked<M: ModuleSnapshot>(
         .with_context(|| format!("cannot load weights from {}", path.display()))?;
 
     let mut problems = Vec::new();
+    // A class list of the wrong length shows as a classifier of another shape: say it plainly.
+    if let (Some(file), Some(ours)) = (
+        file_shapes.get("classifier.weight"),
+        expected.get("classifier.weight"),
+    ) && let ([file_k, _], [_, our_k]) = (file.as_slice(), ours.as_slice())
+        && file_k != our_k
+    {
+        problems.push(format!(
+            "the state dict's classifier has {file_k} classes, but the class list has {our_k} names"
+        ));
+    }
     for error in &result.errors {
         problems.push(match error {
             ApplyError::ShapeMismatch {

@@ -193,31 +193,19 @@ mod tests {
     /// 1×1 stride 2) and of batch-norm parameters, then the same with frozen layers.
     #[test]
     fn flex_kernels_train_like_burns_operations() {
-        // A draw can be ill-conditioned: rounding that differs between the backends puts an
-        // activation on the other side of a ReLU's kink or a max-pool tie, or meets a batch
-        // norm over 12 values with a tiny variance, and the input gradients then part by more
-        // than rounding (about one draw in ten). A kernel that is wrong fails every draw, so
-        // the test passes on the first of three fresh draws (model and input) that agrees.
-        let mut failures = Vec::new();
-        for _ in 0..3 {
-            match std::panic::catch_unwind(train_step_matches_on_one_draw) {
-                Ok(()) => return,
-                Err(e) => failures.push(
-                    e.downcast_ref::<String>()
-                        .cloned()
-                        .unwrap_or_else(|| "a panic".into()),
-                ),
-            }
-        }
-        panic!("three draws disagreed: {failures:?}");
+        // A fixed draw, with a batch large enough that the deepest batch norms normalise over
+        // 32 values each (8 images of 2×2): well conditioned, so the backends part only by
+        // rounding, and any disagreement is a failure.
+        train_step_matches_on_one_draw();
     }
 
     fn train_step_matches_on_one_draw() {
         let flex = Device::flex().autodiff();
         #[allow(deprecated)]
         let ndarray = Device::ndarray().autodiff();
+        flex.seed(20_261_215);
         let model = ResNet18::new(&flex);
-        let x = Tensor::<4>::random([3, 3, 40, 40], Distribution::Normal(0.0, 1.0), &flex);
+        let x = Tensor::<4>::random([8, 3, 64, 64], Distribution::Normal(0.0, 1.0), &flex);
         // A fixed random weighting of every level, so each one's gradient matters.
         let levels = model.levels(x.clone());
         let weights: Vec<Tensor<4>> = levels

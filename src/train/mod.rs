@@ -30,7 +30,7 @@ use crate::data::loader::ProcessedSet;
 use crate::model::checkpoint;
 use crate::model::import::TORCHVISION_RESNET18;
 use crate::model::resnet::ResNet18;
-use crate::model::{ModelConfig, Network, NetworkConfig, RcFusion, SingleStream};
+use crate::model::{Modality, ModelConfig, Network, NetworkConfig, RcFusion, SingleStream};
 use crate::runs::{RunDir, Stage};
 use stage::StageRun;
 use state::init_seed;
@@ -123,6 +123,12 @@ pub fn train_split(
             set.dir.display(),
             set.settings.image_size,
             setup.model.image_size
+        );
+    }
+    if setup.model.modality != Modality::Rgbd {
+        bail!(
+            "[model] modality = \"{}\" means nothing to train: its stages decide what each trains (rgb, depth, fusion); remove the key or set it to \"rgbd\"",
+            setup.model.modality.name()
         );
     }
     for &stage in &setup.train.stages {

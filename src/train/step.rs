@@ -357,6 +357,7 @@ pub(super) mod tests {
     /// A small RGB model on a flex autodiff device.
     pub(crate) fn rgb_stream() -> (crate::model::ModelConfig, SingleStream, Device) {
         let device = backend::device(crate::backend::BackendKind::Flex).autodiff();
+        device.seed(3);
         let cfg = crate::model::ModelConfig {
             modality: Modality::Rgb,
             image_size: 32,
@@ -369,6 +370,7 @@ pub(super) mod tests {
     #[test]
     fn frozen_backbones_stay_put_while_the_heads_learn() {
         let device = backend::device(crate::backend::BackendKind::Flex).autodiff();
+        device.seed(5);
         let cfg = crate::model::ModelConfig {
             projection_dim: 4,
             memory: 3,
@@ -464,6 +466,7 @@ pub(super) mod tests {
             dropout: 0.0,
             ..Default::default()
         };
+        flex.seed(7);
         let model = RcFusion::new(&cfg, 2, &flex);
         let input = || {
             Tensor::<4>::random(
