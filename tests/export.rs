@@ -58,6 +58,17 @@ fn python() -> Option<PathBuf> {
     None
 }
 
+/// A parity case by name; `depth_64` is `rgb_64`'s network read as a depth-only model (the
+/// same tensors, its stream fed the normals).
+fn variant(name: &str) -> Case {
+    if name == "depth_64" {
+        let mut case = common::case("rgb_64");
+        case.model.modality = rcfusion::model::Modality::Depth;
+        return case;
+    }
+    common::case(name)
+}
+
 /// A parity case imported as a user would: its state dict, config and classes into a native
 /// checkpoint in `dir`.
 fn native_checkpoint(case: &Case, dir: &Path) -> PathBuf {
@@ -129,8 +140,9 @@ fn onnx_runtime_reproduces_predict_on_every_variant() {
         "fc_all_64",
         "gru_last_64",
         "rgb_64",
+        "depth_64",
     ] {
-        let case = common::case(name);
+        let case = variant(name);
         let dir = tempfile::tempdir().unwrap();
         let checkpoint = native_checkpoint(&case, dir.path());
         let onnx = dir.path().join("model.onnx");
@@ -187,20 +199,18 @@ fn onnx_runtime_reproduces_predict_on_every_variant() {
                 "--shape".into(),
                 shape,
             ];
-            let single = case.model.modality.name() != "rgbd";
-            args.push("--input".into());
-            args.push(format!("rgb={}", rgb_file.display()));
-            if !single {
+            let inputs: Vec<(&str, &Path)> = match case.model.modality.name() {
+                "rgb" => vec![("rgb", &rgb_file)],
+                "depth" => vec![("depth", &depth_file)],
+                _ => vec![("rgb", &rgb_file), ("depth", &depth_file)],
+            };
+            for (input, file) in &inputs {
                 args.push("--input".into());
-                args.push(format!("depth={}", depth_file.display()));
+                args.push(format!("{input}={}", file.display()));
             }
             let out = Command::new(&python).args(&args).output().unwrap();
             let report: serde_json::Value = serde_json::from_str(&ok(out)).unwrap();
-            let expected_inputs = if single {
-                vec!["rgb"]
-            } else {
-                vec!["rgb", "depth"]
-            };
+            let expected_inputs: Vec<&str> = inputs.iter().map(|(n, _)| *n).collect();
             assert_eq!(
                 report["inputs"],
                 serde_json::json!(expected_inputs),
@@ -252,8 +262,14 @@ fn tensors(network: &Network) -> BTreeMap<String, Vec<u8>> {
 #[test]
 fn safetensors_holds_the_readme_names_and_imports_back_bit_for_bit() {
     let device = backend::device(BackendKind::Flex);
-    for name in ["gru_all_64", "fc_all_64", "gru_last_64", "rgb_64"] {
-        let case = common::case(name);
+    for name in [
+        "gru_all_64",
+        "fc_all_64",
+        "gru_last_64",
+        "rgb_64",
+        "depth_64",
+    ] {
+        let case = variant(name);
         let dir = tempfile::tempdir().unwrap();
         let checkpoint = native_checkpoint(&case, dir.path());
         let out = dir.path().join("exported.safetensors");
