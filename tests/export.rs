@@ -46,15 +46,10 @@ fn python() -> Option<PathBuf> {
     if path.is_file() {
         return Some(path);
     }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "{} is missing: .ci/run installs ONNX Runtime there",
+    common::missing_input(&format!(
+        "no ONNX Runtime at {} (run .ci/run to install it)",
         path.display()
-    );
-    eprintln!(
-        "skipping: no ONNX Runtime at {} (run .ci/run to install it)",
-        path.display()
-    );
+    ));
     None
 }
 

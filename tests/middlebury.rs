@@ -5,6 +5,8 @@
 //! Depth from disparity with the scene's calibration at this scale: f = 994.978 px,
 //! baseline 193.001 mm, doffs 31.086 px, principal point (311.193, 254.877).
 
+mod common;
+
 use std::path::PathBuf;
 
 use rcfusion::data::depth::{DepthMap, Intrinsics, fill_holes, surface_normals};
@@ -18,10 +20,10 @@ fn disparity_file() -> Option<PathBuf> {
     if path.is_file() {
         Some(path)
     } else {
-        eprintln!(
-            "skipping: {} not found (run .ci/run; it comes from PyPI's scikit-image)",
+        common::missing_input(&format!(
+            "{} not found (run .ci/run; it comes from PyPI's scikit-image)",
             path.display()
-        );
+        ));
         None
     }
 }

@@ -6,6 +6,8 @@
 //! r, z, n with h' = (1 − z) ⊙ h + z ⊙ n: so the paper's z is ONNX's 1 − z, which is σ of the
 //! negated pre-activation. The mapping below reorders the gate blocks and negates the z block.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use burn::module::Param;
@@ -126,10 +128,10 @@ fn case_dir(name: &str) -> Option<PathBuf> {
     if dir.is_dir() {
         Some(dir)
     } else {
-        eprintln!(
-            "skipping {name}: {} not found (apt-get install libonnx-testdata)",
+        common::missing_input(&format!(
+            "{name}: {} not found (apt-get install libonnx-testdata)",
             dir.display()
-        );
+        ));
         None
     }
 }

@@ -256,3 +256,61 @@ fn an_unusable_dataset_is_a_clear_error() {
     let msg = format!("{:#}", run(&config).unwrap_err());
     assert!(msg.contains("testinstance_ids.txt"), "{msg}");
 }
+
+/// A PNG whose header declares `width`×`height` 16-bit grey pixels, with almost no data: what
+/// a decoder that trusts the header would try to allocate gigabytes for.
+fn png_bomb(path: &Path, width: u32, height: u32) {
+    use std::io::Write;
+    let chunk = |kind: &[u8], data: &[u8]| -> Vec<u8> {
+        let mut crc = flate2::Crc::new();
+        crc.update(kind);
+        crc.update(data);
+        let mut out = (data.len() as u32).to_be_bytes().to_vec();
+        out.extend_from_slice(kind);
+        out.extend_from_slice(data);
+        out.extend_from_slice(&crc.sum().to_be_bytes());
+        out
+    };
+    let mut header = width.to_be_bytes().to_vec();
+    header.extend(height.to_be_bytes());
+    header.extend([16, 0, 0, 0, 0]);
+    let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
+    z.write_all(&[0u8; 4096]).unwrap();
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    png.extend(chunk(b"IHDR", &header));
+    png.extend(chunk(b"IDAT", &z.finish().unwrap()));
+    png.extend(chunk(b"IEND", &[]));
+    std::fs::write(path, png).unwrap();
+}
+
+#[test]
+fn a_png_bomb_is_refused_by_its_declared_size_not_by_running_out_of_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dataset(dir.path());
+    let depth = dir
+        .path()
+        .join("raw/red_dome/red_dome_1/red_dome_1_1_1_depthcrop.png");
+    png_bomb(&depth, 100_000, 100_000);
+    let rgb = dir
+        .path()
+        .join("raw/green_dome/green_dome_1/green_dome_1_1_1_crop.png");
+    png_bomb(&rgb, 60_000, 40);
+    let summary = run(&config).unwrap();
+    for (item, reason) in [
+        ("red_dome_1_1_1", "not a readable image"),
+        ("green_dome_1_1_1", "not a readable image"),
+    ] {
+        assert!(
+            skipped_with(dir.path(), item, reason),
+            "{item}: {reason}\n{:#?}",
+            report(dir.path())
+        );
+    }
+    assert_eq!(summary.skipped, 2);
+    // The same limits guard what predict reads.
+    let err = rcfusion::data::image::read_rgb(&rgb).unwrap_err();
+    assert!(
+        format!("{err:#}").contains(rgb.to_str().unwrap()),
+        "{err:#}"
+    );
+}

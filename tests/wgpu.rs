@@ -35,7 +35,7 @@ fn logits(kind: BackendKind, weights: &Path, case: &common::Case) -> Vec<f32> {
 /// The fixture model and its weights, or `None` (with the reason said) without a driver.
 fn fixture() -> Option<(common::Case, tempfile::TempDir, std::path::PathBuf)> {
     if !vulkan_driver_present() {
-        eprintln!("skipping: no Vulkan driver (apt-get install mesa-vulkan-drivers libvulkan1)");
+        common::missing_input("no Vulkan driver (apt-get install mesa-vulkan-drivers libvulkan1)");
         return None;
     }
     let case = common::case("gru_all_64");

@@ -5,24 +5,39 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::{Device, Tensor, TensorData};
-use image::RgbImage;
 use image::imageops::FilterType;
+use image::{DynamicImage, Limits, RgbImage};
 
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// The largest side an input image may declare. Crops and camera frames are far smaller; the
+/// limit refuses a file whose header claims a huge image (a PNG bomb) before any pixel is
+/// allocated, and the decoder's own allocation cap backs it up.
+pub const MAX_SIDE: u32 = 16_384;
+
+/// Decodes an image file within [`MAX_SIDE`] and the decoder's allocation cap; `what` names
+/// the file's role in errors.
+pub fn decode(path: &Path, what: &str) -> Result<DynamicImage> {
+    let mut reader = image::ImageReader::open(path)
+        .with_context(|| format!("cannot open {what} {}", path.display()))?
+        .with_guessed_format()
+        .with_context(|| format!("cannot read {what} {}", path.display()))?;
+    let mut limits = Limits::default();
+    limits.max_image_width = Some(MAX_SIDE);
+    limits.max_image_height = Some(MAX_SIDE);
+    reader.limits(limits);
+    reader
+        .decode()
+        .map_err(|e| anyhow::anyhow!("{what} {} is not a readable image: {e}", path.display()))
+}
 
 /// Reads an image file as 8-bit RGB; the error names the file and what is wrong with it.
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     if !path.is_file() {
         bail!("image {} does not exist", path.display());
     }
-    let img = image::ImageReader::open(path)
-        .with_context(|| format!("cannot open image {}", path.display()))?
-        .with_guessed_format()
-        .with_context(|| format!("cannot read image {}", path.display()))?
-        .decode()
-        .with_context(|| format!("{} is not a readable image", path.display()))?;
-    Ok(img.to_rgb8())
+    Ok(decode(path, "image")?.to_rgb8())
 }
 
 /// Resizes to `size`×`size` when needed (bilinear), then normalises into a CHW `Vec`.

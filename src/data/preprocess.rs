@@ -171,11 +171,7 @@ fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
 }
 
 fn open_image(path: &Path, what: &str) -> Result<DynamicImage> {
-    image::ImageReader::open(path)
-        .with_context(|| format!("cannot open {what} {}", path.display()))?
-        .with_guessed_format()?
-        .decode()
-        .map_err(|e| anyhow!("{what} {} is not a readable image: {e}", path.display()))
+    super::image::decode(path, what)
 }
 
 fn read_depth(path: &Path) -> Result<DepthMap> {

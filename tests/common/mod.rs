@@ -8,6 +8,16 @@ use std::path::{Path, PathBuf};
 use rcfusion::model::ModelConfig;
 use serde::Deserialize;
 
+/// A test input that is not on this machine: a failure in CI, where `.ci/run` installs every
+/// one, and a named skip elsewhere (a developer's machine without the packages).
+pub fn missing_input(what: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{what}; .ci/run installs it, so CI must have it"
+    );
+    eprintln!("skipping: {what}");
+}
+
 pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
