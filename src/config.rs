@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::backend::{self, BackendKind, DeviceSpec};
 use crate::data::DataConfig;
+use crate::eval;
 use crate::model::ModelConfig;
 use crate::train::{self, TrainConfig};
 
@@ -79,6 +80,17 @@ impl Config {
     /// The training devices: `devices`, or the backend's default device.
     pub fn training_devices(&self) -> Vec<DeviceSpec> {
         backend::training_specs(self.backend, &self.devices)
+    }
+
+    /// What `eval` reads of this configuration.
+    pub fn evaluation(&self) -> eval::Setup<'_> {
+        eval::Setup {
+            processed: &self.data.processed,
+            output: &self.train.output,
+            backend: self.backend,
+            seed: self.seed,
+            batch_size: self.train.batch_size,
+        }
     }
 
     /// What `train` reads of this configuration.

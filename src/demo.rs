@@ -37,7 +37,7 @@ pub fn run(out: &Path) -> Result<()> {
     println!("preprocess: {summary}");
     train::install_interrupt_handler()?;
     train::train_split(&config.training(), 1, true, true)?;
-    let report = eval::evaluate(&config, &[1], &eval::Figures::default())?;
+    let report = eval::evaluate(&config.evaluation(), &[1], &eval::Figures::default())?;
     predict_first_test_pair(&config)?;
     let runs = RunDir::new(&config.train.output);
     println!(

@@ -179,3 +179,15 @@ pub fn training_specs(backend: BackendKind, devices: &[DeviceSpec]) -> Vec<Devic
 pub fn autodiff_devices(specs: &[DeviceSpec]) -> Vec<Device> {
     specs.iter().map(|&d| of(d).autodiff()).collect()
 }
+
+/// Seeds `device`'s generator for a test, which draws from it alone while it holds the guard:
+/// the generator is shared by every test of the binary, and they run in parallel.
+#[cfg(test)]
+pub(crate) fn seed_for_test(device: &Device, seed: u64) -> std::sync::MutexGuard<'static, ()> {
+    static DRAWS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let guard = DRAWS
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    device.seed(seed);
+    guard
+}

@@ -13,8 +13,7 @@ use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
 use crate::atomic;
-use crate::backend;
-use crate::config::Config;
+use crate::backend::{self, BackendKind};
 use crate::data::loader::{ProcessedSet, Subset, Validation};
 use crate::inference::{Inference, infer};
 use crate::model::checkpoint;
@@ -166,20 +165,34 @@ pub fn parse_splits(text: &str) -> Result<Vec<u32>> {
     Ok(out)
 }
 
+/// What `eval` reads of the configuration.
+#[derive(Debug, Clone)]
+pub struct Setup<'a> {
+    /// The processed set (`[data] processed`).
+    pub processed: &'a Path,
+    /// The run folder (`[train] output`).
+    pub output: &'a Path,
+    pub backend: BackendKind,
+    /// The seed the subsets and the t-SNE sample are drawn with.
+    pub seed: u64,
+    /// Pairs per forward pass.
+    pub batch_size: usize,
+}
+
 /// Evaluates every stage checkpoint found for `splits`: writes `eval.json` and `eval.md` to the
 /// run folder, and with `figures` each split's `report/` (report.json, training curves, t-SNE)
 /// and the run's `report/` (per-class accuracy, confusion matrices and Table III over the
 /// evaluated splits).
-pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<EvalReport> {
-    let set = ProcessedSet::open(&config.data.processed)?;
-    let device = backend::device(config.backend);
-    let runs = RunDir::new(&config.train.output);
+pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<EvalReport> {
+    let set = ProcessedSet::open(setup.processed)?;
+    let device = backend::device(setup.backend);
+    let runs = RunDir::new(setup.output);
     let mut validation = BTreeSet::new();
     let k = set.classes.len();
     let mut results = Vec::new();
     let mut summed: BTreeMap<&'static str, Vec<Vec<usize>>> = BTreeMap::new();
     for &split in splits {
-        let test = set.subset(split, Subset::Test, config.seed)?;
+        let test = set.subset(split, Subset::Test, setup.seed)?;
         let mut accuracy_by_stage = BTreeMap::new();
         let mut stage_reports = BTreeMap::new();
         let report_dir = runs.split_report_dir(split);
@@ -216,14 +229,7 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
                 );
             }
             let embed = figures.enabled && figures.tsne_points > 0;
-            let inference = infer(
-                &network,
-                &set,
-                &test,
-                config.train.batch_size,
-                &device,
-                embed,
-            )?;
+            let inference = infer(&network, &set, &test, setup.batch_size, &device, embed)?;
             let acc = inference.accuracy(&set);
             accuracy_by_stage.insert(column(stage), acc);
             if let Some(v) = recorded_validation(&runs.state(split, stage))? {
@@ -253,7 +259,7 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
                     &inference.features,
                     &labels,
                     figures.tsne_points,
-                    config.seed,
+                    setup.seed,
                 ) {
                     let labels: Vec<usize> = e.rows.iter().map(|&r| labels[r]).collect();
                     charts::embedding(
@@ -280,7 +286,7 @@ pub fn evaluate(config: &Config, splits: &[u32], figures: &Figures) -> Result<Ev
         if accuracy_by_stage.is_empty() {
             bail!(
                 "split {split}: no trained stage under {}",
-                config.train.output.display()
+                setup.output.display()
             );
         }
         if figures.enabled {

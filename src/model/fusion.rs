@@ -203,7 +203,7 @@ mod tests {
             gru_recurrent_dropout: 0.5,
             ..ModelConfig::default()
         };
-        device.seed(11);
+        let _draws = backend::seed_for_test(&device, 11);
         let net = RcFusion::new(&config, 2, &device);
         let input = || Tensor::<4>::random([2, 3, 32, 32], Distribution::Normal(0.0, 1.0), &device);
         let (rgb, normals) = (input(), input());
@@ -228,7 +228,7 @@ mod tests {
         // The masks are the same at every step: zeroing input j at every step is zeroing
         // column j of the input weights.
         let gru = eval.gru.unwrap();
-        plain.seed(13);
+        plain.seed(13); // still under `_draws`
         let sequence = Tensor::<3>::random([2, 5, 8], Distribution::Normal(0.0, 1.0), &plain);
         let mut mask = vec![1.0f32; 2 * 8];
         mask[3] = 0.0;

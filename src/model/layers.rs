@@ -203,7 +203,7 @@ mod tests {
         let flex = Device::flex().autodiff();
         #[allow(deprecated)]
         let ndarray = Device::ndarray().autodiff();
-        flex.seed(20_261_215);
+        let _draws = crate::backend::seed_for_test(&flex, 20_261_215);
         let model = ResNet18::new(&flex);
         let x = Tensor::<4>::random([8, 3, 64, 64], Distribution::Normal(0.0, 1.0), &flex);
         // A fixed random weighting of every level, so each one's gradient matters.

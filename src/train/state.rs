@@ -108,7 +108,7 @@ mod tests {
 
     #[test]
     fn a_module_refilled_from_a_checkpoint_gets_its_parameter_identities_back() {
-        let (cfg, original, device) = rgb_stream();
+        let (cfg, original, device, _draws) = rgb_stream();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("x.bpk");
         let info = CheckpointInfo {

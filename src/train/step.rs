@@ -354,23 +354,29 @@ pub(super) mod tests {
     use super::*;
     use crate::backend;
 
-    /// A small RGB model on a flex autodiff device.
-    pub(crate) fn rgb_stream() -> (crate::model::ModelConfig, SingleStream, Device) {
+    /// A small RGB model on a flex autodiff device, and the guard of the device's generator
+    /// (hold it while drawing).
+    pub(crate) fn rgb_stream() -> (
+        crate::model::ModelConfig,
+        SingleStream,
+        Device,
+        std::sync::MutexGuard<'static, ()>,
+    ) {
         let device = backend::device(crate::backend::BackendKind::Flex).autodiff();
-        device.seed(3);
+        let draws = backend::seed_for_test(&device, 3);
         let cfg = crate::model::ModelConfig {
             modality: Modality::Rgb,
             image_size: 32,
             ..Default::default()
         };
         let model = SingleStream::new(&cfg, 3, &device);
-        (cfg, model, device)
+        (cfg, model, device, draws)
     }
 
     #[test]
     fn frozen_backbones_stay_put_while_the_heads_learn() {
         let device = backend::device(crate::backend::BackendKind::Flex).autodiff();
-        device.seed(5);
+        let _draws = backend::seed_for_test(&device, 5);
         let cfg = crate::model::ModelConfig {
             projection_dim: 4,
             memory: 3,
@@ -411,7 +417,7 @@ pub(super) mod tests {
 
     #[test]
     fn gradient_clipping_bounds_the_global_norm_and_keeps_the_direction() {
-        let (_, model, device) = rgb_stream();
+        let (_, model, device, _draws) = rgb_stream();
         let x = Tensor::<4>::random(
             [2, 3, 32, 32],
             burn::tensor::Distribution::Normal(0.0, 1.0),
@@ -466,7 +472,7 @@ pub(super) mod tests {
             dropout: 0.0,
             ..Default::default()
         };
-        flex.seed(7);
+        let _draws = backend::seed_for_test(&flex, 7);
         let model = RcFusion::new(&cfg, 2, &flex);
         let input = || {
             Tensor::<4>::random(

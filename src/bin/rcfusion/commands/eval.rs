@@ -33,7 +33,7 @@ pub fn exec(args: EvalArgs) -> Result<()> {
         enabled: !args.no_figures,
         tsne_points: args.tsne_points,
     };
-    let report = eval::evaluate(&config, &parse_splits(&args.splits)?, &figures)?;
+    let report = eval::evaluate(&config.evaluation(), &parse_splits(&args.splits)?, &figures)?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
