@@ -279,17 +279,10 @@ fn weights_file(path: &Path) -> Result<String> {
         );
     }
     let size = std::fs::metadata(path)?.len();
-    let hash = import::sha256(path)?;
-    if let Some(named) = import::named_hash(path)
-        && !hash.starts_with(&named)
-    {
-        anyhow::bail!(
-            "{}: its name says its SHA-256 starts with {named}, but the file's SHA-256 is {hash}: a partial or wrong download",
-            path.display()
-        );
-    }
+    // `load_backbone` refuses a file whose contents miss the hash in its name.
     let mut stream = ResNet18::new(&backend::device(BackendKind::Flex));
     let report = import::load_backbone(&mut stream, path)?;
+    let hash = import::sha256(path)?;
     Ok(format!(
         "{:.1} MB, SHA-256 {}…, {} tensors loaded",
         size as f64 / 1e6,

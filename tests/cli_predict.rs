@@ -3,16 +3,9 @@
 mod common;
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
-use common::max_abs_diff;
-
-fn rcfusion(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
-        .args(args)
-        .output()
-        .expect("binary runs")
-}
+use common::{max_abs_diff, rcfusion};
 
 fn stdout_json(out: &Output) -> serde_json::Value {
     assert!(
@@ -21,21 +14,6 @@ fn stdout_json(out: &Output) -> serde_json::Value {
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice(&out.stdout).expect("one JSON object")
-}
-
-fn write_config(case: &common::Case, path: &Path) {
-    let m = &case.model;
-    let text = format!(
-        "backend = \"flex\"\n[model]\nprojection_dim = {}\nmemory = {}\nimage_size = {}\n\
-         fusion = \"{}\"\nlevels = \"{}\"\nmodality = \"{}\"\n",
-        m.projection_dim,
-        m.memory,
-        m.image_size,
-        toml::Value::try_from(m.fusion).unwrap().as_str().unwrap(),
-        toml::Value::try_from(m.levels).unwrap().as_str().unwrap(),
-        m.modality.name()
-    );
-    std::fs::write(path, text).unwrap();
 }
 
 fn probabilities(v: &serde_json::Value) -> Vec<f32> {
@@ -65,7 +43,7 @@ impl Imported {
             path("classes.txt"),
         );
         case.write_safetensors(Path::new(&weights));
-        write_config(case, Path::new(&config));
+        case.write_config(Path::new(&config));
         std::fs::write(&classes, case.classes.join("\n")).unwrap();
         Self {
             _dir: dir,

@@ -1,36 +1,12 @@
 //! The whole job through the binary on a small synthetic set: synth, preprocess, train all
 //! stages, eval, predict — and the errors a user meets on the way.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn rcfusion(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
-        .args(args)
-        .output()
-        .expect("binary runs")
-}
-
-fn ok(out: Output) -> String {
-    assert!(
-        out.status.success(),
-        "failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-fn failure(out: Output) -> String {
-    assert!(
-        !out.status.success(),
-        "should have failed: {}",
-        String::from_utf8_lossy(&out.stdout)
-    );
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!err.contains("panicked"), "{err}");
-    err
-}
+use common::{failure, ok, rcfusion};
 
 /// `rcfusion predict --checkpoint <checkpoint>` with the given arguments.
 fn predict(checkpoint: &Path, args: &[&str]) -> Output {

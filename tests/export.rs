@@ -10,30 +10,13 @@ mod common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
 use burn::store::ModuleSnapshot;
-use common::Case;
+use common::{Case, ok, rcfusion};
 use rcfusion::backend::{self, BackendKind};
 use rcfusion::model::Network;
 use rcfusion::predict::import_network;
-
-fn rcfusion(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
-        .args(args)
-        .output()
-        .expect("binary runs")
-}
-
-fn ok(out: Output) -> String {
-    assert!(
-        out.status.success(),
-        "failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
 
 /// The interpreter with `onnxruntime` and `onnx`, or `None` (a failure in CI) where there is
 /// none.
@@ -69,22 +52,8 @@ fn variant(name: &str) -> Case {
 fn native_checkpoint(case: &Case, dir: &Path) -> PathBuf {
     let weights = dir.join("rcfusion.safetensors");
     case.write_safetensors(&weights);
-    let m = &case.model;
     let config = dir.join("model.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "[model]\nprojection_dim = {}\nmemory = {}\nimage_size = {}\nfusion = \"{}\"\n\
-             levels = \"{}\"\nmodality = \"{}\"\n",
-            m.projection_dim,
-            m.memory,
-            m.image_size,
-            toml::Value::try_from(m.fusion).unwrap().as_str().unwrap(),
-            toml::Value::try_from(m.levels).unwrap().as_str().unwrap(),
-            m.modality.name()
-        ),
-    )
-    .unwrap();
+    case.write_config(&config);
     let classes = dir.join("classes.txt");
     std::fs::write(&classes, case.classes.join("\n")).unwrap();
     let out = dir.join("model.bpk");
@@ -100,6 +69,19 @@ fn native_checkpoint(case: &Case, dir: &Path) -> PathBuf {
         out.to_str().unwrap(),
     ]));
     out
+}
+
+/// `rcfusion export` of `checkpoint` as `format` to `out`; what it printed.
+fn export(checkpoint: &Path, format: &str, out: &Path) -> String {
+    ok(rcfusion(&[
+        "export",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--format",
+        format,
+        "--out",
+        out.to_str().unwrap(),
+    ]))
 }
 
 /// Images as the ONNX model takes them: `[N, 3, S, S]` pixel values in [0, 1], little-endian
@@ -141,15 +123,7 @@ fn onnx_runtime_reproduces_predict_on_every_variant() {
         let dir = tempfile::tempdir().unwrap();
         let checkpoint = native_checkpoint(&case, dir.path());
         let onnx = dir.path().join("model.onnx");
-        let said = ok(rcfusion(&[
-            "export",
-            "--checkpoint",
-            checkpoint.to_str().unwrap(),
-            "--format",
-            "onnx",
-            "--out",
-            onnx.to_str().unwrap(),
-        ]));
+        let said = export(&checkpoint, "onnx", &onnx);
         assert!(said.contains("wrote"), "{said}");
 
         // predict's answers, pair by pair.
@@ -268,15 +242,7 @@ fn safetensors_holds_the_readme_names_and_imports_back_bit_for_bit() {
         let dir = tempfile::tempdir().unwrap();
         let checkpoint = native_checkpoint(&case, dir.path());
         let out = dir.path().join("exported.safetensors");
-        ok(rcfusion(&[
-            "export",
-            "--checkpoint",
-            checkpoint.to_str().unwrap(),
-            "--format",
-            "safetensors",
-            "--out",
-            out.to_str().unwrap(),
-        ]));
+        export(&checkpoint, "safetensors", &out);
 
         // The file is the fixture's PyTorch state dict, plus the step counters PyTorch keeps.
         let bytes = std::fs::read(&out).unwrap();

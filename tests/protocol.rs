@@ -3,36 +3,12 @@
 //! their name, `check` explains a config check by check, validation can be chosen, and splits
 //! train side by side into one folder while a split is never trained twice at once.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
-fn rcfusion(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
-        .args(args)
-        .output()
-        .expect("binary runs")
-}
-
-fn ok(out: Output) -> String {
-    assert!(
-        out.status.success(),
-        "failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-fn failure(out: Output) -> String {
-    assert!(
-        !out.status.success(),
-        "should have failed: {}",
-        String::from_utf8_lossy(&out.stdout)
-    );
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!err.contains("panicked"), "{err}");
-    err
-}
+use common::{failure, ok, rcfusion};
 
 /// A small synthetic set in `dir/raw` and a config `dir/c.toml` over it: `model` and `train`
 /// are added to their sections.

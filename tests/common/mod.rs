@@ -4,9 +4,41 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 
 use rcfusion::model::ModelConfig;
 use serde::Deserialize;
+
+/// The binary with `args`, run to its end.
+pub fn rcfusion(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+        .args(args)
+        .output()
+        .expect("binary runs")
+}
+
+/// The stdout of a run that must have succeeded (both streams shown where it did not).
+pub fn ok(out: Output) -> String {
+    assert!(
+        out.status.success(),
+        "failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// The stderr of a run that must have failed, and without a panic.
+pub fn failure(out: Output) -> String {
+    assert!(
+        !out.status.success(),
+        "should have failed: {}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!err.contains("panicked"), "{err}");
+    err
+}
 
 /// A test input that is not on this machine: a failure in CI, where `.ci/run` installs every
 /// one, and a named skip elsewhere (a developer's machine without the packages).
@@ -102,6 +134,22 @@ impl Case {
     /// Writes the state dict as a PyTorch-named `.safetensors` file.
     pub fn write_safetensors(&self, path: &Path) {
         write_safetensors(&self.state_dict(), path);
+    }
+
+    /// Writes the `[model]` config that describes the case's state dict.
+    pub fn write_config(&self, path: &Path) {
+        let m = &self.model;
+        let text = format!(
+            "backend = \"flex\"\n[model]\nprojection_dim = {}\nmemory = {}\nimage_size = {}\n\
+             fusion = \"{}\"\nlevels = \"{}\"\nmodality = \"{}\"\n",
+            m.projection_dim,
+            m.memory,
+            m.image_size,
+            toml::Value::try_from(m.fusion).unwrap().as_str().unwrap(),
+            toml::Value::try_from(m.levels).unwrap().as_str().unwrap(),
+            m.modality.name()
+        );
+        std::fs::write(path, text).unwrap();
     }
 }
 

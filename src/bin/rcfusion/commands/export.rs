@@ -7,7 +7,7 @@ use clap::Args;
 use rcfusion::backend::{self, BackendKind};
 use rcfusion::config::Config;
 use rcfusion::export::{self, Format};
-use rcfusion::predict::{StateDictSettings, open_network};
+use rcfusion::predict::open_network;
 
 #[derive(Args)]
 pub struct ExportArgs {
@@ -30,10 +30,7 @@ pub struct ExportArgs {
 
 pub fn exec(args: ExportArgs) -> Result<()> {
     let config = args.config.as_deref().map(Config::load).transpose()?;
-    let state_dict = config.as_ref().map(|c| StateDictSettings {
-        model: &c.model,
-        data: &c.data,
-    });
+    let state_dict = config.as_ref().map(super::state_dict_settings);
     let device = backend::device(BackendKind::Flex);
     let (network, info) = open_network(
         &args.checkpoint,

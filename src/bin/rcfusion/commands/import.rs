@@ -8,7 +8,7 @@ use rcfusion::backend::{self, BackendKind};
 use rcfusion::config::Config;
 use rcfusion::data::dataset::read_classes;
 use rcfusion::model::checkpoint;
-use rcfusion::predict::{StateDictSettings, import_state_dict};
+use rcfusion::predict::import_state_dict;
 
 #[derive(Args)]
 pub struct ImportArgs {
@@ -30,10 +30,7 @@ pub fn exec(args: ImportArgs) -> Result<()> {
     let config = Config::load(&args.config)?;
     let classes = read_classes(&args.classes)?;
     let device = backend::device(BackendKind::Flex);
-    let settings = StateDictSettings {
-        model: &config.model,
-        data: &config.data,
-    };
+    let settings = super::state_dict_settings(&config);
     let (network, info) = import_state_dict(&args.weights, settings, classes, &device)?;
     checkpoint::save(&network, &info, &args.out)
         .with_context(|| format!("cannot write {}", args.out.display()))?;

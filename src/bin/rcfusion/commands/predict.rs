@@ -7,8 +7,7 @@ use clap::Args;
 use rcfusion::backend::{self, BackendKind};
 use rcfusion::config::Config;
 use rcfusion::predict::{
-    DepthInput, Pair, Predictor, StateDictSettings, pairs_in_dir, pairs_in_list, print_many,
-    print_one,
+    DepthInput, Pair, Predictor, pairs_in_dir, pairs_in_list, print_many, print_one,
 };
 
 #[derive(Args)]
@@ -65,10 +64,7 @@ pub fn exec(args: PredictArgs) -> Result<()> {
         .backend
         .or(config.as_ref().map(|c| c.backend))
         .unwrap_or_default();
-    let state_dict = config.as_ref().map(|c| StateDictSettings {
-        model: &c.model,
-        data: &c.data,
-    });
+    let state_dict = config.as_ref().map(super::state_dict_settings);
     let predictor = Predictor::open(
         &args.checkpoint,
         state_dict,
