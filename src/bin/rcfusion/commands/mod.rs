@@ -11,13 +11,56 @@ pub mod preprocess;
 pub mod synth;
 pub mod train;
 
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+use rcfusion::backend::BackendKind;
 use rcfusion::config::Config;
-use rcfusion::predict::StateDictSettings;
+use rcfusion::model::Network;
+use rcfusion::model::checkpoint::CheckpointInfo;
+use rcfusion::predict::{StateDictSettings, open_network};
 
 /// What a `--config` says about a PyTorch state dict: its `[model]` and `[data]` sections.
 fn state_dict_settings(config: &Config) -> StateDictSettings<'_> {
     StateDictSettings {
         model: &config.model,
         data: &config.data,
+    }
+}
+
+/// The trained model a command reads (`predict`, `export`).
+#[derive(Args)]
+pub struct ModelArgs {
+    /// Native checkpoint (.bpk), or a PyTorch state dict (.pth, .safetensors).
+    #[arg(long, value_name = "FILE")]
+    checkpoint: PathBuf,
+    /// TOML config: its [model] and [data] sections describe a PyTorch state dict (for
+    /// predict, its backend is used too).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Class names, one per line in class-index order (for a PyTorch state dict).
+    #[arg(long, value_name = "FILE")]
+    classes: Option<PathBuf>,
+}
+
+impl ModelArgs {
+    /// The config, where one was given.
+    fn config(&self) -> Result<Option<Config>> {
+        self.config.as_deref().map(Config::load).transpose()
+    }
+
+    /// The network and what it is, on `backend`'s device.
+    fn open(
+        &self,
+        config: Option<&Config>,
+        backend: BackendKind,
+    ) -> Result<(Network, CheckpointInfo)> {
+        open_network(
+            &self.checkpoint,
+            config.map(state_dict_settings),
+            self.classes.as_deref(),
+            &rcfusion::backend::device(backend),
+        )
     }
 }

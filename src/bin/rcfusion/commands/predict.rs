@@ -5,22 +5,14 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use clap::Args;
 use rcfusion::backend::{self, BackendKind};
-use rcfusion::config::Config;
 use rcfusion::predict::{
     DepthInput, Pair, Predictor, pairs_in_dir, pairs_in_list, print_many, print_one,
 };
 
 #[derive(Args)]
 pub struct PredictArgs {
-    /// Native checkpoint (.bpk), or a PyTorch state dict (.pth, .safetensors).
-    #[arg(long, value_name = "FILE")]
-    checkpoint: PathBuf,
-    /// TOML config: its [model] section describes a PyTorch state dict, and its backend is used.
-    #[arg(long, value_name = "FILE")]
-    config: Option<PathBuf>,
-    /// Class names, one per line in class-index order (for a PyTorch state dict).
-    #[arg(long, value_name = "FILE")]
-    classes: Option<PathBuf>,
+    #[command(flatten)]
+    model: super::ModelArgs,
     /// The RGB image (any size; resized to the model's input size).
     #[arg(long, value_name = "PNG")]
     rgb: Option<PathBuf>,
@@ -59,16 +51,15 @@ pub struct PredictArgs {
 }
 
 pub fn exec(args: PredictArgs) -> Result<()> {
-    let config = args.config.as_deref().map(Config::load).transpose()?;
+    let config = args.model.config()?;
     let kind = args
         .backend
         .or(config.as_ref().map(|c| c.backend))
         .unwrap_or_default();
-    let state_dict = config.as_ref().map(super::state_dict_settings);
     let predictor = Predictor::open(
-        &args.checkpoint,
-        state_dict,
-        args.classes.as_deref(),
+        &args.model.checkpoint,
+        config.as_ref().map(super::state_dict_settings),
+        args.model.classes.as_deref(),
         backend::device(kind),
     )?;
     let pairs = match (&args.input_dir, &args.list) {
