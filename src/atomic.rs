@@ -29,3 +29,63 @@ pub fn write(path: &Path, bytes: &[u8]) -> Result<()> {
         std::fs::write(tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))
     })
 }
+
+/// The id of the process that was writing `path`, when it is one of [`temporary_name`]'s.
+fn writer_of(path: &Path) -> Option<u32> {
+    let name = path.file_name()?.to_str()?.strip_suffix(".tmp")?;
+    let (_, pid) = name.rsplit_once('.')?;
+    pid.parse().ok()
+}
+
+/// Whether process `pid` is running (on systems without `/proc`, only this process is known
+/// to be).
+fn running(pid: u32) -> bool {
+    pid == std::process::id() || Path::new("/proc").join(pid.to_string()).exists()
+}
+
+/// Removes, under `dir`, the temporary files of writers that were killed before renaming
+/// them into place; returns how many. A missing `dir` has none.
+pub fn remove_leftovers(dir: &Path) -> Result<usize> {
+    let mut removed = 0;
+    let mut pending = vec![dir.to_path_buf()];
+    while let Some(d) = pending.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for entry in entries {
+            let path = entry
+                .with_context(|| format!("cannot list {}", d.display()))?
+                .path();
+            if path.is_dir() {
+                pending.push(path);
+            } else if writer_of(&path).is_some_and(|pid| !running(pid)) {
+                std::fs::remove_file(&path)
+                    .with_context(|| format!("cannot remove the leftover {}", path.display()))?;
+                removed += 1;
+            }
+        }
+    }
+    Ok(removed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn leftovers_of_dead_writers_go_and_live_ones_stay() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("images");
+        std::fs::create_dir(&sub).unwrap();
+        // No process has pid u32::MAX - 1 (Linux caps pids far lower).
+        let dead = sub.join(format!("a.png.{}.tmp", u32::MAX - 1));
+        let ours = temporary_name(&sub.join("b.png"));
+        let kept = sub.join("c.tmp");
+        for f in [&dead, &ours, &kept] {
+            std::fs::write(f, b"x").unwrap();
+        }
+        assert_eq!(remove_leftovers(dir.path()).unwrap(), 1);
+        assert!(!dead.exists() && ours.exists() && kept.exists());
+        assert_eq!(remove_leftovers(&dir.path().join("absent")).unwrap(), 0);
+    }
+}

@@ -8,8 +8,9 @@
 //! - [`inference`] — a network run over a processed set (validation and eval);
 //! - [`runs`] — the run folder's layout, which train writes and eval and predict read;
 //! - [`train`] — the stages, the epoch loop, the optimizer (`[train]`);
-//! - [`eval`], [`predict`], [`export`] — test accuracy with the paper's figures; classifying
-//!   new pairs; the network out to ONNX and PyTorch;
+//! - [`eval`], [`predict`], [`serve`], [`export`] — test accuracy with the paper's figures;
+//!   classifying new pairs; the same kept loaded behind HTTP or JSON lines; the network out to
+//!   ONNX and PyTorch;
 //! - [`check`], [`bench`](mod@bench), [`demo`] — the preflight before a run; timing the real
 //!   code paths; the whole pipeline on synthetic data.
 //!
@@ -34,4 +35,5 @@ pub mod model;
 pub mod predict;
 pub mod progress;
 pub mod runs;
+pub mod serve;
 pub mod train;

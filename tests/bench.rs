@@ -26,7 +26,14 @@ fn bench_with(config: &str, mode: &str) -> serde_json::Value {
 
 #[test]
 fn bench_reports_every_mode_as_json() {
-    for mode in ["infer", "train", "train-frozen", "preprocess", "load"] {
+    for mode in [
+        "infer",
+        "train",
+        "train-frozen",
+        "preprocess",
+        "load",
+        "serve",
+    ] {
         let v = bench(mode);
         assert_eq!(v["mode"], mode);
         assert_eq!(v["backend"], "flex");
@@ -38,7 +45,38 @@ fn bench_reports_every_mode_as_json() {
             !["preprocess", "load"].contains(&mode),
             "{v}"
         );
+        assert_eq!(v["serve"].is_object(), mode == "serve", "{v}");
     }
+}
+
+/// `serve` mode drives a real server with its clients and reports the figures it is judged
+/// by beside the direct forward passes.
+#[test]
+fn bench_serve_reports_latencies_and_the_direct_passes() {
+    let v = bench("serve");
+    let s = &v["serve"];
+    assert_eq!(s["clients"], 2);
+    for key in [
+        "forward_pairs_per_s",
+        "throughput_ratio",
+        "latency_p50_ms",
+        "latency_p99_ms",
+        "mean_batch",
+        "idle_request_ms",
+        "forward_1_ms",
+    ] {
+        assert!(s[key].as_f64().unwrap() > 0.0, "{key}: {v}");
+    }
+    let (p50, p99) = (
+        s["latency_p50_ms"].as_f64().unwrap(),
+        s["latency_p99_ms"].as_f64().unwrap(),
+    );
+    assert!(p50 <= p99, "{v}");
+    let mean_batch = s["mean_batch"].as_f64().unwrap();
+    assert!(
+        (1.0..=2.0).contains(&mean_batch),
+        "two clients, batches of at most two: {v}"
+    );
 }
 
 /// The train modes time the fusion network whatever `[model] modality` says, and count its

@@ -314,3 +314,98 @@ fn a_png_bomb_is_refused_by_its_declared_size_not_by_running_out_of_memory() {
         "{err:#}"
     );
 }
+
+/// How many files are under `dir` (0 while it does not exist).
+fn count_files(dir: &Path) -> usize {
+    if dir.is_dir() { walk(dir).len() } else { 0 }
+}
+
+#[test]
+fn preprocess_killed_again_and_again_then_rerun_equals_an_uninterrupted_run_byte_for_byte() {
+    // Enough crops at 224² that a run lasts long enough to be killed part-way, several times.
+    let spec = SynthSpec {
+        categories: 4,
+        instances: 3,
+        frames: 40,
+        seed: 5,
+        crop: [80, 140],
+    };
+    let make = |dir: &Path| {
+        generate(&dir.join("raw"), &spec).unwrap();
+        let config = dir.join("c.toml");
+        std::fs::write(
+            &config,
+            "[data]\nroot = \"raw\"\nprocessed = \"out\"\nevery_nth = 1\n",
+        )
+        .unwrap();
+        config
+    };
+    let straight = tempfile::tempdir().unwrap();
+    let c = make(straight.path());
+    assert!(
+        rcfusion(&["preprocess", "--config", c.to_str().unwrap()], "2")
+            .status
+            .success()
+    );
+    let expected: Vec<(PathBuf, Vec<u8>)> = walk(&straight.path().join("out"))
+        .into_iter()
+        .map(|p| {
+            let bytes = std::fs::read(&p).unwrap();
+            (
+                p.strip_prefix(straight.path()).unwrap().to_path_buf(),
+                bytes,
+            )
+        })
+        .collect();
+    let total = expected.len();
+
+    let killed = tempfile::tempdir().unwrap();
+    let c = make(killed.path());
+    let out = killed.path().join("out");
+    let mut kills = 0;
+    for fraction in [0.1, 0.4, 0.7] {
+        let before = count_files(&out);
+        let mut child = Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+            .args(["preprocess", "--config", c.to_str().unwrap()])
+            .env("RAYON_NUM_THREADS", "2")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let target = before.max((fraction * total as f64) as usize);
+        let finished = loop {
+            if let Some(status) = child.try_wait().unwrap() {
+                assert!(status.success());
+                break true;
+            }
+            if count_files(&out) > target {
+                break false;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        };
+        if !finished {
+            child.kill().unwrap();
+            child.wait().unwrap();
+            kills += 1;
+        }
+    }
+    assert!(
+        kills >= 2,
+        "the run finished before it could be killed ({kills} kills)"
+    );
+    assert!(
+        rcfusion(&["preprocess", "--config", c.to_str().unwrap()], "2")
+            .status
+            .success()
+    );
+    let found = walk(&out);
+    for (rel, bytes) in &expected {
+        let path = killed.path().join(rel);
+        assert!(
+            std::fs::read(&path).unwrap() == *bytes,
+            "{} differs from the uninterrupted run's",
+            rel.display()
+        );
+    }
+    assert_eq!(found.len(), total, "left over: {found:#?}");
+}

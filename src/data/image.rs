@@ -19,17 +19,36 @@ pub const MAX_SIDE: u32 = 16_384;
 /// Decodes an image file within [`MAX_SIDE`] and the decoder's allocation cap; `what` names
 /// the file's role in errors.
 pub fn decode(path: &Path, what: &str) -> Result<DynamicImage> {
-    let mut reader = image::ImageReader::open(path)
+    let reader = image::ImageReader::open(path)
         .with_context(|| format!("cannot open {what} {}", path.display()))?
         .with_guessed_format()
         .with_context(|| format!("cannot read {what} {}", path.display()))?;
-    let mut limits = Limits::default();
-    limits.max_image_width = Some(MAX_SIDE);
-    limits.max_image_height = Some(MAX_SIDE);
-    reader.limits(limits);
-    reader
-        .decode()
+    within_limits(reader, MAX_SIDE)
         .map_err(|e| anyhow::anyhow!("{what} {} is not a readable image: {e}", path.display()))
+}
+
+/// Decodes an encoded image held in memory (a request body's PNG), no side over `max_side`;
+/// `what` names it in errors.
+pub fn decode_bytes(bytes: &[u8], what: &str, max_side: u32) -> Result<DynamicImage> {
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .with_context(|| format!("cannot read {what}"))?;
+    if reader.format().is_none() {
+        bail!("{what} is not an image (expected PNG)");
+    }
+    within_limits(reader, max_side)
+        .map_err(|e| anyhow::anyhow!("{what} is not a readable image: {e}"))
+}
+
+fn within_limits<R: std::io::BufRead + std::io::Seek>(
+    mut reader: image::ImageReader<R>,
+    max_side: u32,
+) -> image::ImageResult<DynamicImage> {
+    let mut limits = Limits::default();
+    limits.max_image_width = Some(max_side);
+    limits.max_image_height = Some(max_side);
+    reader.limits(limits);
+    reader.decode()
 }
 
 /// Reads an image file as 8-bit RGB; the error names the file and what is wrong with it.

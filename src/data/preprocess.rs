@@ -174,23 +174,31 @@ fn open_image(path: &Path, what: &str) -> Result<DynamicImage> {
     super::image::decode(path, what)
 }
 
-fn read_depth(path: &Path) -> Result<DepthMap> {
-    match open_image(path, "depth crop")? {
+/// A decoded image as millimetre depth: it must be single-channel 16-bit. `what` names the
+/// image in errors.
+pub fn depth_map(img: DynamicImage, what: &str) -> Result<DepthMap> {
+    match img {
         DynamicImage::ImageLuma16(img) => Ok(DepthMap::new(
             img.width() as usize,
             img.height() as usize,
             img.into_raw(),
         )),
-        DynamicImage::ImageLuma8(_) => bail!(
-            "depth crop {} is 8-bit; expected 16-bit millimetres",
-            path.display()
-        ),
+        DynamicImage::ImageLuma8(_) => {
+            bail!("{what} is 8-bit; expected 16-bit millimetres")
+        }
         other => bail!(
-            "depth crop {} is {:?}; expected 16-bit grey millimetres",
-            path.display(),
+            "{what} is {:?}; expected 16-bit grey millimetres",
             other.color()
         ),
     }
+}
+
+/// Reads a raw depth crop file.
+pub fn read_depth(path: &Path) -> Result<DepthMap> {
+    depth_map(
+        open_image(path, "depth crop")?,
+        &format!("depth crop {}", path.display()),
+    )
 }
 
 /// `x,y`: the crop's 1-based top-left corner in the full frame → 0-based offset.
@@ -213,6 +221,15 @@ fn read_loc(path: &Path) -> Result<(f64, f64)> {
     Ok((x - 1.0, y - 1.0))
 }
 
+/// The 0-based offset of a crop in its frame (0, 0 where its location is not known).
+pub fn crop_offset(loc: Option<&Location>) -> Result<(f64, f64)> {
+    match loc {
+        Some(Location::File(path)) => read_loc(path),
+        Some(Location::Corner(x, y)) => Ok((x - 1.0, y - 1.0)),
+        None => Ok((0.0, 0.0)),
+    }
+}
+
 /// Squares (pad or stretch) and resizes to `size`.
 fn fit(img: &RgbImage, size: u32, square: Square, pad: [u8; 3]) -> RgbImage {
     let squared;
@@ -231,65 +248,60 @@ fn fit(img: &RgbImage, size: u32, square: Square, pad: [u8; 3]) -> RgbImage {
     image::imageops::resize(img, size, size, FilterType::Triangle)
 }
 
-/// Encodes a raw depth crop (with its mask and location where given) as a 3-channel image.
-fn encode_raw(
-    depth_path: &Path,
-    mask_path: Option<&Path>,
-    loc: Option<&Location>,
-    rgb_dims: (usize, usize),
-    settings: &Settings,
-) -> Result<RgbImage> {
-    let depth = read_depth(depth_path)?;
-    let mask: Option<GrayImage> = match (settings.use_mask, mask_path) {
-        (false, _) => None,
-        (true, Some(p)) => Some(open_image(p, "mask")?.to_luma8()),
-        (true, None) => bail!("use_mask is set but this dataset has no masks"),
-    };
-    let offset = match loc {
-        Some(Location::File(path)) => read_loc(path)?,
-        Some(Location::Corner(x, y)) => (x - 1.0, y - 1.0),
-        None => (0.0, 0.0),
-    };
-    if rgb_dims != (depth.width, depth.height) {
-        bail!(
-            "RGB crop is {}×{} but depth crop is {}×{}",
-            rgb_dims.0,
-            rgb_dims.1,
-            depth.width,
-            depth.height
-        );
-    }
-    if let Some(m) = &mask
-        && (m.width() as usize, m.height() as usize) != rgb_dims
-    {
-        bail!(
-            "mask is {}×{} but the crops are {}×{}",
-            m.width(),
-            m.height(),
-            rgb_dims.0,
-            rgb_dims.1
-        );
-    }
-    encode(
-        &depth,
-        offset,
-        &settings.intrinsics,
-        settings.depth_encoding,
-        mask.as_ref(),
-    )
-    .with_context(|| format!("depth crop {}", depth_path.display()))
+/// The depth side of a pair, decoded: raw millimetres with the crop's offset in its frame and
+/// its mask (where used), or an already encoded 3-channel image.
+pub enum DepthPixels {
+    Raw {
+        depth: DepthMap,
+        offset: (f64, f64),
+        mask: Option<GrayImage>,
+    },
+    Encoded(RgbImage),
 }
 
-/// Encodes one raw sample into its pair of output images.
-pub fn encode_pair(raw: &RawSample, settings: &Settings) -> Result<(RgbImage, RgbImage)> {
-    let rgb = open_image(&raw.rgb, "RGB crop")?.to_rgb8();
+/// Encodes a decoded pair into the network's two images: raw depth encoded as `settings` say,
+/// then both squared and resized. The two must be the same size.
+pub fn encode_images(
+    rgb: &RgbImage,
+    depth: DepthPixels,
+    settings: &Settings,
+) -> Result<(RgbImage, RgbImage)> {
     let dims = (rgb.width() as usize, rgb.height() as usize);
-    let encoded = match &raw.depth {
-        DepthSource::Raw { depth, mask, loc } => {
-            encode_raw(depth, mask.as_deref(), loc.as_ref(), dims, settings)?
+    let encoded = match depth {
+        DepthPixels::Raw {
+            depth,
+            offset,
+            mask,
+        } => {
+            if dims != (depth.width, depth.height) {
+                bail!(
+                    "RGB crop is {}×{} but depth crop is {}×{}",
+                    dims.0,
+                    dims.1,
+                    depth.width,
+                    depth.height
+                );
+            }
+            if let Some(m) = &mask
+                && (m.width() as usize, m.height() as usize) != dims
+            {
+                bail!(
+                    "mask is {}×{} but the crops are {}×{}",
+                    m.width(),
+                    m.height(),
+                    dims.0,
+                    dims.1
+                );
+            }
+            encode(
+                &depth,
+                offset,
+                &settings.intrinsics,
+                settings.depth_encoding,
+                mask.as_ref(),
+            )?
         }
-        DepthSource::Encoded(path) => {
-            let img = open_image(path, "depth image")?.to_rgb8();
+        DepthPixels::Encoded(img) => {
             if (img.width() as usize, img.height() as usize) != dims {
                 bail!(
                     "RGB crop is {}×{} but depth image is {}×{}",
@@ -304,7 +316,7 @@ pub fn encode_pair(raw: &RawSample, settings: &Settings) -> Result<(RgbImage, Rg
     };
     let size = settings.image_size as u32;
     Ok((
-        fit(&rgb, size, settings.square, [0, 0, 0]),
+        fit(rgb, size, settings.square, [0, 0, 0]),
         fit(
             &encoded,
             size,
@@ -312,6 +324,31 @@ pub fn encode_pair(raw: &RawSample, settings: &Settings) -> Result<(RgbImage, Rg
             settings.depth_encoding.padding(),
         ),
     ))
+}
+
+/// Encodes one raw sample into its pair of output images.
+pub fn encode_pair(raw: &RawSample, settings: &Settings) -> Result<(RgbImage, RgbImage)> {
+    let rgb = open_image(&raw.rgb, "RGB crop")?.to_rgb8();
+    let (depth, path) = match &raw.depth {
+        DepthSource::Raw { depth, mask, loc } => {
+            let mask = match (settings.use_mask, mask) {
+                (false, _) => None,
+                (true, Some(p)) => Some(open_image(p, "mask")?.to_luma8()),
+                (true, None) => bail!("use_mask is set but this dataset has no masks"),
+            };
+            let pixels = DepthPixels::Raw {
+                depth: read_depth(depth)?,
+                offset: crop_offset(loc.as_ref())?,
+                mask,
+            };
+            (pixels, depth)
+        }
+        DepthSource::Encoded(path) => (
+            DepthPixels::Encoded(open_image(path, "depth image")?.to_rgb8()),
+            path,
+        ),
+    };
+    encode_images(&rgb, depth, settings).with_context(|| format!("{}", path.display()))
 }
 
 fn modified(path: &Path) -> Option<SystemTime> {
@@ -386,6 +423,8 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
 
     let out = &data.processed;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    // A run killed part-way leaves its unfinished files under temporary names.
+    atomic::remove_leftovers(out)?;
     let settings = Settings::new(data, image_size);
     let settings_path = out.join("settings.json");
     let previous: Option<Settings> = std::fs::read_to_string(&settings_path)

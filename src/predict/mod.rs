@@ -9,10 +9,12 @@ use burn::tensor::activation::softmax;
 use rayon::prelude::*;
 use serde::Serialize;
 
+use image::RgbImage;
+
 use crate::data::DataConfig;
-use crate::data::dataset::{DepthSource, RawSample, read_classes};
+use crate::data::dataset::read_classes;
 use crate::data::image::{batch, normalised_chw, read_rgb};
-use crate::data::preprocess::{Settings, encode_pair};
+use crate::data::preprocess::{DepthPixels, Settings, crop_offset, encode_images, read_depth};
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Modality, ModelConfig};
 use crate::model::{Network, NetworkConfig, import};
@@ -79,10 +81,122 @@ pub struct Prediction {
     pub probabilities: Vec<f32>,
 }
 
+/// A pair's images, decoded: what files and request bodies both become.
+pub struct DecodedPair {
+    pub rgb: Option<RgbImage>,
+    pub depth: Option<DepthPixels>,
+}
+
+impl DecodedPair {
+    /// Reads a pair's files (a raw depth crop with its location).
+    pub fn read(pair: &Pair) -> Result<Self> {
+        let rgb = pair.rgb.as_deref().map(read_rgb).transpose()?;
+        let depth = match &pair.depth {
+            None => None,
+            Some(DepthInput::Encoded(path)) => Some(DepthPixels::Encoded(read_rgb(path)?)),
+            Some(DepthInput::Raw { depth, loc }) => Some(DepthPixels::Raw {
+                depth: read_depth(depth)?,
+                offset: crop_offset(loc.as_ref())?,
+                mask: None,
+            }),
+        };
+        Ok(Self { rgb, depth })
+    }
+}
+
+/// A pair as the network reads it: both images normalised, CHW, at the model's input size.
+pub struct PreparedPair {
+    rgb: Vec<f32>,
+    normals: Vec<f32>,
+}
+
+/// How decoded pairs become a model's input. Cheap to clone, so inputs can be prepared away
+/// from the thread that runs the network.
+#[derive(Debug, Clone)]
+pub struct InputSpec {
+    pub image_size: usize,
+    pub modality: Modality,
+    /// How a raw depth crop is encoded: the checkpoint's preprocessing, without a mask.
+    pub raw_depth: Settings,
+}
+
+impl InputSpec {
+    fn new(info: &CheckpointInfo) -> Self {
+        let size = info.network.model.image_size;
+        let raw_depth = match &info.preprocessing {
+            Some(s) => Settings {
+                use_mask: false,
+                ..s.clone()
+            },
+            None => Settings::new(&DataConfig::default(), size),
+        };
+        Self {
+            image_size: size,
+            modality: info.network.model.modality,
+            raw_depth,
+        }
+    }
+
+    /// An all-zero input (for a warm-up pass).
+    pub fn blank(&self) -> PreparedPair {
+        let zeros = vec![0.0f32; 3 * self.image_size * self.image_size];
+        PreparedPair {
+            rgb: zeros.clone(),
+            normals: zeros,
+        }
+    }
+
+    /// Normalises a pair; a raw depth crop is encoded exactly as `preprocess` does. An image
+    /// the network does not read may be absent and is left as zeros.
+    pub fn prepare(&self, pair: DecodedPair) -> Result<PreparedPair> {
+        let size = self.image_size;
+        let modality = self.modality;
+        if let Some(raw @ DepthPixels::Raw { .. }) = pair.depth {
+            // Both crops are squared together, so the RGB crop is needed even by a depth model.
+            let rgb = pair
+                .rgb
+                .context("raw depth needs its RGB crop (both crops are squared together)")?;
+            let (rgb, normals) = encode_images(&rgb, raw, &self.raw_depth)?;
+            return Ok(PreparedPair {
+                rgb: normalised_chw(&rgb, size),
+                normals: normalised_chw(&normals, size),
+            });
+        }
+        if let (Some(rgb), Some(DepthPixels::Encoded(depth))) = (&pair.rgb, &pair.depth)
+            && rgb.dimensions() != depth.dimensions()
+        {
+            bail!(
+                "RGB crop is {}×{} but depth image is {}×{}: the two must show the same crop",
+                rgb.width(),
+                rgb.height(),
+                depth.width(),
+                depth.height()
+            );
+        }
+        let zeros = || vec![0.0f32; 3 * size * size];
+        let rgb = match &pair.rgb {
+            Some(img) => normalised_chw(img, size),
+            None if modality != Modality::Depth => {
+                bail!("a {} model needs an RGB image", modality.name())
+            }
+            None => zeros(),
+        };
+        let normals = match &pair.depth {
+            Some(DepthPixels::Encoded(img)) => normalised_chw(img, size),
+            _ if modality != Modality::Rgb => {
+                bail!("a {} model needs a depth image", modality.name())
+            }
+            _ => zeros(),
+        };
+        Ok(PreparedPair { rgb, normals })
+    }
+}
+
 /// A loaded network ready to answer.
 pub struct Predictor {
     network: Network,
     info: CheckpointInfo,
+    spec: InputSpec,
     device: Device,
 }
 
@@ -136,70 +250,34 @@ impl Predictor {
         device: Device,
     ) -> Result<Self> {
         let (network, info) = open_network(weights, state_dict, classes, &device)?;
-        Ok(Self {
+        Ok(Self::new(network, info, device))
+    }
+
+    /// A predictor for a network in hand, described by `info`.
+    pub fn new(network: Network, info: CheckpointInfo, device: Device) -> Self {
+        Self {
+            spec: InputSpec::new(&info),
             network,
             info,
             device,
-        })
+        }
     }
 
     pub fn modality(&self) -> Modality {
-        self.info.network.model.modality
+        self.spec.modality
     }
 
-    /// The pair as normalised CHW vectors at the model's input size; an image the network
-    /// does not read may be absent and is left as zeros.
-    fn inputs(&self, pair: &Pair) -> Result<(Vec<f32>, Vec<f32>)> {
-        let size = self.info.network.model.image_size;
-        let modality = self.modality();
-        let zeros = || vec![0.0f32; 3 * size * size];
-        if let Some(DepthInput::Raw { depth, loc }) = &pair.depth {
-            // Encoded exactly as `preprocess` does, with the checkpoint's settings.
-            let rgb = pair
-                .rgb
-                .as_deref()
-                .context("raw depth needs its RGB crop (both crops are squared together)")?;
-            let settings = match &self.info.preprocessing {
-                Some(s) => Settings {
-                    use_mask: false,
-                    ..s.clone()
-                },
-                None => Settings::new(&DataConfig::default(), size),
-            };
-            let raw = RawSample {
-                id: String::new(),
-                category: String::new(),
-                instance: String::new(),
-                video: None,
-                frame: None,
-                rgb: rgb.to_path_buf(),
-                depth: DepthSource::Raw {
-                    depth: depth.clone(),
-                    mask: None,
-                    loc: loc.clone(),
-                },
-            };
-            let (rgb_img, normals_img) = encode_pair(&raw, &settings)?;
-            return Ok((
-                normalised_chw(&rgb_img, size),
-                normalised_chw(&normals_img, size),
-            ));
-        }
-        let rgb = match &pair.rgb {
-            Some(p) => normalised_chw(&read_rgb(p)?, size),
-            None if modality != Modality::Depth => {
-                bail!("a {} model needs an RGB image", modality.name())
-            }
-            None => zeros(),
-        };
-        let normals = match &pair.depth {
-            Some(DepthInput::Encoded(p)) => normalised_chw(&read_rgb(p)?, size),
-            _ if modality != Modality::Rgb => {
-                bail!("a {} model needs a depth image", modality.name())
-            }
-            _ => zeros(),
-        };
-        Ok((rgb, normals))
+    /// What the network is: its settings, class names and preprocessing.
+    pub fn info(&self) -> &CheckpointInfo {
+        &self.info
+    }
+
+    pub fn input_spec(&self) -> &InputSpec {
+        &self.spec
+    }
+
+    fn inputs(&self, pair: &Pair) -> Result<PreparedPair> {
+        self.spec.prepare(DecodedPair::read(pair)?)
     }
 
     /// Predicts one pair. A single-modality network needs only its own image.
@@ -219,10 +297,9 @@ impl Predictor {
     ) -> Vec<Result<Prediction>> {
         let mut answers = Vec::with_capacity(pairs.len());
         for chunk in pairs.chunks(batch.max(1)) {
-            let inputs: Vec<Result<(Vec<f32>, Vec<f32>)>> =
+            let inputs: Vec<Result<PreparedPair>> =
                 chunk.par_iter().map(|pair| self.inputs(pair)).collect();
-            let ready: Vec<&(Vec<f32>, Vec<f32>)> =
-                inputs.iter().filter_map(|r| r.as_ref().ok()).collect();
+            let ready: Vec<&PreparedPair> = inputs.iter().filter_map(|r| r.as_ref().ok()).collect();
             let mut rows = self.probabilities(&ready).map(Vec::into_iter);
             for input in inputs {
                 answers.push(input.and_then(|_| match &mut rows {
@@ -239,13 +316,13 @@ impl Predictor {
     }
 
     /// Class probabilities for normalised input pairs, one forward pass, one row per pair.
-    fn probabilities(&self, pairs: &[&(Vec<f32>, Vec<f32>)]) -> Result<Vec<Vec<f32>>> {
+    pub fn probabilities(&self, pairs: &[&PreparedPair]) -> Result<Vec<Vec<f32>>> {
         if pairs.is_empty() {
             return Ok(Vec::new());
         }
         let size = self.info.network.model.image_size;
-        let rgb: Vec<&[f32]> = pairs.iter().map(|(r, _)| r.as_slice()).collect();
-        let normals: Vec<&[f32]> = pairs.iter().map(|(_, n)| n.as_slice()).collect();
+        let rgb: Vec<&[f32]> = pairs.iter().map(|p| p.rgb.as_slice()).collect();
+        let normals: Vec<&[f32]> = pairs.iter().map(|p| p.normals.as_slice()).collect();
         let logits = self.network.forward(
             batch(&rgb, size, &self.device),
             batch(&normals, size, &self.device),

@@ -47,6 +47,19 @@ pub struct Setup<'a> {
     pub seed: u64,
 }
 
+impl Setup<'_> {
+    /// What the sections cannot check alone: settings that mean nothing to `train`.
+    pub fn check(&self) -> Result<()> {
+        if self.model.modality != Modality::Rgbd {
+            bail!(
+                "[model] modality = \"{}\" means nothing to train: its stages decide what each trains (rgb, depth, fusion); remove the key or set it to \"rgbd\"",
+                self.model.modality.name()
+            );
+        }
+        Ok(())
+    }
+}
+
 /// Set by Ctrl-C; the training loop stops at the next batch.
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
@@ -116,6 +129,7 @@ pub fn train_split(
     progress: bool,
     resume: bool,
 ) -> Result<Vec<(Stage, Option<f64>)>> {
+    setup.check()?;
     let set = ProcessedSet::open(&setup.data.processed)?;
     if set.settings.image_size != setup.model.image_size {
         bail!(
@@ -125,17 +139,15 @@ pub fn train_split(
             setup.model.image_size
         );
     }
-    if setup.model.modality != Modality::Rgbd {
-        bail!(
-            "[model] modality = \"{}\" means nothing to train: its stages decide what each trains (rgb, depth, fusion); remove the key or set it to \"rgbd\"",
-            setup.model.modality.name()
-        );
-    }
     for &stage in &setup.train.stages {
         check_pretrained(setup, split, stage)?;
     }
     let runs = RunDir::new(&setup.train.output);
     let _lock = runs.lock_split(split)?;
+    for &stage in &setup.train.stages {
+        // A run killed while writing a checkpoint leaves it under a temporary name.
+        crate::atomic::remove_leftovers(&runs.stage_dir(split, stage))?;
+    }
     let device = backend::autodiff_devices(&setup.devices).swap_remove(0);
     let mut results = Vec::new();
     for &stage in &setup.train.stages {

@@ -37,6 +37,21 @@ enum Command {
     /// Example: rcfusion import --weights rcfusion.pth --config configs/wrgbd.toml
     /// --classes classes.txt --out rcfusion.bpk
     Import(commands::import::ImportArgs),
+    /// Keep a trained model loaded and answer requests: HTTP (Open Inference Protocol) or
+    /// JSON lines.
+    ///
+    /// HTTP routes: GET /v2/health/live, /v2/health/ready (200 once the model is warmed up),
+    /// /v2/models/rcfusion (inputs, outputs, classes, preprocessing), /metrics (Prometheus);
+    /// POST /v2/models/rcfusion/infer with base64 PNG inputs `rgb` and `depth` (raw 16-bit)
+    /// or `normals`, optional `loc`, and parameters.top_k. Requests that arrive together run
+    /// as one batch. SIGTERM or Ctrl-C stops accepting, answers what was accepted, exits 0.
+    ///
+    /// --stdio reads one request per line, {"id", "rgb", "depth" | "normals", "loc"} with
+    /// paths (or "rgb_png", "depth_png", "normals_png" with base64), and writes one answer
+    /// per line in the same order: predict --json's object with the id, or {"id", "error"}.
+    ///
+    /// Example: rcfusion serve --checkpoint runs/wrgbd/split_1/fusion/best.bpk --max-batch 16
+    Serve(commands::serve::ServeArgs),
     /// Write a trained model as ONNX (for ONNX Runtime, TensorRT) or as a PyTorch state dict.
     ///
     /// ONNX: inputs `rgb` and `depth` (the surface-normal image; a single-modality model has
@@ -109,6 +124,7 @@ fn main() -> ExitCode {
     let result = match Cli::parse().command {
         Command::Predict(args) => commands::predict::exec(args),
         Command::Import(args) => commands::import::exec(args),
+        Command::Serve(args) => commands::serve::exec(args),
         Command::Export(args) => commands::export::exec(args),
         Command::Synth(args) => commands::synth::exec(args),
         Command::Preprocess(args) => commands::preprocess::exec(args),

@@ -8,6 +8,7 @@ pub mod export;
 pub mod import;
 pub mod predict;
 pub mod preprocess;
+pub mod serve;
 pub mod synth;
 pub mod train;
 

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use rcfusion::config::Config;
 use rcfusion::eval::parse_splits;
@@ -23,6 +23,10 @@ pub struct TrainArgs {
 
 pub fn exec(args: TrainArgs) -> Result<()> {
     let config = Config::load(&args.config)?;
+    config
+        .training()
+        .check()
+        .with_context(|| format!("config {}", args.config.display()))?;
     train::install_interrupt_handler()?;
     for split in parse_splits(&args.splits)? {
         for (stage, best) in train::train_split(&config.training(), split, true, args.resume)? {

@@ -15,6 +15,10 @@ use crate::data::{DataConfig, DataFormat};
 use crate::model::{Modality, Network, NetworkConfig};
 use crate::train::{Stepper, Trainable};
 
+mod serve;
+
+pub use serve::ServeFigures;
+
 /// What to time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -30,6 +34,9 @@ pub enum Mode {
     /// The loader with augmentation (`[data.augment]`, else the paper's) over a processed set
     /// (pairs/s).
     Load,
+    /// `serve` over TCP: `--batch` concurrent clients sending one pair a request, beside a
+    /// direct forward pass of that many pairs and the idle server's batch-1 latency.
+    Serve,
 }
 
 /// One benchmark's figures.
@@ -47,6 +54,9 @@ pub struct Report {
     /// From the analytic FLOP count (`infer` and the train modes).
     pub gflops: Option<f64>,
     pub peak_rss_mb: f64,
+    /// `serve` mode: latencies and the direct passes it is compared with.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub serve: Option<ServeFigures>,
 }
 
 impl std::fmt::Display for Report {
@@ -69,7 +79,26 @@ impl std::fmt::Display for Report {
                 .map(|g| format!(", {g:.1} GFLOP/s"))
                 .unwrap_or_default(),
             self.peak_rss_mb
-        )
+        )?;
+        if let Some(s) = &self.serve {
+            write!(
+                f,
+                "\n  {} clients: latency p50 {:.1} ms, p99 {:.1} ms, mean batch {:.1}; \
+                 direct forward of {} pairs {:.2} pairs/s (served ÷ direct {:.2})\n  \
+                 idle server, one request {:.1} ms; direct batch-1 forward {:.1} ms (ratio {:.2})",
+                s.clients,
+                s.latency_p50_ms,
+                s.latency_p99_ms,
+                s.mean_batch,
+                s.clients,
+                s.forward_pairs_per_s,
+                s.throughput_ratio,
+                s.idle_request_ms,
+                s.forward_1_ms,
+                s.idle_request_ms / s.forward_1_ms
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -132,7 +161,15 @@ pub fn run(
 ) -> Result<Report> {
     let batch = batch.max(1);
     let size = config.model.image_size;
+    let mut served = None;
     let (rates, gflops) = match mode {
+        Mode::Serve => {
+            let (rates, figures) = serve::measure(config, batch, steps, classes)?;
+            served = Some(figures);
+            let flops = NetworkConfig::new(config.model.clone(), classes).forward_flops();
+            let g = flops * median(&rates) / 1e9;
+            (rates, Some(g))
+        }
         Mode::Infer => {
             let device = backend::device(config.backend);
             let network_config = NetworkConfig::new(config.model.clone(), classes);
@@ -221,6 +258,7 @@ pub fn run(
         max_pairs_per_s: rates[rates.len() - 1],
         gflops,
         peak_rss_mb: peak_rss_mb(),
+        serve: served,
     })
 }
 

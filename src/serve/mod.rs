@@ -1,0 +1,179 @@
+//! `rcfusion serve`: a trained model kept loaded and answering, over HTTP (a subset of the Open
+//! Inference Protocol, with Prometheus metrics) or as JSON lines on stdin and stdout.
+//!
+//! Requests are decoded and prepared where they arrive; one inference thread owns the network
+//! and runs whatever is queued together, in batches ([`batcher`]).
+
+pub mod batcher;
+pub mod http;
+pub mod metrics;
+pub mod request;
+mod stdio;
+
+use std::net::SocketAddr;
+use std::sync::{Arc, OnceLock};
+
+use anyhow::{Context, Result, anyhow};
+use tokio::sync::oneshot;
+
+use crate::model::checkpoint::CheckpointInfo;
+use crate::predict::{InputSpec, Predictor};
+use batcher::Batching;
+use metrics::Metrics;
+
+pub use http::MODEL_NAME;
+pub use stdio::run_stdio;
+
+/// How the server batches and what it accepts.
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub batching: Batching,
+    /// The most pairs waiting for inference; a request that does not fit gets 503.
+    pub queue: usize,
+    /// The largest request body, in bytes (413 above it).
+    pub max_body: usize,
+    /// Classes listed when a request does not say `top_k`.
+    pub top_k: usize,
+}
+
+/// Opens the model on the inference thread (a device and its network stay on the thread that
+/// made them).
+pub type Open = Box<dyn FnOnce() -> Result<Predictor> + Send>;
+
+/// Opens the model, warms it up with one forward pass, says so through `loaded`, then runs
+/// jobs until the queue is dropped.
+fn inference_thread(
+    open: Open,
+    jobs: batcher::Jobs,
+    batching: Batching,
+    metrics: Metrics,
+    loaded: oneshot::Sender<Result<(CheckpointInfo, InputSpec)>>,
+) -> std::thread::JoinHandle<()> {
+    std::thread::Builder::new()
+        .name("inference".into())
+        .spawn(move || {
+            let predictor = match open().and_then(|p| {
+                let blank = p.input_spec().blank();
+                p.probabilities(&[&blank]).context("warm-up forward pass")?;
+                Ok(p)
+            }) {
+                Ok(p) => p,
+                Err(e) => {
+                    let _ = loaded.send(Err(e));
+                    return;
+                }
+            };
+            let _ = loaded.send(Ok((
+                predictor.info().clone(),
+                predictor.input_spec().clone(),
+            )));
+            batcher::run(&predictor, &jobs, batching, &metrics);
+        })
+        .expect("the inference thread starts")
+}
+
+/// Serves HTTP on `listen` until SIGTERM or Ctrl-C, then stops accepting, answers every
+/// request already accepted and returns. Live at once; ready once the model is loaded and
+/// warmed up. A model that cannot be opened ends the server with that error.
+pub fn run_http(open: Open, listen: SocketAddr, options: Options) -> Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("http")
+        .build()
+        .context("cannot start the HTTP runtime")?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(listen)
+            .await
+            .with_context(|| format!("cannot listen on {listen}"))?;
+        serve_http(open, listener, options, signalled()).await
+    })
+}
+
+/// Serves HTTP on `listener` until `stop` resolves, then answers every request already
+/// accepted and returns.
+pub async fn serve_http(
+    open: Open,
+    listener: tokio::net::TcpListener,
+    options: Options,
+    stop: impl Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let address = listener.local_addr()?;
+    let metrics = Metrics::default();
+    let (queue, jobs) = batcher::queue(options.queue, metrics.clone());
+    let shared = Arc::new(http::Shared {
+        model: OnceLock::new(),
+        queue,
+        metrics: metrics.clone(),
+        default_top_k: options.top_k,
+        max_body: options.max_body,
+    });
+    let (loaded_tx, loaded_rx) = oneshot::channel();
+    let worker = inference_thread(open, jobs, options.batching, metrics, loaded_tx);
+    eprintln!("listening on http://{address} (ready once the model is loaded)");
+
+    let load_failed = Arc::new(tokio::sync::Notify::new());
+    let load_error: Arc<OnceLock<anyhow::Error>> = Arc::new(OnceLock::new());
+    {
+        let (shared, load_failed, load_error) =
+            (shared.clone(), load_failed.clone(), load_error.clone());
+        tokio::spawn(async move {
+            let error = match loaded_rx.await {
+                Ok(Ok((info, spec))) => {
+                    let _ = shared.model.set(http::Loaded::new(&info, spec));
+                    eprintln!("ready: http://{address}/v2/models/{MODEL_NAME}");
+                    return;
+                }
+                Ok(Err(e)) => e,
+                Err(_) => anyhow!("the inference thread ended while loading"),
+            };
+            let _ = load_error.set(error);
+            load_failed.notify_one();
+        });
+    }
+    let app = http::router(shared);
+    let until = async move {
+        tokio::select! {
+            _ = stop => eprintln!("stopping: answering the requests already accepted"),
+            _ = load_failed.notified() => {}
+        }
+    };
+    axum::serve(listener, app)
+        .with_graceful_shutdown(until)
+        .await
+        .context("the HTTP server failed")?;
+    // Every handler has answered and the router, with its queue, is gone: the inference
+    // thread drains what is left and ends.
+    tokio::task::spawn_blocking(move || worker.join())
+        .await?
+        .map_err(|_| anyhow!("the inference thread panicked"))?;
+    if let Some(e) = Arc::try_unwrap(load_error)
+        .ok()
+        .and_then(OnceLock::into_inner)
+    {
+        return Err(e.context("cannot load the model"));
+    }
+    eprintln!("stopped: every accepted request was answered");
+    Ok(())
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+async fn signalled() {
+    let interrupt = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        _ = interrupt => {}
+        _ = terminate => {}
+    }
+}
