@@ -30,10 +30,18 @@ pub fn write(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
-/// The id of the process that was writing `path`, when it is one of [`temporary_name`]'s.
+/// The id of the process that was writing `path`, when it is a temporary name: ours
+/// (`X.<pid>.tmp`) or the one burn's recorder writes through (`X.<pid>-<n>.tmp`).
 fn writer_of(path: &Path) -> Option<u32> {
     let name = path.file_name()?.to_str()?.strip_suffix(".tmp")?;
-    let (_, pid) = name.rsplit_once('.')?;
+    let (_, tag) = name.rsplit_once('.')?;
+    let pid = tag.split_once('-').map_or(tag, |(pid, n)| {
+        if n.bytes().all(|b| b.is_ascii_digit()) {
+            pid
+        } else {
+            ""
+        }
+    });
     pid.parse().ok()
 }
 
@@ -79,13 +87,14 @@ mod tests {
         std::fs::create_dir(&sub).unwrap();
         // No process has pid u32::MAX - 1 (Linux caps pids far lower).
         let dead = sub.join(format!("a.png.{}.tmp", u32::MAX - 1));
+        let dead_burn = sub.join(format!("d.bpk.{0}.tmp.{0}-3.tmp", u32::MAX - 1));
         let ours = temporary_name(&sub.join("b.png"));
         let kept = sub.join("c.tmp");
-        for f in [&dead, &ours, &kept] {
+        for f in [&dead, &dead_burn, &ours, &kept] {
             std::fs::write(f, b"x").unwrap();
         }
-        assert_eq!(remove_leftovers(dir.path()).unwrap(), 1);
-        assert!(!dead.exists() && ours.exists() && kept.exists());
+        assert_eq!(remove_leftovers(dir.path()).unwrap(), 2);
+        assert!(!dead.exists() && !dead_burn.exists() && ours.exists() && kept.exists());
         assert_eq!(remove_leftovers(&dir.path().join("absent")).unwrap(), 0);
     }
 }

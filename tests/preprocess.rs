@@ -409,3 +409,100 @@ fn preprocess_killed_again_and_again_then_rerun_equals_an_uninterrupted_run_byte
     }
     assert_eq!(found.len(), total, "left over: {found:#?}");
 }
+
+#[test]
+fn links_odd_names_and_degenerate_depth_are_followed_or_named_skips() {
+    use std::os::unix::ffi::OsStrExt;
+    use std::os::unix::fs::symlink;
+    let dir = tempfile::tempdir().unwrap();
+    let config = dataset(dir.path());
+    let raw = dir.path().join("raw");
+    let part = |inst: &str, stem: &str, part: &str| {
+        let cat = inst.rsplit_once('_').unwrap().0;
+        raw.join(cat)
+            .join(inst)
+            .join(format!("{inst}_{stem}_{part}"))
+    };
+    // An instance folder that lives on another disk, linked in: followed.
+    let elsewhere = dir.path().join("other_disk");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    let moved = elsewhere.join("red_dome_2");
+    std::fs::rename(raw.join("red_dome/red_dome_2"), &moved).unwrap();
+    symlink(&moved, raw.join("red_dome/red_dome_2")).unwrap();
+    // A linked file: followed.
+    let crop = part("green_dome_3", "2_1", "crop.png");
+    let target = elsewhere.join("crop.png");
+    std::fs::rename(&crop, &target).unwrap();
+    symlink(&target, &crop).unwrap();
+    // A broken link: a named skip.
+    let depth = part("red_cone_1", "1_1", "depthcrop.png");
+    std::fs::remove_file(&depth).unwrap();
+    symlink(dir.path().join("gone.png"), &depth).unwrap();
+    // A file name that is not UTF-8 beside the crops: passed over without a panic.
+    let odd = raw
+        .join("red_cone/red_cone_2")
+        .join(std::ffi::OsStr::from_bytes(b"red_cone_2_1_\xff_crop.png"));
+    std::fs::write(&odd, b"x").unwrap();
+    // Depth with no valid reading, and with a single one.
+    let (w, h) = image::image_dimensions(part("green_cone_1", "1_1", "crop.png")).unwrap();
+    image::ImageBuffer::<image::Luma<u16>, _>::new(w, h)
+        .save(part("green_cone_1", "1_1", "depthcrop.png"))
+        .unwrap();
+    let (w, h) = image::image_dimensions(part("green_cone_2", "1_1", "crop.png")).unwrap();
+    let mut single = image::ImageBuffer::<image::Luma<u16>, _>::new(w, h);
+    single.put_pixel(w / 2, h / 2, image::Luma([900]));
+    single
+        .save(part("green_cone_2", "1_1", "depthcrop.png"))
+        .unwrap();
+
+    let summary = run(&config).unwrap();
+    let d = dir.path();
+    assert!(
+        skipped_with(d, "red_cone_1_1_1", "depth"),
+        "{:#?}",
+        report(d)
+    );
+    assert!(
+        skipped_with(d, "green_cone_1_1_1", "no valid reading"),
+        "{:#?}",
+        report(d)
+    );
+    assert!(
+        skipped_with(d, "_\u{fffd}_crop.png", "file name is not"),
+        "{:#?}",
+        report(d)
+    );
+    assert_eq!(summary.skipped, 3, "{:#?}", report(d));
+    assert_eq!(summary.samples, 36 - 2);
+    let manifest = std::fs::read_to_string(d.join("out/manifest.json")).unwrap();
+    for kept in ["red_dome_2_1_1", "green_dome_3_2_1", "green_cone_2_1_1"] {
+        assert!(manifest.contains(kept), "{kept} missing from the manifest");
+    }
+}
+
+#[test]
+fn a_split_file_with_no_trials_or_unknown_instances_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dataset(dir.path());
+    let ids = dir.path().join("raw/testinstance_ids.txt");
+    std::fs::write(&ids, "\n\n").unwrap();
+    let msg = format!("{:#}", run(&config).unwrap_err());
+    assert!(
+        msg.contains("testinstance_ids.txt") && msg.contains("no trials"),
+        "{msg}"
+    );
+    std::fs::write(&ids, "apple_1\n***** trial 1 *****\n").unwrap();
+    let msg = format!("{:#}", run(&config).unwrap_err());
+    assert!(msg.contains("before any trial header"), "{msg}");
+    std::fs::write(&ids, "***** trial 1 *****\nghost_1\nghost_2\n").unwrap();
+    let summary = run(&config);
+    let d = dir.path();
+    match summary {
+        Ok(_) => assert!(
+            skipped_with(d, "ghost_1", "does not have"),
+            "{:#?}",
+            report(d)
+        ),
+        Err(e) => assert!(format!("{e:#}").contains("ghost"), "{e:#}"),
+    }
+}

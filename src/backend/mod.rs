@@ -5,7 +5,9 @@
 pub mod extension;
 
 use anyhow::{Result, bail};
-use burn::tensor::{Device, DeviceKind};
+#[cfg(feature = "wgpu")]
+use burn::tensor::DeviceKind;
+use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 /// Which burn backend runs the tensors.
@@ -18,6 +20,7 @@ pub enum BackendKind {
     /// The ndarray CPU backend (slower; kept because users ask for it by name).
     Ndarray,
     /// GPUs through wgpu (Vulkan, Metal, DirectX), or a software Vulkan driver.
+    #[cfg(feature = "wgpu")]
     Wgpu,
 }
 
@@ -26,12 +29,14 @@ impl BackendKind {
         match self {
             BackendKind::Flex => "flex",
             BackendKind::Ndarray => "ndarray",
+            #[cfg(feature = "wgpu")]
             BackendKind::Wgpu => "wgpu",
         }
     }
 }
 
 /// Which wgpu adapter a device names.
+#[cfg_attr(not(feature = "wgpu"), allow(dead_code))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Adapter {
     /// The one wgpu picks (a high-power GPU where there is one).
@@ -68,6 +73,7 @@ impl TryFrom<String> for DeviceSpec {
     type Error = String;
 
     fn try_from(text: String) -> std::result::Result<Self, String> {
+        #[cfg(feature = "wgpu")]
         let index = |n: &str| {
             n.parse::<usize>()
                 .map_err(|_| format!("device `{text}`: `{n}` is not an adapter index"))
@@ -78,14 +84,18 @@ impl TryFrom<String> for DeviceSpec {
             )
         };
         let parts: Vec<&str> = text.split(':').collect();
-        let backend = [BackendKind::Flex, BackendKind::Ndarray, BackendKind::Wgpu]
-            .into_iter()
+        let backend = <BackendKind as clap::ValueEnum>::value_variants()
+            .iter()
+            .copied()
             .find(|b| b.name() == parts[0])
             .ok_or_else(unknown)?;
         let adapter = match (backend, &parts[1..]) {
             (_, []) => Adapter::Default,
+            #[cfg(feature = "wgpu")]
             (BackendKind::Wgpu, ["cpu"]) => Adapter::Cpu,
+            #[cfg(feature = "wgpu")]
             (BackendKind::Wgpu, ["integrated", n]) => Adapter::Integrated(index(n)?),
+            #[cfg(feature = "wgpu")]
             (BackendKind::Wgpu, [n]) => Adapter::Discrete(index(n)?),
             _ => return Err(unknown()),
         };
@@ -122,6 +132,7 @@ pub fn of(spec: DeviceSpec) -> Device {
         BackendKind::Flex => Device::flex(),
         #[allow(deprecated)] // ndarray is deprecated upstream but our users ask for it
         BackendKind::Ndarray => Device::ndarray(),
+        #[cfg(feature = "wgpu")]
         BackendKind::Wgpu => Device::wgpu(match spec.adapter {
             Adapter::Default => DeviceKind::DefaultDevice,
             Adapter::Discrete(n) => DeviceKind::DiscreteGpu(n),

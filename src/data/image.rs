@@ -20,11 +20,24 @@ pub const MAX_SIDE: u32 = 16_384;
 /// the file's role in errors.
 pub fn decode(path: &Path, what: &str) -> Result<DynamicImage> {
     let reader = image::ImageReader::open(path)
-        .with_context(|| format!("cannot open {what} {}", path.display()))?
+        .with_context(|| match broken_link(path) {
+            Some(target) => format!(
+                "{what} {} is a broken link (to {})",
+                path.display(),
+                target.display()
+            ),
+            None => format!("cannot open {what} {}", path.display()),
+        })?
         .with_guessed_format()
         .with_context(|| format!("cannot read {what} {}", path.display()))?;
     within_limits(reader, MAX_SIDE)
         .map_err(|e| anyhow::anyhow!("{what} {} is not a readable image: {e}", path.display()))
+}
+
+/// Where `path` points, when it is a link to nothing.
+pub fn broken_link(path: &Path) -> Option<std::path::PathBuf> {
+    let target = std::fs::read_link(path).ok()?;
+    (!path.exists()).then_some(target)
 }
 
 /// Decodes an encoded image held in memory (a request body's PNG), no side over `max_side`;

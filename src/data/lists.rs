@@ -90,7 +90,14 @@ fn existing(
         match s.inputs().into_iter().find(|p| !p.is_file()) {
             Some(missing) => skips.push(Skip {
                 item: s.id.clone(),
-                reason: format!("incomplete: missing {}", missing.display()),
+                reason: match super::image::broken_link(missing) {
+                    Some(target) => format!(
+                        "{} is a broken link (to {})",
+                        missing.display(),
+                        target.display()
+                    ),
+                    None => format!("incomplete: missing {}", missing.display()),
+                },
             }),
             None => kept.push(s),
         }
@@ -151,15 +158,13 @@ pub fn read_ocid(data: &DataConfig) -> Result<Dataset> {
     })
 }
 
-/// A generic list: `rgb, depth, label, split-or-instance[, x, y]` per line (comma- or
-/// tab-separated, `#` comments, an optional header), paths relative to the list file; `x, y`
-/// is the crop's 1-based top-left corner in the full frame, which raw depth is back-projected
-/// from with `[data]`'s intrinsics (without it, the crop is taken to start at the corner).
-pub fn read_list(data: &DataConfig) -> Result<Dataset> {
-    let Some(list_path) = &data.list else {
-        bail!("format = \"list\" needs data.list, the path of the list file");
-    };
-    let text = read_text(list_path, "list file")?;
+/// The samples a list file's `text` names (not yet checked on disk), and the lines it skips;
+/// `list_path` is where the text came from, which its paths are relative to.
+pub fn list_candidates(
+    text: &str,
+    list_path: &Path,
+    data: &DataConfig,
+) -> Result<(Vec<RawSample>, Vec<Skip>)> {
     let base = list_path.parent().unwrap_or(Path::new("."));
     let (mut candidates, mut skips) = (Vec::new(), Vec::new());
     let mut ids = BTreeMap::new();
@@ -244,6 +249,19 @@ pub fn read_list(data: &DataConfig) -> Result<Dataset> {
             },
         });
     }
+    Ok((candidates, skips))
+}
+
+/// A generic list: `rgb, depth, label, split-or-instance[, x, y]` per line (comma- or
+/// tab-separated, `#` comments, an optional header), paths relative to the list file; `x, y`
+/// is the crop's 1-based top-left corner in the full frame, which raw depth is back-projected
+/// from with `[data]`'s intrinsics (without it, the crop is taken to start at the corner).
+pub fn read_list(data: &DataConfig) -> Result<Dataset> {
+    let Some(list_path) = &data.list else {
+        bail!("format = \"list\" needs data.list, the path of the list file");
+    };
+    let text = read_text(list_path, "list file")?;
+    let (candidates, mut skips) = list_candidates(&text, list_path, data)?;
     let (samples, found) = existing(candidates, data.every_nth, &mut skips);
     let trials = match data.list_group {
         ListGroup::Split => fixed_split(&samples),

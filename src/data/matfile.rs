@@ -127,7 +127,8 @@ fn matrix(payload: &[u8]) -> Result<Option<Matrix>> {
     }))
 }
 
-fn first_matrix(bytes: &[u8]) -> Result<Matrix> {
+/// The first numeric 2-D matrix of a level-5 `.mat` file's bytes.
+pub fn parse(bytes: &[u8]) -> Result<Matrix> {
     if bytes.len() < 128 {
         bail!("too short for a MATLAB level-5 file");
     }
@@ -170,7 +171,7 @@ fn first_matrix(bytes: &[u8]) -> Result<Matrix> {
 /// Reads the first numeric 2-D matrix of a level-5 `.mat` file.
 pub fn read_matrix(path: &std::path::Path) -> Result<Matrix> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    first_matrix(&bytes).with_context(|| format!("{}", path.display()))
+    parse(&bytes).with_context(|| format!("{}", path.display()))
 }
 
 #[cfg(test)]
@@ -221,7 +222,7 @@ pub mod tests {
     fn reads_plain_and_compressed_matrices() {
         let values: Vec<f64> = (0..6).map(|v| v as f64 + 1.0).collect();
         for compressed in [false, true] {
-            let m = first_matrix(&mat_file(2, 3, &values, compressed)).unwrap();
+            let m = parse(&mat_file(2, 3, &values, compressed)).unwrap();
             assert_eq!((m.rows, m.cols), (2, 3));
             assert_eq!(m.at(1, 2), 6.0);
             assert_eq!(m.at(1, 0), 2.0);
@@ -230,11 +231,11 @@ pub mod tests {
 
     #[test]
     fn rejects_what_it_cannot_read() {
-        assert!(first_matrix(b"short").is_err());
+        assert!(parse(b"short").is_err());
         let mut v73 = mat_file(1, 1, &[1.0], false);
         v73[126..128].copy_from_slice(b"\0\0");
-        assert!(format!("{:#}", first_matrix(&v73).unwrap_err()).contains("level-5"));
+        assert!(format!("{:#}", parse(&v73).unwrap_err()).contains("level-5"));
         let truncated = &mat_file(2, 2, &[1.0; 4], false)[..150];
-        assert!(first_matrix(truncated).is_err());
+        assert!(parse(truncated).is_err());
     }
 }

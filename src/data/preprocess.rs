@@ -201,24 +201,23 @@ pub fn read_depth(path: &Path) -> Result<DepthMap> {
     )
 }
 
-/// `x,y`: the crop's 1-based top-left corner in the full frame → 0-based offset.
-fn read_loc(path: &Path) -> Result<(f64, f64)> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+/// A `_loc.txt` file's `x,y`, the crop's 1-based top-left corner in the full frame → 0-based
+/// offset; `origin` names the file in errors.
+pub fn parse_loc(text: &str, origin: &str) -> Result<(f64, f64)> {
     let parse = || -> Option<(f64, f64)> {
         let (x, y) = text.trim().split_once(',')?;
         Some((x.trim().parse().ok()?, y.trim().parse().ok()?))
     };
     let (x, y) = parse()
         .filter(|(x, y): &(f64, f64)| x.is_finite() && y.is_finite())
-        .ok_or_else(|| {
-            anyhow!(
-                "{}: expected `x,y`, found {:?}",
-                path.display(),
-                text.trim()
-            )
-        })?;
+        .ok_or_else(|| anyhow!("{origin}: expected `x,y`, found {:?}", text.trim()))?;
     Ok((x - 1.0, y - 1.0))
+}
+
+fn read_loc(path: &Path) -> Result<(f64, f64)> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    parse_loc(&text, &path.display().to_string())
 }
 
 /// The 0-based offset of a crop in its frame (0, 0 where its location is not known).

@@ -221,11 +221,25 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
                 );
             }
             if info.classes != set.classes {
+                let differ = match info
+                    .classes
+                    .iter()
+                    .zip(&set.classes)
+                    .position(|(a, b)| a != b)
+                {
+                    Some(i) if info.classes.len() == set.classes.len() => format!(
+                        "the same number of classes, but class {i} is {:?} there and {:?} here",
+                        info.classes[i], set.classes[i]
+                    ),
+                    _ => format!(
+                        "{} classes, the processed set has {}",
+                        info.classes.len(),
+                        set.classes.len()
+                    ),
+                };
                 bail!(
-                    "{} was trained on {} classes, the processed set has {}: retrain or point [data] processed at its set",
-                    path.display(),
-                    info.classes.len(),
-                    set.classes.len()
+                    "{} was trained on other classes ({differ}): retrain or point [data] processed at its set",
+                    path.display()
                 );
             }
             let embed = figures.enabled && figures.tsne_points > 0;

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result, anyhow, bail};
 use burn::store::burn_pack::Reader;
-use burn::store::{ApplyResult, BurnpackStore, ModuleSnapshot};
+use burn::store::{ApplyResult, BurnpackStore, ModuleSnapshot, bridge};
 use burn::tensor::Device;
 
 use super::{Network, NetworkConfig};
@@ -15,6 +15,29 @@ use crate::data::preprocess::Settings;
 const CONFIG_KEY: &str = "rcfusion.network";
 const CLASSES_KEY: &str = "rcfusion.classes";
 const PREPROCESSING_KEY: &str = "rcfusion.preprocessing";
+/// SHA-256 of the weights ([`weights_digest`]): a checkpoint whose bytes changed after it was
+/// written is refused instead of answering with other weights.
+const DIGEST_KEY: &str = "rcfusion.weights_sha256";
+
+/// SHA-256 over every tensor of `module`, in name order: its name, shape and bytes.
+fn weights_digest<M: ModuleSnapshot>(module: &M) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let mut tensors = module.collect(None, None, true);
+    tensors.sort_by(|a, b| a.name.cmp(&b.name));
+    let mut hasher = Sha256::new();
+    for tensor in tensors {
+        let name = tensor.name.clone();
+        let data =
+            bridge::into_data(tensor).map_err(|e| anyhow!("cannot read tensor {name}: {e:?}"))?;
+        hasher.update(name.as_bytes());
+        hasher.update([0]);
+        for d in data.shape().iter() {
+            hasher.update((*d as u64).to_le_bytes());
+        }
+        hasher.update(data.as_bytes());
+    }
+    Ok(format!("{:x}", hasher.finalize()))
+}
 
 /// What travels with the weights.
 #[derive(Debug, Clone, PartialEq)]
@@ -49,12 +72,17 @@ pub fn save(network: &Network, info: &CheckpointInfo, path: &Path) -> Result<()>
         .as_ref()
         .map(serde_json::to_string)
         .transpose()?;
+    let digest = match network {
+        Network::Fusion(net) => weights_digest(net),
+        Network::Single { net, .. } => weights_digest(net),
+    }?;
     atomic::write_with(path, |tmp| {
         let mut store = BurnpackStore::from_file(tmp)
             .auto_extension(false)
             .overwrite(true)
             .metadata(CONFIG_KEY, config_json)
-            .metadata(CLASSES_KEY, classes_json);
+            .metadata(CLASSES_KEY, classes_json)
+            .metadata(DIGEST_KEY, digest.clone());
         if let Some(json) = preprocessing_json {
             store = store.metadata(PREPROCESSING_KEY, json);
         }
@@ -125,6 +153,17 @@ pub fn fill<M: ModuleSnapshot>(module: &mut M, path: &Path) -> Result<()> {
             "the weights in {} do not fit the network:\n  {}",
             path.display(),
             problems.join("\n  ")
+        );
+    }
+    let reader = Reader::from_file_exact(path)
+        .map_err(|e| anyhow!("{} is not a readable checkpoint: {e}", path.display()))?;
+    // Checkpoints written before the digest was kept have none to check.
+    if let Some(expected) = reader.metadata().get(DIGEST_KEY)
+        && weights_digest(module)? != *expected
+    {
+        bail!(
+            "{} is corrupt: its weights changed after it was written (SHA-256 mismatch); use another checkpoint or retrain",
+            path.display()
         );
     }
     Ok(())

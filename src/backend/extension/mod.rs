@@ -17,8 +17,10 @@ mod autodiff;
 mod flex;
 
 use burn::backend::tensor::FloatTensor;
+#[cfg(feature = "wgpu")]
+use burn::backend::Cube;
 use burn::backend::{
-    Backend, Cube, ExtensionType, NdArray, TensorMetadata, backend_extension,
+    Backend, ExtensionType, NdArray, TensorMetadata, backend_extension,
     get_or_init_device_settings,
 };
 
@@ -102,7 +104,8 @@ pub(crate) fn max_pool2d_grad_by_indices<B: Backend>(
     .x_grad
 }
 
-#[backend_extension(Flex, NdArray, Cube, Autodiff)]
+#[cfg_attr(feature = "wgpu", backend_extension(Flex, NdArray, Cube, Autodiff))]
+#[cfg_attr(not(feature = "wgpu"), backend_extension(Flex, NdArray, Autodiff))]
 /// Operations flex computes with this crate's kernels; the default bodies are burn's own.
 pub trait KernelOps: Backend {
     /// `conv2d(x, weight)` with no bias.
@@ -215,4 +218,5 @@ pub trait KernelOps: Backend {
 }
 
 impl KernelOps for NdArray {}
+#[cfg(feature = "wgpu")]
 impl KernelOps for Cube {}
