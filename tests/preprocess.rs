@@ -455,13 +455,20 @@ fn links_odd_names_and_degenerate_depth_are_followed_or_named_skips() {
         .save(part("green_cone_2", "1_1", "depthcrop.png"))
         .unwrap();
 
+    // Depth saved as a 3-channel image: a named skip.
+    let (w, h) = image::image_dimensions(part("green_dome_1", "1_1", "crop.png")).unwrap();
+    image::RgbImage::new(w, h)
+        .save(part("green_dome_1", "1_1", "depthcrop.png"))
+        .unwrap();
+
     let summary = run(&config).unwrap();
     let d = dir.path();
-    assert!(
-        skipped_with(d, "red_cone_1_1_1", "depth"),
-        "{:#?}",
-        report(d)
-    );
+    for (item, reason) in [
+        ("red_cone_1_1_1", "is a broken link (to"),
+        ("green_dome_1_1_1", "expected 16-bit grey millimetres"),
+    ] {
+        assert!(skipped_with(d, item, reason), "{item}: {:#?}", report(d));
+    }
     assert!(
         skipped_with(d, "green_cone_1_1_1", "no valid reading"),
         "{:#?}",
@@ -472,8 +479,8 @@ fn links_odd_names_and_degenerate_depth_are_followed_or_named_skips() {
         "{:#?}",
         report(d)
     );
-    assert_eq!(summary.skipped, 3, "{:#?}", report(d));
-    assert_eq!(summary.samples, 36 - 2);
+    assert_eq!(summary.skipped, 4, "{:#?}", report(d));
+    assert_eq!(summary.samples, 36 - 3);
     let manifest = std::fs::read_to_string(d.join("out/manifest.json")).unwrap();
     for kept in ["red_dome_2_1_1", "green_dome_3_2_1", "green_cone_2_1_1"] {
         assert!(manifest.contains(kept), "{kept} missing from the manifest");

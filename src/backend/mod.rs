@@ -5,9 +5,9 @@
 pub mod extension;
 
 use anyhow::{Result, bail};
+use burn::tensor::Device;
 #[cfg(feature = "wgpu")]
 use burn::tensor::DeviceKind;
-use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 /// Which burn backend runs the tensors.

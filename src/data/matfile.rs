@@ -66,6 +66,9 @@ impl<'a> Cursor<'a> {
     }
 }
 
+/// The most a compressed element may inflate to.
+const MAX_INFLATED: u64 = 64 << 20;
+
 fn numbers(kind: u32, data: &[u8]) -> Result<Vec<f64>> {
     macro_rules! decode {
         ($t:ty) => {
@@ -112,7 +115,10 @@ fn matrix(payload: &[u8]) -> Result<Option<Matrix>> {
     let _name = c.element()?;
     let (kind, real) = c.element()?;
     let values = numbers(kind, real)?;
-    if values.len() != dims[0] * dims[1] {
+    let Some(count) = dims[0].checked_mul(dims[1]) else {
+        bail!("matrix of {}×{} is too large", dims[0], dims[1]);
+    };
+    if values.len() != count {
         bail!(
             "matrix of {}×{} holds {} values",
             dims[0],
@@ -147,9 +153,17 @@ pub fn parse(bytes: &[u8]) -> Result<Matrix> {
             MI_MATRIX => matrix(data)?,
             MI_COMPRESSED => {
                 let mut inflated = Vec::new();
+                // A splits matrix is kilobytes; the cap stops a decompression bomb.
                 flate2::read::ZlibDecoder::new(data)
+                    .take(MAX_INFLATED + 1)
                     .read_to_end(&mut inflated)
                     .context("corrupt compressed element")?;
+                if inflated.len() as u64 > MAX_INFLATED {
+                    bail!(
+                        "a compressed element inflates past {} MiB",
+                        MAX_INFLATED >> 20
+                    );
+                }
                 let mut inner = Cursor {
                     bytes: &inflated,
                     pos: 0,
@@ -237,5 +251,8 @@ pub mod tests {
         assert!(format!("{:#}", parse(&v73).unwrap_err()).contains("level-5"));
         let truncated = &mat_file(2, 2, &[1.0; 4], false)[..150];
         assert!(parse(truncated).is_err());
+        // Found by the `mat_file` fuzz target: dimensions whose product overflows.
+        let overflow = include_bytes!("../../fuzz/seeds/mat_file/dims_overflow.mat");
+        assert!(format!("{:#}", parse(overflow).unwrap_err()).contains("too large"));
     }
 }

@@ -16,12 +16,11 @@
 mod autodiff;
 mod flex;
 
-use burn::backend::tensor::FloatTensor;
 #[cfg(feature = "wgpu")]
 use burn::backend::Cube;
+use burn::backend::tensor::FloatTensor;
 use burn::backend::{
-    Backend, ExtensionType, NdArray, TensorMetadata, backend_extension,
-    get_or_init_device_settings,
+    Backend, ExtensionType, NdArray, TensorMetadata, backend_extension, get_or_init_device_settings,
 };
 
 pub use burn::backend::ops::ConvOptions;
