@@ -383,3 +383,44 @@ fn a_full_disk_stops_preprocess_with_the_path_and_leaves_no_partial_file() {
         temporaries(&processed)
     );
 }
+
+#[test]
+fn a_read_only_output_stops_preprocess_with_the_path_and_the_cause() {
+    let dir = tempfile::tempdir().unwrap();
+    let processed = dir.path().join("processed");
+    let Some(_disk) = Tmpfs::mount(&processed, "64m") else {
+        return;
+    };
+    // Root writes through permission bits; a read-only mount stops it.
+    let remounted = Command::new("mount")
+        .args(["-o", "remount,ro"])
+        .arg(&processed)
+        .status()
+        .unwrap();
+    assert!(remounted.success(), "cannot remount the tmpfs read-only");
+    let raw = dir.path().join("raw");
+    ok(rcfusion(&[
+        "synth",
+        "--out",
+        raw.to_str().unwrap(),
+        "--categories",
+        "2",
+        "--instances",
+        "3",
+        "--frames",
+        "6",
+    ]));
+    let config = dir.path().join("c.toml");
+    std::fs::write(
+        &config,
+        "[data]\nroot = \"raw\"\nprocessed = \"processed\"\n",
+    )
+    .unwrap();
+    let err = failure(rcfusion(&[
+        "preprocess",
+        "--config",
+        config.to_str().unwrap(),
+    ]));
+    assert!(err.contains("Read-only file system"), "{err}");
+    assert!(err.contains(processed.to_str().unwrap()), "{err}");
+}
