@@ -11,18 +11,7 @@ use rcfusion::model::checkpoint;
 
 /// A synthetic set with a one-epoch rgb stage trained on it.
 fn trained(dir: &Path) -> PathBuf {
-    let raw = dir.join("raw");
-    ok(rcfusion(&[
-        "synth",
-        "--out",
-        raw.to_str().unwrap(),
-        "--categories",
-        "2",
-        "--instances",
-        "3",
-        "--frames",
-        "4",
-    ]));
+    common::synth(&dir.join("raw"), 2, 3, 4);
     let config = dir.join("c.toml");
     std::fs::write(
         &config,
@@ -77,29 +66,8 @@ fn damaged_and_foreign_checkpoints_are_refused_by_eval_and_predict() {
     other_names.classes.reverse();
     checkpoint::save(&network, &other_names, &renamed).unwrap();
     // A fusion network's checkpoint where the rgb stage's should be.
-    let fusion = {
-        let case = common::case("gru_all_64");
-        let weights = dir.path().join("fusion.safetensors");
-        let model = dir.path().join("fusion.toml");
-        let classes = dir.path().join("fusion_classes.txt");
-        case.write_safetensors(&weights);
-        case.write_config(&model);
-        std::fs::write(&classes, case.classes.join("\n")).unwrap();
-        let out = dir.path().join("fusion.bpk");
-        let path = |p: &Path| p.to_str().unwrap().to_string();
-        ok(rcfusion(&[
-            "import",
-            "--weights",
-            &path(&weights),
-            "--config",
-            &path(&model),
-            "--classes",
-            &path(&classes),
-            "--out",
-            &path(&out),
-        ]));
-        std::fs::read(out).unwrap()
-    };
+    let fusion =
+        std::fs::read(common::case("gru_all_64").write_native(dir.path(), "fusion")).unwrap();
     // The same metadata over other bytes in the weights.
     let mut flipped = good.clone();
     for i in [good.len() / 2, 3 * good.len() / 4, good.len() - 64] {

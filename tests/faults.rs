@@ -16,19 +16,7 @@ const STAGES: [&str; 2] = ["rgb", "depth"];
 
 /// A processed synthetic set and a config training two stages on it, under `dir`.
 fn prepare(dir: &Path, output: &Path) -> PathBuf {
-    let raw = dir.join("raw");
-    let r = raw.to_str().unwrap();
-    ok(rcfusion(&[
-        "synth",
-        "--out",
-        r,
-        "--categories",
-        "2",
-        "--instances",
-        "3",
-        "--frames",
-        "6",
-    ]));
+    common::synth(&dir.join("raw"), 2, 3, 6);
     let config = dir.join("c.toml");
     std::fs::write(
         &config,
@@ -152,9 +140,23 @@ fn kill_when(mut command: Command, mut now: impl FnMut() -> bool) -> bool {
     }
 }
 
+/// `train --resume` runs to its end with the uninterrupted run's metrics and leaves no
+/// temporary file.
+fn resumes_to_the_uninterrupted_end(config: &Path, runs: &Path) {
+    let out = train(config, true).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(metrics(runs), straight());
+    assert!(temporaries(runs).is_empty(), "{:?}", temporaries(runs));
+}
+
 /// A fresh run killed where `now` says; then `--resume` must end as the uninterrupted run.
 fn killed_then_resumed(mut now: impl FnMut(&Path) -> bool, check: impl Fn(&Path)) {
-    let expected = straight();
+    // The reference run first, so that it is there to compare with.
+    straight();
     let dir = tempfile::tempdir().unwrap();
     let runs = dir.path().join("runs");
     let config = prepare(dir.path(), &runs);
@@ -163,14 +165,7 @@ fn killed_then_resumed(mut now: impl FnMut(&Path) -> bool, check: impl Fn(&Path)
         "finished before the kill point"
     );
     check(&runs);
-    let out = train(&config, true).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert_eq!(metrics(&runs), expected);
-    assert!(temporaries(&runs).is_empty(), "{:?}", temporaries(&runs));
+    resumes_to_the_uninterrupted_end(&config, &runs);
 }
 
 #[test]
@@ -194,7 +189,8 @@ fn killed_during_a_step() {
 
 #[test]
 fn killed_while_a_checkpoint_is_written() {
-    let expected = straight();
+    // The reference run first, so that it is there to compare with.
+    straight();
     let dir = tempfile::tempdir().unwrap();
     let runs = dir.path().join("runs");
     let config = prepare(dir.path(), &runs);
@@ -213,14 +209,7 @@ fn killed_while_a_checkpoint_is_written() {
         }
     }
     assert!(caught, "no kill landed while a file was being written");
-    let out = train(&config, true).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert_eq!(metrics(&runs), expected);
-    assert!(temporaries(&runs).is_empty(), "{:?}", temporaries(&runs));
+    resumes_to_the_uninterrupted_end(&config, &runs);
 }
 
 #[test]
@@ -286,7 +275,8 @@ fn fill(dir: &Path) -> PathBuf {
 
 #[test]
 fn a_full_disk_stops_training_with_the_path_and_the_cause_and_the_run_resumes() {
-    let expected = straight();
+    // The reference run first, so that it is there to compare with.
+    straight();
     let dir = tempfile::tempdir().unwrap();
     let runs = dir.path().join("runs");
     let Some(_disk) = Tmpfs::mount(&runs, "1g") else {
@@ -336,13 +326,24 @@ fn a_full_disk_stops_training_with_the_path_and_the_cause_and_the_run_resumes() 
         "--json",
     ]));
     std::fs::remove_file(filler).unwrap();
-    let out = train(&config, true).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert_eq!(metrics(&runs), expected);
+    resumes_to_the_uninterrupted_end(&config, &runs);
+}
+
+/// `preprocess` of a small synthetic set under `dir` into `dir/processed`, which must fail;
+/// returns its stderr.
+fn preprocess_into(dir: &Path) -> String {
+    common::synth(&dir.join("raw"), 2, 3, 6);
+    let config = dir.join("c.toml");
+    std::fs::write(
+        &config,
+        "[data]\nroot = \"raw\"\nprocessed = \"processed\"\n",
+    )
+    .unwrap();
+    failure(rcfusion(&[
+        "preprocess",
+        "--config",
+        config.to_str().unwrap(),
+    ]))
 }
 
 #[test]
@@ -352,29 +353,7 @@ fn a_full_disk_stops_preprocess_with_the_path_and_leaves_no_partial_file() {
     let Some(_disk) = Tmpfs::mount(&processed, "256k") else {
         return;
     };
-    let raw = dir.path().join("raw");
-    ok(rcfusion(&[
-        "synth",
-        "--out",
-        raw.to_str().unwrap(),
-        "--categories",
-        "2",
-        "--instances",
-        "3",
-        "--frames",
-        "6",
-    ]));
-    let config = dir.path().join("c.toml");
-    std::fs::write(
-        &config,
-        "[data]\nroot = \"raw\"\nprocessed = \"processed\"\n",
-    )
-    .unwrap();
-    let err = failure(rcfusion(&[
-        "preprocess",
-        "--config",
-        config.to_str().unwrap(),
-    ]));
+    let err = preprocess_into(dir.path());
     assert!(err.contains("No space left on device"), "{err}");
     assert!(err.contains(processed.to_str().unwrap()), "{err}");
     assert!(
@@ -398,29 +377,7 @@ fn a_read_only_output_stops_preprocess_with_the_path_and_the_cause() {
         .status()
         .unwrap();
     assert!(remounted.success(), "cannot remount the tmpfs read-only");
-    let raw = dir.path().join("raw");
-    ok(rcfusion(&[
-        "synth",
-        "--out",
-        raw.to_str().unwrap(),
-        "--categories",
-        "2",
-        "--instances",
-        "3",
-        "--frames",
-        "6",
-    ]));
-    let config = dir.path().join("c.toml");
-    std::fs::write(
-        &config,
-        "[data]\nroot = \"raw\"\nprocessed = \"processed\"\n",
-    )
-    .unwrap();
-    let err = failure(rcfusion(&[
-        "preprocess",
-        "--config",
-        config.to_str().unwrap(),
-    ]));
+    let err = preprocess_into(dir.path());
     assert!(err.contains("Read-only file system"), "{err}");
     assert!(err.contains(processed.to_str().unwrap()), "{err}");
 }

@@ -29,25 +29,8 @@ impl Model {
     fn new(case: &str) -> Self {
         let case = common::case(case);
         let dir = tempfile::tempdir().unwrap();
-        let weights = dir.path().join("rcfusion.safetensors");
-        let config = dir.path().join("model.toml");
-        let classes = dir.path().join("classes.txt");
-        case.write_safetensors(&weights);
-        case.write_config(&config);
-        std::fs::write(&classes, case.classes.join("\n")).unwrap();
-        let checkpoint = dir.path().join("rcfusion.bpk");
+        let checkpoint = case.write_native(dir.path(), "rcfusion");
         let path = |p: &Path| p.to_str().unwrap().to_string();
-        ok(rcfusion(&[
-            "import",
-            "--weights",
-            &path(&weights),
-            "--config",
-            &path(&config),
-            "--classes",
-            &path(&classes),
-            "--out",
-            &path(&checkpoint),
-        ]));
         let size = case.model.image_size as u32;
         // A raw 16-bit depth crop of a dome, beside the RGB crops of the same size.
         let depth = image::ImageBuffer::from_fn(size, size, |x, y| {

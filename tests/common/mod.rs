@@ -50,6 +50,21 @@ pub fn missing_input(what: &str) {
     eprintln!("skipping: {what}");
 }
 
+/// `rcfusion synth` of a small dataset of `categories` × `instances` × `frames` into `out`.
+pub fn synth(out: &Path, categories: u32, instances: u32, frames: u32) {
+    ok(rcfusion(&[
+        "synth",
+        "--out",
+        out.to_str().unwrap(),
+        "--categories",
+        &categories.to_string(),
+        "--instances",
+        &instances.to_string(),
+        "--frames",
+        &frames.to_string(),
+    ]));
+}
+
 pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
@@ -134,6 +149,31 @@ impl Case {
     /// Writes the state dict as a PyTorch-named `.safetensors` file.
     pub fn write_safetensors(&self, path: &Path) {
         write_safetensors(&self.state_dict(), path);
+    }
+
+    /// The case's weights as a native checkpoint, `name`.bpk under `dir`, made by `rcfusion
+    /// import` from the state dict, `[model]` config and class list it writes beside it.
+    pub fn write_native(&self, dir: &Path, name: &str) -> PathBuf {
+        let weights = dir.join(format!("{name}.safetensors"));
+        let config = dir.join(format!("{name}.toml"));
+        let classes = dir.join(format!("{name}_classes.txt"));
+        self.write_safetensors(&weights);
+        self.write_config(&config);
+        std::fs::write(&classes, self.classes.join("\n")).unwrap();
+        let out = dir.join(format!("{name}.bpk"));
+        let path = |p: &Path| p.to_str().unwrap().to_string();
+        ok(rcfusion(&[
+            "import",
+            "--weights",
+            &path(&weights),
+            "--config",
+            &path(&config),
+            "--classes",
+            &path(&classes),
+            "--out",
+            &path(&out),
+        ]));
+        out
     }
 
     /// Writes the `[model]` config that describes the case's state dict.
