@@ -47,30 +47,6 @@ fn variant(name: &str) -> Case {
     common::case(name)
 }
 
-/// A parity case imported as a user would: its state dict, config and classes into a native
-/// checkpoint in `dir`.
-fn native_checkpoint(case: &Case, dir: &Path) -> PathBuf {
-    let weights = dir.join("rcfusion.safetensors");
-    case.write_safetensors(&weights);
-    let config = dir.join("model.toml");
-    case.write_config(&config);
-    let classes = dir.join("classes.txt");
-    std::fs::write(&classes, case.classes.join("\n")).unwrap();
-    let out = dir.join("model.bpk");
-    ok(rcfusion(&[
-        "import",
-        "--weights",
-        weights.to_str().unwrap(),
-        "--config",
-        config.to_str().unwrap(),
-        "--classes",
-        classes.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]));
-    out
-}
-
 /// `rcfusion export` of `checkpoint` as `format` to `out`; what it printed.
 fn export(checkpoint: &Path, format: &str, out: &Path) -> String {
     ok(rcfusion(&[
@@ -121,7 +97,7 @@ fn onnx_runtime_reproduces_predict_on_every_variant() {
     ] {
         let case = variant(name);
         let dir = tempfile::tempdir().unwrap();
-        let checkpoint = native_checkpoint(&case, dir.path());
+        let checkpoint = case.write_native(dir.path(), "model");
         let onnx = dir.path().join("model.onnx");
         let said = export(&checkpoint, "onnx", &onnx);
         assert!(said.contains("wrote"), "{said}");
@@ -240,7 +216,7 @@ fn safetensors_holds_the_readme_names_and_imports_back_bit_for_bit() {
     ] {
         let case = variant(name);
         let dir = tempfile::tempdir().unwrap();
-        let checkpoint = native_checkpoint(&case, dir.path());
+        let checkpoint = case.write_native(dir.path(), "model");
         let out = dir.path().join("exported.safetensors");
         export(&checkpoint, "safetensors", &out);
 

@@ -228,8 +228,8 @@ fn killed_between_splits() {
     );
 }
 
-/// A tmpfs of `size` at `path`, unmounted when dropped; None (said on stderr) where this
-/// machine does not let the test mount one.
+/// A tmpfs of `size` at `path`, unmounted when dropped; None where this machine does not let
+/// the test mount one (a failure under CI=true).
 struct Tmpfs(PathBuf);
 
 impl Tmpfs {
@@ -239,20 +239,16 @@ impl Tmpfs {
             .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
             .arg(path)
             .output();
-        match out {
-            Ok(o) if o.status.success() => Some(Self(path.to_path_buf())),
-            Ok(o) => {
-                eprintln!(
-                    "cannot mount a tmpfs here ({}): the disk-full case is not tested",
-                    String::from_utf8_lossy(&o.stderr).trim()
-                );
-                None
-            }
-            Err(e) => {
-                eprintln!("cannot run mount ({e}): the disk-full case is not tested");
-                None
-            }
-        }
+        let why = match out {
+            Ok(o) if o.status.success() => return Some(Self(path.to_path_buf())),
+            Ok(o) => String::from_utf8_lossy(&o.stderr).trim().to_string(),
+            Err(e) => format!("cannot run mount: {e}"),
+        };
+        // Named skip on a developer's machine; a failure in CI, which runs as root.
+        common::missing_input(&format!(
+            "cannot mount a tmpfs here ({why}): the disk-full case is not tested"
+        ));
+        None
     }
 }
 

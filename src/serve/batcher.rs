@@ -230,9 +230,8 @@ pub fn run(predictor: &Predictor, jobs: &Jobs, batching: Batching, metrics: &Met
     }
 }
 
-fn run_batch(predictor: &Predictor, batch: Vec<Job>, max_batch: usize, metrics: &Metrics) {
+fn run_batch(predictor: &Predictor, mut batch: Vec<Job>, max_batch: usize, metrics: &Metrics) {
     let started = Instant::now();
-    let mut batch = batch;
     for job in &mut batch {
         metrics
             .queue_wait
