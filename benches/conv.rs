@@ -1,5 +1,7 @@
-//! `cargo bench --bench conv`: ResNet-18's convolutions at batch 32, 224², on flex's own
-//! `conv2d` and on `kernels::conv` (forward and both gradients), in GFLOP/s.
+//! `cargo bench --bench conv`: ResNet-18's convolutions at batch 32 (`BATCH=1` for a robot's
+//! single image), 224², in GFLOP/s of the direct convolution's count: flex's own `conv2d`,
+//! then for each pass of `kernels::conv` the default plan, the fastest of the tuner's
+//! candidates (and which it is), and Winograd F(2×2, 3×3) where the layer is 3×3 stride 1.
 
 use std::time::Instant;
 
@@ -7,6 +9,8 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Distribution, Tensor};
 use rcfusion::kernels::conv::{self, Geometry};
+use rcfusion::kernels::machine::Machine;
+use rcfusion::kernels::tune::{self, Pass, Plan};
 
 fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -17,6 +21,38 @@ fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
             start.elapsed().as_secs_f64()
         })
         .fold(f64::INFINITY, f64::min)
+}
+
+/// The default plan's rate, the fastest candidate's rate and plan, and the best Winograd rate.
+struct Rates {
+    default: f64,
+    tuned: f64,
+    plan: Plan,
+    winograd: Option<f64>,
+}
+
+fn rates(pass: Pass, g: &Geometry, flops: f64, mut run: impl FnMut(Plan)) -> Rates {
+    let machine = Machine::current();
+    let timed: Vec<(Plan, f64)> = tune::candidates(pass, g, machine, rayon::current_num_threads())
+        .into_iter()
+        .map(|plan| (plan, flops / best_of(3, || run(plan)) / 1e9))
+        .collect();
+    let (plan, tuned) = timed
+        .iter()
+        .copied()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .expect("the default is a candidate");
+    let winograd = timed
+        .iter()
+        .filter(|(p, _)| matches!(p, Plan::Winograd(_)))
+        .map(|(_, r)| *r)
+        .max_by(f64::total_cmp);
+    Rates {
+        default: timed[0].1,
+        tuned,
+        plan,
+        winograd,
+    }
 }
 
 fn main() {
@@ -36,11 +72,14 @@ fn main() {
         ("layer4.0", 256, 14, 512, 3, 2, 1),
         ("layer4", 512, 7, 512, 3, 1, 1),
     ];
-    let device = Device::flex();
+    let machine = Machine::current();
     println!(
-        "{:<10} {:>9} {:>9} {:>9} {:>9}  (GFLOP/s, batch {batch})",
-        "layer", "flex", "kernels", "kernels dx", "kernels dw"
+        "{} ({} threads, L2 {} KiB), batch {batch}; GFLOP/s; default / tuned / Winograd",
+        machine.cpu,
+        rayon::current_num_threads(),
+        machine.l2_bytes >> 10
     );
+    let device = Device::flex();
     for (name, c, hw, o, k, s, p) in layers {
         let g = Geometry {
             batch,
@@ -56,22 +95,51 @@ fn main() {
         let x = Tensor::<4>::random([batch, c, hw, hw], Distribution::Normal(0.0, 1.0), &device);
         let w = Tensor::<4>::random([o, c, k, k], Distribution::Normal(0.0, 0.1), &device);
         let options = ConvOptions::new([s, s], [p, p], [1, 1], 1);
-        let flex = best_of(3, || {
-            conv2d(x.clone(), w.clone(), None, options.clone()).into_data();
-        });
+        let flex = flops
+            / best_of(3, || {
+                conv2d(x.clone(), w.clone(), None, options.clone()).into_data();
+            })
+            / 1e9;
         let xs = x.to_data().try_to_vec::<f32>().unwrap();
         let ws = w.to_data().try_to_vec::<f32>().unwrap();
-        let dy = conv::forward(&xs, &ws, &g, None);
-        let ours = best_of(3, || drop(conv::forward(&xs, &ws, &g, None)));
-        let dx = best_of(3, || drop(conv::input_grad(&dy, &ws, &g)));
-        let dw = best_of(3, || drop(conv::weight_grad(&xs, &dy, &g)));
-        let rate = |t: f64| flops / t / 1e9;
-        println!(
-            "{name:<10} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
-            rate(flex),
-            rate(ours),
-            rate(dx),
-            rate(dw)
+        let dy = conv::forward_by(
+            Plan::default_for(Pass::Forward, &g, machine),
+            &xs,
+            &ws,
+            &g,
+            None,
         );
+        println!("{name:<9} flex conv2d {flex:.1}");
+        let passes: [(Pass, Rates); 3] = [
+            (
+                Pass::Forward,
+                rates(Pass::Forward, &g, flops, |plan| {
+                    drop(conv::forward_by(plan, &xs, &ws, &g, None))
+                }),
+            ),
+            (
+                Pass::InputGrad,
+                rates(Pass::InputGrad, &g, flops, |plan| {
+                    drop(conv::input_grad_by(plan, &dy, &ws, &g))
+                }),
+            ),
+            (
+                Pass::WeightGrad,
+                rates(Pass::WeightGrad, &g, flops, |plan| {
+                    drop(conv::weight_grad_by(plan, &xs, &dy, &g))
+                }),
+            ),
+        ];
+        for (pass, r) in passes {
+            println!(
+                "  {:<11} {:>6.1} {:>6.1} {:>6}  ({:.2}×: {})",
+                format!("{pass:?}"),
+                r.default,
+                r.tuned,
+                r.winograd.map_or("-".into(), |w| format!("{w:.1}")),
+                r.tuned / r.default,
+                r.plan
+            );
+        }
     }
 }

@@ -511,16 +511,16 @@ fn timing_check(config: &Config, network: &NetworkConfig, dataset: Option<&Datas
             )
         }));
     let start = Instant::now();
-    let rates = bench::time_steps(
+    let timed = bench::time_steps(
         config,
         batch,
         1,
         network.num_classes,
         config.train.freeze_backbones,
     );
-    match (rates, pairs) {
-        (Ok(rates), Some((n, what))) => {
-            let rate = rates[0];
+    match (timed, pairs) {
+        (Ok(timed), Some((n, what))) => {
+            let rate = timed.rates[0];
             let seconds = n as f64 / rate;
             check(
                 "epoch",
@@ -533,12 +533,12 @@ fn timing_check(config: &Config, network: &NetworkConfig, dataset: Option<&Datas
                 ),
             )
         }
-        (Ok(rates), None) => check(
+        (Ok(timed), None) => check(
             "epoch",
             Status::Warning,
             format!(
                 "{:.2} pairs/s at batch {batch}; without a dataset the epoch cannot be sized",
-                rates[0]
+                timed.rates[0]
             ),
         ),
         (Err(e), _) => check(

@@ -1,6 +1,6 @@
 //! `rcfusion bench` runs the real paths and reports in the documented JSON shape.
 
-use std::process::Command;
+mod common;
 
 fn bench(mode: &str) -> serde_json::Value {
     bench_with(
@@ -10,7 +10,7 @@ fn bench(mode: &str) -> serde_json::Value {
 }
 
 fn bench_with(config: &str, mode: &str) -> serde_json::Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+    let out = common::command()
         .args([
             "bench", "--config", config, "--mode", mode, "--batch", "2", "--steps", "1", "--json",
         ])
@@ -46,6 +46,18 @@ fn bench_reports_every_mode_as_json() {
             "{v}"
         );
         assert_eq!(v["serve"].is_object(), mode == "serve", "{v}");
+        // The spread of the steps and the page faults they took.
+        let rates = v["step_rates"].as_array().unwrap();
+        assert!(!rates.is_empty(), "{v}");
+        let (min, max) = (&v["min_pairs_per_s"], &v["max_pairs_per_s"]);
+        assert_eq!(rates.first(), Some(min), "{v}");
+        assert_eq!(rates.last(), Some(max), "{v}");
+        assert!(v["spread_percent"].as_f64().unwrap() >= 0.0, "{v}");
+        if mode != "serve" {
+            let faults = &v["page_faults"];
+            assert!(faults["minor"].is_u64() && faults["major"].is_u64(), "{v}");
+        }
+        assert!(v.get("tuned").is_none(), "{v}");
     }
 }
 

@@ -1,5 +1,7 @@
 //! Every shipped config parses.
 
+mod common;
+
 use rcfusion::config::Config;
 
 #[test]
@@ -98,7 +100,7 @@ fn every_bad_config_is_refused_with_its_file_and_key() {
     ];
     for (text, message) in cases {
         std::fs::write(&path, text).unwrap();
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+        let out = common::command()
             .args(["train", "--config", path.to_str().unwrap()])
             .output()
             .unwrap();

@@ -38,7 +38,7 @@ fn prepare(dir: &Path, output: &Path) -> PathBuf {
 }
 
 fn train(config: &Path, resume: bool) -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_rcfusion"));
+    let mut command = common::command();
     command.args([
         "train",
         "--config",

@@ -11,6 +11,7 @@ use common::{Case, flat2, flat3, max_abs_diff, max_rel_diff};
 use rcfusion::backend;
 use rcfusion::backend::BackendKind;
 use rcfusion::data::image::{batch, normalised_chw, read_rgb};
+use rcfusion::kernels::tune::{self, Pass, Policy};
 use rcfusion::model::Network;
 use rcfusion::predict::import_network;
 
@@ -81,6 +82,24 @@ fn gru_fusion_224_matches_pytorch_on_flex() {
         "gru_all_224",
         BackendKind::Flex,
         tempfile::tempdir().unwrap().path(),
+    );
+}
+
+/// The same network with every 3×3 stride-1 convolution run as Winograd F(2×2, 3×3), at the
+/// same tolerance.
+#[test]
+fn gru_fusion_224_matches_pytorch_on_flex_with_winograd() {
+    let before = tune::winograd_runs(Pass::Forward);
+    tune::with_policy(Policy::Winograd, || {
+        check_case(
+            "gru_all_224",
+            BackendKind::Flex,
+            tempfile::tempdir().unwrap().path(),
+        )
+    });
+    assert!(
+        tune::winograd_runs(Pass::Forward) > before,
+        "no convolution ran as Winograd"
     );
 }
 

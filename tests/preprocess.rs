@@ -1,15 +1,17 @@
 //! `rcfusion synth` + `rcfusion preprocess`: the processed set, resumability, determinism, and
 //! every kind of bad input.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use rcfusion::config::Config;
 use rcfusion::data::preprocess::{self, Options};
 use rcfusion::data::synth::{SynthSpec, generate};
 
 fn rcfusion(args: &[&str], threads: &str) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+    common::command()
         .args(args)
         .env("RAYON_NUM_THREADS", threads)
         .output()
@@ -365,7 +367,7 @@ fn preprocess_killed_again_and_again_then_rerun_equals_an_uninterrupted_run_byte
     let mut kills = 0;
     for fraction in [0.1, 0.4, 0.7] {
         let before = count_files(&out);
-        let mut child = Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+        let mut child = common::command()
             .args(["preprocess", "--config", c.to_str().unwrap()])
             .env("RAYON_NUM_THREADS", "2")
             .stdout(std::process::Stdio::null())

@@ -299,7 +299,7 @@ fn two_splits_train_side_by_side_into_one_folder_and_evaluate() {
     let c = setup(dir.path(), "from_scratch = true", "");
     ok(rcfusion(&["preprocess", "--config", &c]));
     let spawn = |split: &str| {
-        Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+        common::command()
             .args(["train", "--config", &c, "--split", split])
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::piped())

@@ -1,12 +1,14 @@
 //! A training run killed mid-way and resumed ends where an uninterrupted run ends (with
 //! multi-start and gradient clipping on), and a resume refuses a changed model.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 fn rcfusion() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+    common::command()
 }
 
 fn prepare(dir: &Path) -> String {

@@ -87,7 +87,7 @@ struct Server {
 impl Server {
     /// Starts on a free port and waits until it is ready.
     fn start(model: &Model, extra: &[&str]) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+        let mut child = common::command()
             .args(["serve", "--checkpoint", &model.checkpoint])
             .args(["--listen", "127.0.0.1:0"])
             .args(extra)
@@ -615,7 +615,7 @@ fn stdio_answers_in_order_and_reports_bad_lines_without_stopping() {
         json!({"id": 6, "rgb_png": "***", "normals": normals}).to_string(),
         json!({"id": 7, "rgb": rgb, "normals": normals}).to_string(),
     ];
-    let mut child = Command::new(env!("CARGO_BIN_EXE_rcfusion"))
+    let mut child = common::command()
         .args(["serve", "--stdio", "--checkpoint", &model.checkpoint])
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())

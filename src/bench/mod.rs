@@ -12,6 +12,7 @@ use crate::data::loader::{Augment, Batch, Loader, LoaderOptions, ProcessedSet, S
 use crate::data::preprocess::{self, Options};
 use crate::data::synth::{SynthSpec, generate};
 use crate::data::{DataConfig, DataFormat};
+use crate::kernels::tune::{self, Policy};
 use crate::model::{Modality, Network, NetworkConfig};
 use crate::train::{Stepper, Trainable};
 
@@ -37,6 +38,10 @@ pub enum Mode {
     /// `serve` over TCP: `--batch` concurrent clients sending one pair a request, beside a
     /// direct forward pass of that many pairs and the idle server's batch-1 latency.
     Serve,
+    /// Times every candidate plan of each convolution that inference and a training step
+    /// run at `--batch`, keeps the winners in the plan cache (`RCFUSION_CACHE_DIR`, else
+    /// ~/.cache/rcfusion), then times inference on them.
+    Tune,
 }
 
 /// One benchmark's figures.
@@ -53,10 +58,49 @@ pub struct Report {
     pub max_pairs_per_s: f64,
     /// From the analytic FLOP count (`infer` and the train modes).
     pub gflops: Option<f64>,
+    /// `100 × (max − min) / median` of the timed steps.
+    pub spread_percent: f64,
+    /// Every timed step's rate, slowest first.
+    pub step_rates: Vec<f64>,
+    /// Page faults the process took during the timed steps (Linux; none elsewhere).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub page_faults: Option<PageFaults>,
     pub peak_rss_mb: f64,
     /// `serve` mode: latencies and the direct passes it is compared with.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub serve: Option<ServeFigures>,
+    /// `tune` mode: the plan each convolution got, and its time against the default's.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub tuned: Vec<tune::Entry>,
+}
+
+/// Minor (the page was in memory: a fresh or copied mapping) and major (read from disk)
+/// faults.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct PageFaults {
+    pub minor: u64,
+    pub major: u64,
+}
+
+impl PageFaults {
+    /// This process's faults so far, from /proc/self/stat.
+    pub fn now() -> Option<PageFaults> {
+        let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+        // The command name may hold spaces; the fields after it are plain numbers, the
+        // minor faults 8th and the major ones 10th (fields 10 and 12 of proc(5)).
+        let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+        Some(PageFaults {
+            minor: fields.get(7)?.parse().ok()?,
+            major: fields.get(9)?.parse().ok()?,
+        })
+    }
+
+    fn since(self, before: PageFaults) -> PageFaults {
+        PageFaults {
+            minor: self.minor.saturating_sub(before.minor),
+            major: self.major.saturating_sub(before.major),
+        }
+    }
 }
 
 impl std::fmt::Display for Report {
@@ -66,20 +110,38 @@ impl std::fmt::Display for Report {
         } else {
             "pairs/s"
         };
+        for e in &self.tuned {
+            writeln!(
+                f,
+                "{:<11} {:<36} {:<42} {:>8.1} ms  ({:.2}× the default, {:.1} ms)",
+                format!("{:?}", e.pass),
+                tune::describe(&e.shape),
+                e.plan.to_string(),
+                e.micros as f64 / 1e3,
+                e.speedup(),
+                e.default_micros as f64 / 1e3
+            )?;
+        }
         write!(
             f,
-            "{:?} on {}, batch {}: {:.2} {unit} (min {:.2}, max {:.2}){}, peak RSS {:.0} MB",
+            "{:?} on {}, batch {}: {:.2} {unit} (median of {}; min {:.2}, max {:.2}, spread {:.0}%){}, \
+             peak RSS {:.0} MB",
             self.mode,
             self.devices.join(" + "),
             self.batch,
             self.pairs_per_s,
+            self.step_rates.len(),
             self.min_pairs_per_s,
             self.max_pairs_per_s,
+            self.spread_percent,
             self.gflops
                 .map(|g| format!(", {g:.1} GFLOP/s"))
                 .unwrap_or_default(),
             self.peak_rss_mb
         )?;
+        if let Some(p) = self.page_faults {
+            write!(f, ", page faults {} minor, {} major", p.minor, p.major)?;
+        }
         if let Some(s) = &self.serve {
             write!(
                 f,
@@ -113,9 +175,16 @@ pub fn peak_rss_mb() -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
+/// Rates of timed steps, slowest first, and the page faults taken while they ran.
+pub struct Timed {
+    pub rates: Vec<f64>,
+    pub faults: Option<PageFaults>,
+}
+
 /// Times `step` (which handles `items` items) `steps` times after one warm-up.
-fn time(steps: usize, items: usize, mut step: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
+fn time(steps: usize, items: usize, mut step: impl FnMut() -> Result<()>) -> Result<Timed> {
     step()?;
+    let before = PageFaults::now();
     let mut rates = Vec::with_capacity(steps);
     for _ in 0..steps.max(1) {
         let start = Instant::now();
@@ -123,7 +192,10 @@ fn time(steps: usize, items: usize, mut step: impl FnMut() -> Result<()>) -> Res
         rates.push(items as f64 / start.elapsed().as_secs_f64());
     }
     rates.sort_by(f64::total_cmp);
-    Ok(rates)
+    let faults = PageFaults::now()
+        .zip(before)
+        .map(|(after, before)| after.since(before));
+    Ok(Timed { rates, faults })
 }
 
 /// `data` pointed at a fresh synthetic Washington-layout set under `dir`, with crops of
@@ -162,39 +234,38 @@ pub fn run(
     let batch = batch.max(1);
     let size = config.model.image_size;
     let mut served = None;
-    let (rates, gflops) = match mode {
+    let mut tuned = Vec::new();
+    let (timed, gflops) = match mode {
         Mode::Serve => {
             let (rates, figures) = serve::measure(config, batch, steps, classes)?;
             served = Some(figures);
             let flops = NetworkConfig::new(config.model.clone(), classes).forward_flops();
             let g = flops * median(&rates) / 1e9;
-            (rates, Some(g))
-        }
-        Mode::Infer => {
-            let device = backend::device(config.backend);
-            let network_config = NetworkConfig::new(config.model.clone(), classes);
-            let network = network_config.init(&device)?;
-            let input = || {
-                Tensor::<4>::random(
-                    [batch, 3, size, size],
-                    Distribution::Normal(0.0, 1.0),
-                    &device,
-                )
+            let timed = Timed {
+                rates,
+                faults: None,
             };
-            let (rgb, normals) = (input(), input());
-            let rates = time(steps, batch, || {
-                let logits = network.forward(rgb.clone(), normals.clone());
-                // Reading the result back waits for the device.
-                logits.into_data();
-                Ok(())
-            })?;
-            let g = network_config.forward_flops() * median(&rates) / 1e9;
-            (rates, Some(g))
+            (timed, Some(g))
+        }
+        Mode::Infer => infer(config, batch, steps, classes)?,
+        Mode::Tune => {
+            if config.backend != BackendKind::Flex {
+                anyhow::bail!(
+                    "bench --mode tune times the flex kernels' plans; backend {} runs none of them",
+                    config.backend.name()
+                );
+            }
+            // One training step reaches the three passes of every convolution, inference's
+            // forward among them; then inference runs on what was tuned.
+            tune::set_policy(Policy::Retune);
+            time_steps(config, batch, 1, classes, false)?;
+            tune::set_policy(Policy::On);
+            tuned = tune::tuned();
+            infer(config, batch, steps, classes)?
         }
         Mode::Train | Mode::TrainFrozen => {
             let frozen = mode == Mode::TrainFrozen;
-            let mut rates = time_steps(config, batch, steps, classes, frozen)?;
-            rates.sort_by(f64::total_cmp);
+            let timed = time_steps(config, batch, steps, classes, frozen)?;
             // Backward costs about twice the forward; frozen backbones need no backward.
             let network = NetworkConfig::for_modality(&config.model, Modality::Rgbd, classes);
             let total = network.forward_flops();
@@ -205,18 +276,18 @@ pub fn run(
             } else {
                 3.0 * total
             };
-            let g = per_pair * median(&rates) / 1e9;
-            (rates, Some(g))
+            let g = per_pair * median(&timed.rates) / 1e9;
+            (timed, Some(g))
         }
         Mode::Preprocess => {
             let dir = tempfile_dir()?;
             let (data, crops) = synthetic_data(config, &dir, batch)?;
-            let rates = time(steps, crops, || {
+            let timed = time(steps, crops, || {
                 let _ = std::fs::remove_dir_all(&data.processed);
                 preprocess::run(&data, size, Options::default()).map(|_| ())
             })?;
             let _ = std::fs::remove_dir_all(&dir);
-            (rates, None)
+            (timed, None)
         }
         Mode::Load => {
             let dir = tempfile_dir()?;
@@ -233,7 +304,7 @@ pub fn run(
             };
             let device = backend::device(config.backend);
             let mut epoch = 0;
-            let rates = time(steps, indices.len(), || {
+            let timed = time(steps, indices.len(), || {
                 epoch += 1;
                 for b in Loader::new(&set, &indices, &options, epoch, &device) {
                     b?;
@@ -241,37 +312,73 @@ pub fn run(
                 Ok(())
             })?;
             let _ = std::fs::remove_dir_all(&dir);
-            (rates, None)
+            (timed, None)
         }
     };
     let devices = match mode {
         Mode::Train | Mode::TrainFrozen => config.training_devices(),
         _ => vec![DeviceSpec::of(config.backend)],
     };
+    let rates = timed.rates;
+    let pairs_per_s = median(&rates);
+    let (min, max) = (rates[0], rates[rates.len() - 1]);
     Ok(Report {
         mode,
         backend: config.backend,
         devices: devices.iter().map(|d| d.to_string()).collect(),
         batch,
-        pairs_per_s: median(&rates),
-        min_pairs_per_s: rates[0],
-        max_pairs_per_s: rates[rates.len() - 1],
+        pairs_per_s,
+        min_pairs_per_s: min,
+        max_pairs_per_s: max,
         gflops,
+        spread_percent: 100.0 * (max - min) / pairs_per_s,
+        step_rates: rates,
+        page_faults: timed.faults,
         peak_rss_mb: peak_rss_mb(),
         serve: served,
+        tuned,
     })
 }
 
-/// Median-ready pairs/s of `steps` training steps of the configured fusion network on random
-/// inputs, after one warm-up step: the real step `train` takes (`frozen`: backbones frozen),
-/// over the configured training devices.
+/// Forward passes in eval mode on random inputs, and their paper-FLOP rate.
+fn infer(
+    config: &Config,
+    batch: usize,
+    steps: usize,
+    classes: usize,
+) -> Result<(Timed, Option<f64>)> {
+    let device = backend::device(config.backend);
+    let network_config = NetworkConfig::new(config.model.clone(), classes);
+    let network = network_config.init(&device)?;
+    let size = config.model.image_size;
+    let input = || {
+        Tensor::<4>::random(
+            [batch, 3, size, size],
+            Distribution::Normal(0.0, 1.0),
+            &device,
+        )
+    };
+    let (rgb, normals) = (input(), input());
+    let timed = time(steps, batch, || {
+        let logits = network.forward(rgb.clone(), normals.clone());
+        // Reading the result back waits for the device.
+        logits.into_data();
+        Ok(())
+    })?;
+    let g = network_config.forward_flops() * median(&timed.rates) / 1e9;
+    Ok((timed, Some(g)))
+}
+
+/// Pairs/s of `steps` training steps of the configured fusion network on random inputs, after
+/// one warm-up step: the real step `train` takes (`frozen`: backbones frozen), over the
+/// configured training devices.
 pub fn time_steps(
     config: &Config,
     batch: usize,
     steps: usize,
     classes: usize,
     frozen: bool,
-) -> Result<Vec<f64>> {
+) -> Result<Timed> {
     let devices = backend::autodiff_devices(&config.training_devices());
     let device = devices[0].clone();
     let network = NetworkConfig::for_modality(&config.model, Modality::Rgbd, classes);
@@ -298,7 +405,11 @@ pub fn time_steps(
     };
     let mut stepper = Stepper::new(&config.train, devices);
     let mut rates = Vec::with_capacity(steps);
+    let mut before = None;
     for i in 0..=steps.max(1) {
+        if i == 1 {
+            before = PageFaults::now();
+        }
         let start = Instant::now();
         let (m, _, _) = stepper.step(model, &batch_data, config.train.learning_rate)?;
         model = m;
@@ -306,7 +417,11 @@ pub fn time_steps(
             rates.push(batch as f64 / start.elapsed().as_secs_f64());
         }
     }
-    Ok(rates)
+    rates.sort_by(f64::total_cmp);
+    let faults = PageFaults::now()
+        .zip(before)
+        .map(|(after, before)| after.since(before));
+    Ok(Timed { rates, faults })
 }
 
 /// A fresh scratch folder under the system temp dir.

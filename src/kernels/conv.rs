@@ -12,10 +12,15 @@
 use std::ops::Range;
 
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::machine::Machine;
+use super::tune::{self, Pass, Plan};
+use super::winograd;
 
 /// The shape of one convolution: input `[batch, channels, height, width]`, weight
 /// `[out_channels, channels, kernel[0], kernel[1]]`, symmetric zero padding.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct Geometry {
     pub batch: usize,
     pub channels: usize,
@@ -36,16 +41,16 @@ impl Geometry {
         (self.width + 2 * self.padding[1] - self.kernel[1]) / self.stride[1] + 1
     }
 
-    fn positions(&self) -> usize {
+    pub(super) fn positions(&self) -> usize {
         self.out_height() * self.out_width()
     }
 
     /// Rows of the im2col matrix: one per (input channel, kernel row, kernel column).
-    fn patch_len(&self) -> usize {
+    pub(super) fn patch_len(&self) -> usize {
         self.channels * self.kernel[0] * self.kernel[1]
     }
 
-    fn input_len(&self) -> usize {
+    pub(super) fn input_len(&self) -> usize {
         self.channels * self.height * self.width
     }
 
@@ -59,20 +64,49 @@ impl Geometry {
     }
 }
 
-/// im2col rows per matrix product. A chunk's im2col matrix is built and multiplied a block
-/// of input channels at a time, the products accumulating, so the block is still in L2 when
-/// the matrix library packs it: written whole (up to 4608 rows) it went out to L3 and back.
-/// Measured with `cargo bench --bench conv`: the forward +4–11% on the 3×3 layers, the
-/// gradients +0–9% (each of their blocks repacks the output gradient, so they are larger);
-/// inference +5% over six alternating `rcfusion bench` pairs.
+/// im2col rows per block. A chunk's im2col matrix is built and multiplied a block of input
+/// channels at a time, the products accumulating, so the block is still in L2 when the matrix
+/// library packs it: written whole (up to 4608 rows) it went out to L3 and back. Measured with
+/// `cargo bench --bench conv` on a 1 MiB-L2 core: the forward +4–11% on the 3×3 layers, the
+/// gradients +0–9% (each of their blocks repacks the output gradient, so they are larger).
 const FORWARD_BLOCK_ROWS: usize = 256;
 const BACKWARD_BLOCK_ROWS: usize = 512;
 
-/// How a convolution's work is cut: output columns per chunk, im2col rows per block.
-#[derive(Debug, Clone, Copy)]
-struct Cuts {
-    columns: usize,
-    block_rows: usize,
+/// How an im2col convolution's work is cut: about `columns` output columns per chunk,
+/// `block_rows` im2col rows per block, and (forward only) the output channels in `out_blocks`
+/// groups, each its own task, so that a batch of one image still gives every thread a share
+/// of a deep layer's few columns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Im2col {
+    pub columns: usize,
+    pub block_rows: usize,
+    pub out_blocks: usize,
+}
+
+impl Im2col {
+    /// The cut used where nothing was tuned: chunks whose im2col matrix is about four times
+    /// this core's L2 (4 MB on the 1 MiB-L2 core the block sizes were measured on), at least
+    /// 512 columns so the weight's packing is spread over many of them.
+    pub fn default_for(pass: Pass, g: &Geometry, machine: &Machine) -> Self {
+        let floats = machine.l2_bytes.max(1 << 18);
+        Self {
+            columns: (floats / g.patch_len().max(1)).clamp(512, 8192),
+            block_rows: match pass {
+                Pass::Forward => FORWARD_BLOCK_ROWS,
+                Pass::InputGrad | Pass::WeightGrad => BACKWARD_BLOCK_ROWS,
+            },
+            out_blocks: 1,
+        }
+    }
+
+    /// Whether the cut can run `pass` on `g`.
+    pub fn fits(&self, pass: Pass, g: &Geometry) -> bool {
+        let out_blocks_ok = match pass {
+            Pass::Forward => (1..=g.out_channels.max(1)).contains(&self.out_blocks),
+            Pass::InputGrad | Pass::WeightGrad => self.out_blocks == 1,
+        };
+        self.columns >= 1 && self.block_rows >= 1 && out_blocks_ok
+    }
 }
 
 /// A block of input `channels` and the im2col rows (and weight columns) `first..first + rows`
@@ -104,68 +138,70 @@ fn channel_blocks(g: &Geometry, rows: usize) -> impl Iterator<Item = Block> + '_
 /// Output columns handled by one matrix product: `images` whole images from `image`, or the
 /// output rows `rows` of the single image `image`.
 #[derive(Debug, Clone, PartialEq, Eq)]
-struct Chunk {
-    image: usize,
-    images: usize,
-    rows: Range<usize>,
+pub(super) struct Chunk {
+    pub(super) image: usize,
+    pub(super) images: usize,
+    pub(super) rows: Range<usize>,
 }
 
 impl Chunk {
-    fn columns(&self, out_width: usize) -> usize {
+    pub(super) fn columns(&self, out_width: usize) -> usize {
         self.images * self.rows.len() * out_width
     }
 }
 
 /// How the output columns are cut: units of whole images (what the input gradient may write
 /// without overlapping another unit), each a list of chunks.
-type Plan = Vec<Unit>;
+pub(super) type Chunking = Vec<Unit>;
 
 #[derive(Debug, Clone)]
-struct Unit {
-    images: Range<usize>,
-    chunks: Vec<Chunk>,
-}
-
-/// Columns a chunk aims at: about 4 MB of im2col matrix, at least 512 columns so the weight's
-/// packing is spread over many of them.
-fn target_columns(g: &Geometry) -> usize {
-    ((1 << 20) / g.patch_len().max(1)).clamp(512, 8192)
+pub(super) struct Unit {
+    pub(super) images: Range<usize>,
+    pub(super) chunks: Vec<Chunk>,
 }
 
 /// `0..n` in `parts` consecutive ranges whose lengths differ by at most one.
-fn even_split(n: usize, parts: usize) -> impl Iterator<Item = Range<usize>> {
+pub(super) fn even_split(n: usize, parts: usize) -> impl Iterator<Item = Range<usize>> {
     (0..parts).map(move |i| i * n / parts..(i + 1) * n / parts)
 }
 
-fn plan(g: &Geometry, target: usize, threads: usize) -> Plan {
-    let (out_h, out_w) = (g.out_height(), g.out_width());
-    let positions = out_h * out_w;
-    if positions <= target && g.batch >= threads.max(2) {
+/// `batch` images of `rows` rows of `row_len` columns each, cut into chunks of about `target`
+/// columns for `threads` threads: several whole images per chunk where an image is smaller
+/// than the target, else bands of rows of one image.
+pub(super) fn chunking(
+    batch: usize,
+    rows: usize,
+    row_len: usize,
+    target: usize,
+    threads: usize,
+) -> Chunking {
+    let positions = rows * row_len;
+    if positions <= target && batch >= threads.max(2) {
         // Several whole images per chunk, in a multiple of the thread count of chunks of
         // near-equal size (equal counts of equal chunks keep both threads busy to the end).
-        let wanted = (g.batch * positions).div_ceil(target).max(threads);
-        let per = g.batch.div_ceil(wanted.min(g.batch));
-        let chunks = (g.batch.div_ceil(per).div_ceil(threads) * threads).min(g.batch);
-        return even_split(g.batch, chunks)
+        let wanted = (batch * positions).div_ceil(target).max(threads);
+        let per = batch.div_ceil(wanted.min(batch));
+        let chunks = (batch.div_ceil(per).div_ceil(threads) * threads).min(batch);
+        return even_split(batch, chunks)
             .map(|images| Unit {
                 chunks: vec![Chunk {
                     image: images.start,
                     images: images.len(),
-                    rows: 0..out_h,
+                    rows: 0..rows,
                 }],
                 images,
             })
             .collect();
     }
     // Near-equal bands of rows of one image; small batches cut finer so every thread has work.
-    let mut bands = out_h.div_ceil((target / out_w).clamp(1, out_h));
-    if g.batch < threads {
-        bands = bands.max(threads.div_ceil(g.batch)).min(out_h);
+    let mut bands = rows.div_ceil((target / row_len.max(1)).clamp(1, rows.max(1)));
+    if batch < threads {
+        bands = bands.max(threads.div_ceil(batch)).min(rows);
     }
-    (0..g.batch)
+    (0..batch)
         .map(|image| Unit {
             images: image..image + 1,
-            chunks: even_split(out_h, bands)
+            chunks: even_split(rows, bands)
                 .map(|rows| Chunk {
                     image,
                     images: 1,
@@ -174,6 +210,11 @@ fn plan(g: &Geometry, target: usize, threads: usize) -> Plan {
                 .collect(),
         })
         .collect()
+}
+
+/// [`chunking`] of a convolution's output positions.
+fn plan(g: &Geometry, target: usize, threads: usize) -> Chunking {
+    chunking(g.batch, g.out_height(), g.out_width(), target, threads)
 }
 
 /// The output columns `[lo, hi)` of a row whose input column is `ow * stride + offset - pad`
@@ -353,7 +394,7 @@ fn col2im_add(
 
 /// A matrix in a slice: element `(r, c)` at `r * row_stride + c * col_stride`.
 #[derive(Clone, Copy)]
-struct View<'a> {
+pub(super) struct View<'a> {
     data: &'a [f32],
     row_stride: usize,
     col_stride: usize,
@@ -361,7 +402,7 @@ struct View<'a> {
 
 impl<'a> View<'a> {
     /// A matrix whose rows are `row_stride` apart and whose columns are contiguous.
-    fn rows(data: &'a [f32], row_stride: usize) -> Self {
+    pub(super) fn rows(data: &'a [f32], row_stride: usize) -> Self {
         Self {
             data,
             row_stride,
@@ -390,7 +431,7 @@ impl<'a> View<'a> {
 
 /// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]` on one thread, into a buffer of its own; `dst`'s rows
 /// are `dst_rs` apart.
-fn matmul(
+pub(super) fn matmul(
     (m, n, k): (usize, usize, usize),
     dst: &mut [f32],
     dst_rs: usize,
@@ -409,7 +450,7 @@ fn matmul(
 /// # Safety
 /// `dst` must be valid for reads and writes at `i * dst_rs + j` for every `i < m` and
 /// `j < n`, and no other thread may access those elements during the call.
-unsafe fn matmul_raw(
+pub(super) unsafe fn matmul_raw(
     (m, n, k): (usize, usize, usize),
     dst: *mut f32,
     dst_rs: usize,
@@ -450,7 +491,7 @@ unsafe fn matmul_raw(
 /// output position belongs to exactly one chunk of the plan
 /// (`plans_cover_every_output_once_in_even_parts`).
 #[derive(Clone, Copy)]
-struct Shared {
+pub(super) struct Shared {
     ptr: *mut f32,
     len: usize,
 }
@@ -463,7 +504,7 @@ unsafe impl Send for Shared {}
 unsafe impl Sync for Shared {}
 
 impl Shared {
-    fn new(buffer: &mut [f32]) -> Self {
+    pub(super) fn new(buffer: &mut [f32]) -> Self {
         Self {
             ptr: buffer.as_mut_ptr(),
             len: buffer.len(),
@@ -472,7 +513,13 @@ impl Shared {
 
     /// The address of element `offset` for `rows` rows of `columns` elements, `stride` apart,
     /// checked to lie inside the buffer.
-    fn strided(self, offset: usize, rows: usize, columns: usize, stride: usize) -> *mut f32 {
+    pub(super) fn strided(
+        self,
+        offset: usize,
+        rows: usize,
+        columns: usize,
+        stride: usize,
+    ) -> *mut f32 {
         let end = offset + (rows.max(1) - 1) * stride + columns;
         assert!(
             end <= self.len,
@@ -487,7 +534,7 @@ impl Shared {
     ///
     /// # Safety
     /// No other thread may access those elements while the slice lives.
-    unsafe fn slice_mut<'a>(self, offset: usize, len: usize) -> &'a mut [f32] {
+    pub(super) unsafe fn slice_mut<'a>(self, offset: usize, len: usize) -> &'a mut [f32] {
         let start = self.strided(offset, 1, len, 0);
         // SAFETY: inside the buffer (checked by `strided`), and unshared by the caller's
         // contract.
@@ -520,19 +567,19 @@ fn chunk_columns<'a>(
     View::rows(scratch, columns)
 }
 
-fn all_chunks(plan: &Plan) -> Vec<&Chunk> {
+pub(super) fn all_chunks(plan: &Chunking) -> Vec<&Chunk> {
     plan.iter().flat_map(|u| &u.chunks).collect()
 }
 
-fn check_weight(g: &Geometry, w: &[f32]) {
+pub(super) fn check_weight(g: &Geometry, w: &[f32]) {
     assert_eq!(w.len(), g.out_channels * g.patch_len(), "conv weight size");
 }
 
-fn check_input(g: &Geometry, x: &[f32]) {
+pub(super) fn check_input(g: &Geometry, x: &[f32]) {
     assert_eq!(x.len(), g.batch * g.input_len(), "conv input size");
 }
 
-fn check_output(g: &Geometry, y: &[f32]) {
+pub(super) fn check_output(g: &Geometry, y: &[f32]) {
     assert_eq!(
         y.len(),
         g.batch * g.out_channels * g.positions(),
@@ -553,7 +600,7 @@ pub struct Epilogue<'a> {
 
 impl Epilogue<'_> {
     /// Maps `row`, the output channel `o` of `y` from element `start` on.
-    fn apply(&self, o: usize, row: &mut [f32], start: usize) {
+    pub(super) fn apply(&self, o: usize, row: &mut [f32], start: usize) {
         let (s, t) = (self.scale[o], self.shift[o]);
         match (self.residual, self.relu) {
             (None, false) => row.iter_mut().for_each(|v| *v = *v * s + t),
@@ -569,25 +616,28 @@ impl Epilogue<'_> {
     }
 }
 
-/// `y = conv(x, w)`, then `epilogue`: `[batch, out_channels, out_h, out_w]`.
+/// `y = conv(x, w)`, then `epilogue`: `[batch, out_channels, out_h, out_w]`, by the plan the
+/// tuner holds for this shape on this machine ([`tune::choose`]).
 pub fn forward(x: &[f32], w: &[f32], g: &Geometry, epilogue: Option<Epilogue>) -> Vec<f32> {
-    let cuts = Cuts {
-        columns: target_columns(g),
-        block_rows: FORWARD_BLOCK_ROWS,
-    };
-    forward_with(x, w, g, epilogue, cuts)
+    tune::choose(Pass::Forward, g, |plan| forward_by(plan, x, w, g, epilogue))
 }
 
-fn forward_with(
+/// [`forward`] by a given plan (one that [`Plan::fits`] the pass and shape).
+pub fn forward_by(
+    plan: Plan,
     x: &[f32],
     w: &[f32],
     g: &Geometry,
     epilogue: Option<Epilogue>,
-    cuts: Cuts,
 ) -> Vec<f32> {
-    check_input(g, x);
-    check_weight(g, w);
-    if let Some(e) = &epilogue {
+    match plan {
+        Plan::Im2col(cuts) => forward_with(x, w, g, epilogue, cuts),
+        Plan::Winograd(tiling) => winograd::forward(x, w, g, epilogue, tiling),
+    }
+}
+
+pub(super) fn check_epilogue(g: &Geometry, epilogue: &Option<Epilogue>) {
+    if let Some(e) = epilogue {
         assert!(e.scale.len() == g.out_channels && e.shift.len() == g.out_channels);
         let outputs = g.batch * g.out_channels * g.positions();
         assert!(
@@ -595,20 +645,42 @@ fn forward_with(
             "conv residual size"
         );
     }
+}
+
+fn forward_with(
+    x: &[f32],
+    w: &[f32],
+    g: &Geometry,
+    epilogue: Option<Epilogue>,
+    cuts: Im2col,
+) -> Vec<f32> {
+    check_input(g, x);
+    check_weight(g, w);
+    check_epilogue(g, &epilogue);
     let positions = g.positions();
     let k = g.patch_len();
     let source = Source::new(x, g);
     let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
     let out = Shared::new(&mut y);
     let plan = plan(g, cuts.columns, rayon::current_num_threads());
-    all_chunks(&plan).into_par_iter().for_each_init(
+    let groups: Vec<Range<usize>> = even_split(
+        g.out_channels,
+        cuts.out_blocks.clamp(1, g.out_channels.max(1)),
+    )
+    .collect();
+    let tasks: Vec<(&Chunk, &Range<usize>)> = all_chunks(&plan)
+        .into_iter()
+        .flat_map(|chunk| groups.iter().map(move |group| (chunk, group)))
+        .collect();
+    tasks.into_par_iter().for_each_init(
         || (Vec::new(), Vec::new()),
-        |(col, scratch): &mut (Vec<f32>, Vec<f32>), chunk| {
+        |(col, scratch): &mut (Vec<f32>, Vec<f32>), (chunk, group)| {
             let columns = chunk.columns(g.out_width());
             let multi = chunk.images > 1;
             let start = chunk.image * g.out_channels * positions + chunk.rows.start * g.out_width();
+            let group_start = start + group.start * positions;
             if multi {
-                scratch.resize(g.out_channels * columns, 0.0);
+                scratch.resize(group.len() * columns, 0.0);
             }
             for Block {
                 channels,
@@ -618,37 +690,39 @@ fn forward_with(
             {
                 col.resize(rows * columns, 0.0);
                 im2col(&source, g, chunk, channels, col);
-                let dims = (g.out_channels, columns, rows);
-                let (lhs, rhs) = (View::rows(&w[first..], k), View::rows(col, columns));
+                let dims = (group.len(), columns, rows);
+                let lhs = View::rows(&w[group.start * k + first..], k);
+                let rhs = View::rows(col, columns);
                 if multi {
                     matmul(dims, scratch, columns, first > 0, lhs, rhs);
                 } else {
-                    let dst = out.strided(start, g.out_channels, columns, positions);
-                    // SAFETY: `dst` is checked to hold the chunk's columns of `y` for every
-                    // output channel, and those belong to this chunk alone (the plan covers
-                    // each output once), so no other thread touches them.
+                    let dst = out.strided(group_start, group.len(), columns, positions);
+                    // SAFETY: `dst` is checked to hold the chunk's columns of `y` for the
+                    // group's output channels, and those belong to this task alone (the plan
+                    // covers each output once, the groups split the channels), so no other
+                    // thread touches them.
                     unsafe { matmul_raw(dims, dst, positions, first > 0, lhs, rhs) };
                 }
             }
             if !multi {
                 if let Some(e) = &epilogue {
-                    for o in 0..g.out_channels {
+                    for o in group.clone() {
                         let at = start + o * positions;
-                        // SAFETY: the chunk's own columns of `y`, as for the product above.
+                        // SAFETY: the task's own columns of `y`, as for the product above.
                         let row = unsafe { out.slice_mut(at, columns) };
                         e.apply(o, row, at);
                     }
                 }
             } else {
                 for (i, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
-                    for o in 0..g.out_channels {
-                        let src = &mut scratch[o * columns + i * positions..][..positions];
+                    for (r, o) in group.clone().enumerate() {
+                        let src = &mut scratch[r * columns + i * positions..][..positions];
                         let start = (image * g.out_channels + o) * positions;
                         if let Some(e) = &epilogue {
                             e.apply(o, src, start);
                         }
-                        // SAFETY: image `image`'s plane `o` of `y` belongs to this chunk alone
-                        // (the plan covers each output once).
+                        // SAFETY: image `image`'s plane `o` of `y` belongs to this task alone
+                        // (the plan covers each output once, the groups split the channels).
                         unsafe { out.slice_mut(start, positions) }.copy_from_slice(src);
                     }
                 }
@@ -660,17 +734,18 @@ fn forward_with(
 
 /// The gradient of the loss with respect to `x`, from `dy` (the output's gradient).
 pub fn input_grad(dy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
-    input_grad_with(dy, w, g, backward_cuts(g))
+    tune::choose(Pass::InputGrad, g, |plan| input_grad_by(plan, dy, w, g))
 }
 
-fn backward_cuts(g: &Geometry) -> Cuts {
-    Cuts {
-        columns: target_columns(g),
-        block_rows: BACKWARD_BLOCK_ROWS,
+/// [`input_grad`] by a given plan (one that [`Plan::fits`] the pass and shape).
+pub fn input_grad_by(plan: Plan, dy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    match plan {
+        Plan::Im2col(cuts) => input_grad_with(dy, w, g, cuts),
+        Plan::Winograd(tiling) => winograd::input_grad(dy, w, g, tiling),
     }
 }
 
-fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> {
+fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, cuts: Im2col) -> Vec<f32> {
     check_output(g, dy);
     check_weight(g, w);
     let k = g.patch_len();
@@ -714,10 +789,20 @@ fn input_grad_with(dy: &[f32], w: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> 
 
 /// The gradient of the loss with respect to `w`: `[out_channels, channels, kh, kw]`.
 pub fn weight_grad(x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
-    weight_grad_with(x, dy, g, backward_cuts(g))
+    tune::choose(Pass::WeightGrad, g, |plan| weight_grad_by(plan, x, dy, g))
 }
 
-fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32> {
+/// [`weight_grad`] by a given plan. Winograd computes no weight gradient ([`Plan::fits`]
+/// says so, and the tuner offers none), so a Winograd plan runs im2col's default cut.
+pub fn weight_grad_by(plan: Plan, x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
+    let cuts = match plan {
+        Plan::Im2col(cuts) => cuts,
+        Plan::Winograd(_) => Im2col::default_for(Pass::WeightGrad, g, Machine::current()),
+    };
+    weight_grad_with(x, dy, g, cuts)
+}
+
+fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, cuts: Im2col) -> Vec<f32> {
     check_input(g, x);
     check_output(g, dy);
     let k = g.patch_len();
@@ -764,11 +849,16 @@ fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, cuts: Cuts) -> Vec<f32>
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
     /// The definitions, one term at a time: `y`, and the gradients of `⟨y, dy⟩`.
-    fn reference(x: &[f32], w: &[f32], dy: &[f32], g: &Geometry) -> [Vec<f32>; 3] {
+    pub(in crate::kernels) fn reference(
+        x: &[f32],
+        w: &[f32],
+        dy: &[f32],
+        g: &Geometry,
+    ) -> [Vec<f32>; 3] {
         let (oh, ow) = (g.out_height(), g.out_width());
         let mut y = vec![0.0f64; dy.len()];
         let mut dx = vec![0.0f64; x.len()];
@@ -802,7 +892,7 @@ mod tests {
         [y, dx, dw].map(|v| v.into_iter().map(|e| e as f32).collect())
     }
 
-    fn values(n: usize, seed: u32) -> Vec<f32> {
+    pub(in crate::kernels) fn values(n: usize, seed: u32) -> Vec<f32> {
         (0..n)
             .map(|i| {
                 let v = (i as u32)
@@ -813,7 +903,7 @@ mod tests {
             .collect()
     }
 
-    fn close(a: &[f32], b: &[f32], what: &str) {
+    pub(in crate::kernels) fn close(a: &[f32], b: &[f32], what: &str) {
         assert_eq!(a.len(), b.len(), "{what}: length");
         let scale = b.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1.0);
         for (i, (x, y)) in a.iter().zip(b).enumerate() {
@@ -850,6 +940,53 @@ mod tests {
     /// im2col matrix at once.
     const BLOCK_ROWS: [usize; 3] = [1, 20, usize::MAX];
 
+    /// Batch-norm parameters and a residual for a geometry, to hold the epilogues against.
+    pub(in crate::kernels) struct Maps {
+        scale: Vec<f32>,
+        shift: Vec<f32>,
+        residual: Vec<f32>,
+    }
+
+    impl Maps {
+        pub(in crate::kernels) fn new(g: &Geometry) -> Self {
+            Self {
+                scale: values(g.out_channels, 4),
+                shift: values(g.out_channels, 5),
+                residual: values(g.batch * g.out_channels * g.positions(), 6),
+            }
+        }
+
+        /// No epilogue, a batch norm, one with a ReLU, and one with a residual and a ReLU,
+        /// each with `y` mapped through it by the definition.
+        pub(in crate::kernels) fn cases(
+            &self,
+            g: &Geometry,
+            y: &[f32],
+        ) -> Vec<(Option<Epilogue<'_>>, Vec<f32>)> {
+            let mut cases = vec![(None, y.to_vec())];
+            for (relu, with_residual) in [(false, false), (true, false), (true, true)] {
+                let e = Epilogue {
+                    scale: &self.scale,
+                    shift: &self.shift,
+                    residual: with_residual.then_some(&self.residual[..]),
+                    relu,
+                };
+                let mapped = y
+                    .iter()
+                    .enumerate()
+                    .map(|(i, v)| {
+                        let o = i / g.positions() % g.out_channels;
+                        let r = if with_residual { self.residual[i] } else { 0.0 };
+                        let v = v * self.scale[o] + self.shift[o] + r;
+                        if relu { v.max(0.0) } else { v }
+                    })
+                    .collect();
+                cases.push((Some(e), mapped));
+            }
+            cases
+        }
+    }
+
     #[test]
     fn forward_and_gradients_match_the_definitions() {
         for g in geometries() {
@@ -857,41 +994,24 @@ mod tests {
             let w = values(g.out_channels * g.patch_len(), 2);
             let dy = values(g.batch * g.out_channels * g.positions(), 3);
             let [y, dx, dw] = reference(&x, &w, &dy, &g);
+            let maps = Maps::new(&g);
             let cuts = TARGETS.into_iter().flat_map(|columns| {
-                BLOCK_ROWS.map(|block_rows| Cuts {
+                BLOCK_ROWS.map(|block_rows| Im2col {
                     columns,
                     block_rows,
+                    out_blocks: 1,
                 })
             });
             for cuts in cuts {
-                let what = format!("{g:?}, {cuts:?}");
-                close(
-                    &forward_with(&x, &w, &g, None, cuts),
-                    &y,
-                    &format!("y {what}"),
-                );
-                let (scale, shift) = (values(g.out_channels, 4), values(g.out_channels, 5));
-                let residual = values(y.len(), 6);
-                for (relu, with_residual) in [(false, false), (true, false), (true, true)] {
-                    let e = Epilogue {
-                        scale: &scale,
-                        shift: &shift,
-                        residual: with_residual.then_some(&residual[..]),
-                        relu,
-                    };
-                    let mapped: Vec<f32> = y
-                        .iter()
-                        .enumerate()
-                        .map(|(i, v)| {
-                            let o = i / g.positions() % g.out_channels;
-                            let r = if with_residual { residual[i] } else { 0.0 };
-                            let v = v * scale[o] + shift[o] + r;
-                            if relu { v.max(0.0) } else { v }
-                        })
-                        .collect();
-                    let got = forward_with(&x, &w, &g, Some(e), cuts);
-                    close(&got, &mapped, &format!("y with {e:?}, {what}"));
+                // Output channels in one group, in three, and one group a channel.
+                for out_blocks in [1, 3, g.out_channels] {
+                    let cuts = Im2col { out_blocks, ..cuts };
+                    for (e, expected) in maps.cases(&g, &y) {
+                        let got = forward_with(&x, &w, &g, e, cuts);
+                        close(&got, &expected, &format!("y with {e:?}, {g:?}, {cuts:?}"));
+                    }
                 }
+                let what = format!("{g:?}, {cuts:?}");
                 close(
                     &input_grad_with(&dy, &w, &g, cuts),
                     &dx,

@@ -9,12 +9,18 @@ use std::process::{Command, Output};
 use rcfusion::model::ModelConfig;
 use serde::Deserialize;
 
+/// The binary, on the default convolution plans: tuning would time plans against each other
+/// and let the winners' rounding differ from one process to the next (tests/tune.rs tests it
+/// with a cache of its own).
+pub fn command() -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_rcfusion"));
+    command.env("RCFUSION_TUNE", "off");
+    command
+}
+
 /// The binary with `args`, run to its end.
 pub fn rcfusion(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rcfusion"))
-        .args(args)
-        .output()
-        .expect("binary runs")
+    command().args(args).output().expect("binary runs")
 }
 
 /// The stdout of a run that must have succeeded (both streams shown where it did not).

@@ -121,7 +121,9 @@ enum Command {
 
 fn main() -> ExitCode {
     rcfusion::backend::keep_freed_memory();
-    let result = match Cli::parse().command {
+    let command = Cli::parse().command;
+    rcfusion::kernels::tune::configure_from_env();
+    let result = match command {
         Command::Predict(args) => commands::predict::exec(args),
         Command::Import(args) => commands::import::exec(args),
         Command::Serve(args) => commands::serve::exec(args),

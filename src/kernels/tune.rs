@@ -1,0 +1,775 @@
+//! Which plan runs each convolution: timed on this machine the first time a shape is seen, and
+//! kept in a per-user cache file keyed by CPU, thread count, pass and shape (as burn's
+//! autotune and oneDNN's dispatch keep theirs), so that later runs start with the winners.
+//!
+//! Set by the environment, read once by [`configure_from_env`]:
+//! - `RCFUSION_TUNE`: `on` (time what the cache lacks, within a budget), `off` (the default
+//!   plans, bit for bit the same from run to run) or `winograd` (Winograd wherever it applies).
+//!   A program that never calls [`configure_from_env`] runs `off`.
+//! - `RCFUSION_TUNE_BUDGET_S`: seconds a process may spend timing (default 5); what is left
+//!   runs on the defaults and is tuned by a later run or by `rcfusion bench --mode tune`.
+//! - `RCFUSION_CACHE_DIR`: the cache folder (else `$XDG_CACHE_HOME/rcfusion`, else
+//!   `~/.cache/rcfusion`); the file is `conv-plans.json`.
+//!
+//! A missing, stale or corrupt cache, or one tuned on another CPU, falls back to the defaults
+//! with a warning and is rewritten by the next tuning; it is never an error.
+
+use std::cell::Cell;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use super::conv::{Geometry, Im2col};
+use super::machine::Machine;
+use super::winograd::{self, Tiling};
+
+/// Which of a convolution's three products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pass {
+    Forward,
+    InputGrad,
+    WeightGrad,
+}
+
+/// How one convolution runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(tag = "algorithm", rename_all = "kebab-case")]
+pub enum Plan {
+    Im2col(Im2col),
+    Winograd(Tiling),
+}
+
+impl Plan {
+    /// The plan used where nothing was tuned.
+    pub fn default_for(pass: Pass, g: &Geometry, machine: &Machine) -> Plan {
+        Plan::Im2col(Im2col::default_for(pass, g, machine))
+    }
+
+    /// Whether the plan can run `pass` on `g` (a cache entry may have been edited by hand).
+    pub fn fits(&self, pass: Pass, g: &Geometry) -> bool {
+        match self {
+            Plan::Im2col(cuts) => cuts.fits(pass, g),
+            Plan::Winograd(tiling) => pass != Pass::WeightGrad && tiling.fits(g),
+        }
+    }
+}
+
+impl std::fmt::Display for Plan {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Plan::Im2col(c) => {
+                write!(f, "im2col {} cols × {} rows", c.columns, c.block_rows)?;
+                if c.out_blocks > 1 {
+                    write!(f, " × {} output groups", c.out_blocks)?;
+                }
+                Ok(())
+            }
+            Plan::Winograd(t) => write!(f, "winograd {} tiles × {} channels", t.tiles, t.channels),
+        }
+    }
+}
+
+/// `channels×height×width → out_channels, k×k/stride pad p, batch n`.
+pub fn describe(g: &Geometry) -> String {
+    format!(
+        "{}×{}×{} → {}, {}×{}/{} pad {}, batch {}",
+        g.channels,
+        g.height,
+        g.width,
+        g.out_channels,
+        g.kernel[0],
+        g.kernel[1],
+        g.stride[0],
+        g.padding[0],
+        g.batch
+    )
+}
+
+/// The candidates timed for `pass` on `g`, the default first: im2col's default with its
+/// chunk and block halved and doubled, the output channels split over the threads where the
+/// batch is too small to split the columns, and Winograd where it applies.
+pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -> Vec<Plan> {
+    let d = Im2col::default_for(pass, g, machine);
+    let mut im2col = vec![
+        d,
+        Im2col {
+            columns: d.columns * 2,
+            ..d
+        },
+        Im2col {
+            columns: (d.columns / 2).max(64),
+            ..d
+        },
+        Im2col {
+            block_rows: d.block_rows * 2,
+            ..d
+        },
+        Im2col {
+            block_rows: (d.block_rows / 2).max(32),
+            ..d
+        },
+    ];
+    if pass == Pass::Forward && g.batch < 2 * threads && threads > 1 {
+        for groups in [threads, 2 * threads] {
+            im2col.push(Im2col {
+                out_blocks: groups.min(g.out_channels),
+                ..d
+            });
+        }
+    }
+    let mut plans: Vec<Plan> = im2col.into_iter().map(Plan::Im2col).collect();
+    if pass != Pass::WeightGrad && winograd::eligible(g) {
+        // A chunk's transformed input and products (16 × (channels + out_channels) × tiles
+        // floats) about the size of L2, and twice and four times that (wider products).
+        for channels in [g.channels.min(64), g.channels.min(128)] {
+            let tiles = (machine.l2_bytes / (64 * (channels + g.out_channels))).max(16);
+            let sizes: &[usize] = if channels == g.channels.min(64) {
+                &[1, 2, 4]
+            } else {
+                &[2]
+            };
+            for &times in sizes {
+                plans.push(Plan::Winograd(Tiling {
+                    tiles: tiles * times,
+                    channels,
+                }));
+            }
+        }
+    }
+    let mut unique = Vec::with_capacity(plans.len());
+    for p in plans {
+        if p.fits(pass, g) && !unique.contains(&p) {
+            unique.push(p);
+        }
+    }
+    unique
+}
+
+/// What a process does with a shape it has no plan for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Policy {
+    /// The default plans.
+    Off,
+    /// The cached plan, else time the candidates within the budget.
+    On,
+    /// Time every shape once in this process, whatever the cache holds, with no budget.
+    Retune,
+    /// Winograd wherever it applies, else the default.
+    Winograd,
+}
+
+impl Policy {
+    fn from_env(value: Option<&str>) -> Result<Policy, String> {
+        match value.map(str::trim) {
+            None | Some("" | "on" | "1") => Ok(Policy::On),
+            Some("off" | "0") => Ok(Policy::Off),
+            Some("winograd") => Ok(Policy::Winograd),
+            Some(other) => Err(format!(
+                "RCFUSION_TUNE={other:?} is not one of on, off, winograd; tuning is on"
+            )),
+        }
+    }
+}
+
+/// One tuned plan as the cache file holds it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Entry {
+    pub cpu: String,
+    pub threads: usize,
+    pub pass: Pass,
+    pub shape: Geometry,
+    pub plan: Plan,
+    /// Its time, and the default plan's, in microseconds.
+    pub micros: u64,
+    pub default_micros: u64,
+}
+
+impl Entry {
+    fn key(&self) -> Key {
+        (self.pass, self.shape)
+    }
+
+    /// How many times faster than the default.
+    pub fn speedup(&self) -> f64 {
+        self.default_micros as f64 / self.micros.max(1) as f64
+    }
+}
+
+/// What the cache file holds.
+#[derive(Debug, Serialize, Deserialize)]
+struct CacheFile {
+    format: u32,
+    entries: Vec<Entry>,
+}
+
+/// Bumped whenever a plan's meaning changes, so an older file is not read as this one.
+const FORMAT: u32 = 1;
+const FILE_NAME: &str = "conv-plans.json";
+
+type Key = (Pass, Geometry);
+
+/// The plans a cache file holds for `cpu` with `threads` threads, and what to warn of.
+pub fn load(path: &Path, cpu: &str, threads: usize) -> (HashMap<Key, Plan>, Vec<String>) {
+    let mut warnings = Vec::new();
+    let file = match read_file(path) {
+        Ok(Some(file)) => file,
+        Ok(None) => return (HashMap::new(), warnings),
+        Err(why) => {
+            warnings.push(format!(
+                "the plan cache {} {why}; using the default plans until they are tuned again",
+                path.display()
+            ));
+            return (HashMap::new(), warnings);
+        }
+    };
+    let mut plans = HashMap::new();
+    let (mut others, mut misfits) = (Vec::new(), 0);
+    for e in file.entries {
+        if e.cpu != cpu || e.threads != threads {
+            let machine = format!("{} with {} threads", e.cpu, e.threads);
+            if !others.contains(&machine) {
+                others.push(machine);
+            }
+        } else if e.plan.fits(e.pass, &e.shape) {
+            plans.insert(e.key(), e.plan);
+        } else {
+            misfits += 1;
+        }
+    }
+    if plans.is_empty() && !others.is_empty() {
+        warnings.push(format!(
+            "the plan cache {} was tuned on {}, not on {cpu} with {threads} threads; \
+             using the default plans until they are tuned here",
+            path.display(),
+            others.join(", ")
+        ));
+    }
+    if misfits > 0 {
+        warnings.push(format!(
+            "the plan cache {} holds {misfits} plan(s) that do not fit their shape; \
+             those shapes use the default plans",
+            path.display()
+        ));
+    }
+    (plans, warnings)
+}
+
+/// The file's contents, `None` where there is none, or why it cannot be used.
+fn read_file(path: &Path) -> Result<Option<CacheFile>, String> {
+    let text = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(format!("cannot be read ({e})")),
+    };
+    let file: CacheFile =
+        serde_json::from_slice(&text).map_err(|e| format!("is not a plan cache ({e})"))?;
+    if file.format != FORMAT {
+        return Err(format!(
+            "is in format {} of another rcfusion version (this one reads {FORMAT})",
+            file.format
+        ));
+    }
+    Ok(Some(file))
+}
+
+/// Writes `entry` into the cache file, keeping every other entry it holds (other machines'
+/// among them) and dropping an unreadable file's contents.
+pub fn store(path: &Path, entry: &Entry) -> anyhow::Result<()> {
+    let mut entries = match read_file(path) {
+        Ok(Some(file)) => file.entries,
+        _ => Vec::new(),
+    };
+    entries
+        .retain(|e| !(e.cpu == entry.cpu && e.threads == entry.threads && e.key() == entry.key()));
+    entries.push(entry.clone());
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let file = CacheFile {
+        format: FORMAT,
+        entries,
+    };
+    crate::atomic::write(path, &serde_json::to_vec_pretty(&file)?)
+}
+
+/// The cache file this user's runs share, where there is a folder for it.
+pub fn cache_path() -> Option<PathBuf> {
+    let var = |name: &str| {
+        std::env::var_os(name)
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    };
+    let dir = var("RCFUSION_CACHE_DIR")
+        .or_else(|| var("XDG_CACHE_HOME").map(|d| d.join("rcfusion")))
+        .or_else(|| var("HOME").map(|d| d.join(".cache/rcfusion")))?;
+    Some(dir.join(FILE_NAME))
+}
+
+/// The process's tuning state.
+struct Tuner {
+    policy: Policy,
+    budget: Duration,
+    spent: Duration,
+    path: Option<PathBuf>,
+    plans: HashMap<Key, Plan>,
+    /// What this process timed, in order.
+    tuned: Vec<Entry>,
+    announced: bool,
+    budget_told: bool,
+    store_failed: bool,
+}
+
+static TUNER: OnceLock<Mutex<Tuner>> = OnceLock::new();
+/// Winograd runs of the forward and of the input gradient.
+static WINOGRAD_RUNS: [AtomicUsize; 2] = [AtomicUsize::new(0), AtomicUsize::new(0)];
+
+thread_local! {
+    /// A policy for the convolutions called from this thread, over the process's.
+    static OVERRIDE: Cell<Option<Policy>> = const { Cell::new(None) };
+}
+
+fn tuner() -> &'static Mutex<Tuner> {
+    TUNER.get_or_init(|| Mutex::new(Tuner::new(Policy::Off, Duration::from_secs(5), None)))
+}
+
+fn lock() -> std::sync::MutexGuard<'static, Tuner> {
+    tuner()
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+impl Tuner {
+    fn new(policy: Policy, budget: Duration, path: Option<PathBuf>) -> Self {
+        Tuner {
+            policy,
+            budget,
+            spent: Duration::ZERO,
+            path,
+            plans: HashMap::new(),
+            tuned: Vec::new(),
+            announced: false,
+            budget_told: false,
+            store_failed: false,
+        }
+    }
+}
+
+/// Sets the policy, the budget and the cache from the environment (the module's head says
+/// which variables), loads the cache, and prints its warnings. The binary calls this first.
+pub fn configure_from_env() {
+    let policy =
+        Policy::from_env(std::env::var("RCFUSION_TUNE").ok().as_deref()).unwrap_or_else(|why| {
+            eprintln!("warning: {why}");
+            Policy::On
+        });
+    let budget = match std::env::var("RCFUSION_TUNE_BUDGET_S") {
+        Err(_) => Duration::from_secs(5),
+        Ok(text) => match text.trim().parse::<f64>() {
+            Ok(s) if s.is_finite() && s >= 0.0 => Duration::from_secs_f64(s),
+            _ => {
+                eprintln!(
+                    "warning: RCFUSION_TUNE_BUDGET_S={text:?} is not a number of seconds; 5 s"
+                );
+                Duration::from_secs(5)
+            }
+        },
+    };
+    configure(policy, budget, cache_path());
+}
+
+/// Sets the policy, the timing budget and the cache file (loaded now, its warnings printed).
+pub fn configure(policy: Policy, budget: Duration, path: Option<PathBuf>) {
+    let mut t = lock();
+    *t = Tuner::new(policy, budget, path);
+    if let Some(path) = &t.path {
+        let (plans, warnings) = load(path, &Machine::current().cpu, threads());
+        for w in warnings {
+            eprintln!("warning: {w}");
+        }
+        t.plans = plans;
+    }
+}
+
+/// Changes the policy only, keeping what was loaded and tuned.
+pub fn set_policy(policy: Policy) {
+    lock().policy = policy;
+}
+
+/// Runs `f` with the convolutions called from this thread under `policy`.
+pub fn with_policy<T>(policy: Policy, f: impl FnOnce() -> T) -> T {
+    let before = OVERRIDE.with(|o| o.replace(Some(policy)));
+    let result = f();
+    OVERRIDE.with(|o| o.set(before));
+    result
+}
+
+/// What this process has timed so far.
+pub fn tuned() -> Vec<Entry> {
+    lock().tuned.clone()
+}
+
+/// How many convolutions' `pass` has run as Winograd in this process.
+pub fn winograd_runs(pass: Pass) -> usize {
+    match pass {
+        Pass::Forward => WINOGRAD_RUNS[0].load(Ordering::Relaxed),
+        Pass::InputGrad => WINOGRAD_RUNS[1].load(Ordering::Relaxed),
+        Pass::WeightGrad => 0,
+    }
+}
+
+fn threads() -> usize {
+    rayon::current_num_threads()
+}
+
+/// Runs one convolution `pass` on `g` by the plan this process holds for it (`run` computes
+/// the result by a given plan), timing the candidates first where the policy asks.
+pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f32> {
+    let run = |plan: Plan| {
+        if matches!(plan, Plan::Winograd(_)) {
+            let counter = &WINOGRAD_RUNS[usize::from(pass != Pass::Forward)];
+            counter.fetch_add(1, Ordering::Relaxed);
+        }
+        run(plan)
+    };
+    let machine = Machine::current();
+    let default = Plan::default_for(pass, g, machine);
+    let policy = OVERRIDE.with(Cell::get).unwrap_or_else(|| lock().policy);
+    match policy {
+        Policy::Off => return run(default),
+        Policy::Winograd => {
+            let winograd = candidates(pass, g, machine, threads())
+                .into_iter()
+                .find(|p| matches!(p, Plan::Winograd(_)));
+            return run(winograd.unwrap_or(default));
+        }
+        Policy::On | Policy::Retune => {}
+    }
+    let key = (pass, *g);
+    {
+        let mut t = lock();
+        let tuned_here = t.tuned.iter().any(|e| e.key() == key);
+        let cached = t.plans.get(&key).copied();
+        match (policy, cached) {
+            (Policy::On, Some(plan)) => return run(plan),
+            (Policy::Retune, Some(plan)) if tuned_here => return run(plan),
+            _ => {}
+        }
+        if policy == Policy::On && t.spent >= t.budget {
+            if !t.budget_told {
+                t.budget_told = true;
+                eprintln!(
+                    "tuning: the {:.0} s budget is spent; shapes not yet tuned run on the \
+                     default plans (a later run goes on, `rcfusion bench --mode tune` tunes all)",
+                    t.budget.as_secs_f64()
+                );
+            }
+            return run(default);
+        }
+        if !t.announced {
+            t.announced = true;
+            eprintln!(
+                "tuning convolution plans for {} with {} threads{}",
+                machine.cpu,
+                threads(),
+                t.path
+                    .as_ref()
+                    .map(|p| format!(" (kept in {})", p.display()))
+                    .unwrap_or_default()
+            );
+        }
+    }
+    let started = Instant::now();
+    let (entry, output) = time_candidates(pass, g, machine, run);
+    let mut t = lock();
+    t.spent += started.elapsed();
+    eprintln!(
+        "tuning: {:<11} {}: {} ({:.2}× the default) [{:.1} s]",
+        format!("{pass:?}"),
+        describe(g),
+        entry.plan,
+        entry.speedup(),
+        t.spent.as_secs_f64()
+    );
+    t.plans.insert(key, entry.plan);
+    if let Some(path) = t.path.clone()
+        && let Err(e) = store(&path, &entry)
+        && !t.store_failed
+    {
+        t.store_failed = true;
+        eprintln!(
+            "warning: cannot keep tuned plans in {}: {e:#}",
+            path.display()
+        );
+    }
+    t.tuned.push(entry);
+    output
+}
+
+/// Times every candidate once, then the fastest and the default once more each (a first run
+/// also pays for cold caches and fresh pages), and returns the winner's entry and the result
+/// of its last run.
+fn time_candidates(
+    pass: Pass,
+    g: &Geometry,
+    machine: &Machine,
+    run: impl Fn(Plan) -> Vec<f32>,
+) -> (Entry, Vec<f32>) {
+    let plans = candidates(pass, g, machine, threads());
+    let timed = |plan: Plan| {
+        let start = Instant::now();
+        let out = run(plan);
+        (start.elapsed(), out)
+    };
+    let times: Vec<Duration> = plans.iter().map(|&plan| timed(plan).0).collect();
+    let mut times = times;
+    let fastest = (0..plans.len()).min_by_key(|&i| times[i]).unwrap_or(0);
+    let mut results = Vec::with_capacity(2);
+    for i in if fastest == 0 {
+        vec![0]
+    } else {
+        vec![fastest, 0]
+    } {
+        let (time, out) = timed(plans[i]);
+        times[i] = times[i].min(time);
+        results.push((i, out));
+    }
+    // A tie keeps the default.
+    let winner = if times[0] <= times[fastest] {
+        0
+    } else {
+        fastest
+    };
+    let output = results
+        .into_iter()
+        .find_map(|(i, out)| (i == winner).then_some(out))
+        .expect("the winner was run again");
+    let micros = |d: Duration| d.as_micros().min(u64::MAX as u128) as u64;
+    let entry = Entry {
+        cpu: machine.cpu.clone(),
+        threads: threads(),
+        pass,
+        shape: *g,
+        plan: plans[winner],
+        micros: micros(times[winner]),
+        default_micros: micros(times[0]),
+    };
+    (entry, output)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shape(batch: usize) -> Geometry {
+        Geometry {
+            batch,
+            channels: 8,
+            height: 10,
+            width: 10,
+            out_channels: 6,
+            kernel: [3, 3],
+            stride: [1, 1],
+            padding: [1, 1],
+        }
+    }
+
+    fn entry(cpu: &str, threads: usize, pass: Pass, g: Geometry, plan: Plan) -> Entry {
+        Entry {
+            cpu: cpu.into(),
+            threads,
+            pass,
+            shape: g,
+            plan,
+            micros: 10,
+            default_micros: 20,
+        }
+    }
+
+    const WINOGRAD: Plan = Plan::Winograd(Tiling {
+        tiles: 64,
+        channels: 8,
+    });
+
+    #[test]
+    fn a_missing_cache_is_empty_and_quiet() {
+        let dir = tempfile::tempdir().unwrap();
+        let (plans, warnings) = load(&dir.path().join("none.json"), "cpu", 2);
+        assert!(plans.is_empty() && warnings.is_empty());
+    }
+
+    #[test]
+    fn stored_plans_load_for_their_machine_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub/conv-plans.json");
+        let g = shape(4);
+        store(&path, &entry("A", 2, Pass::Forward, g, WINOGRAD)).unwrap();
+        store(&path, &entry("B", 2, Pass::Forward, g, WINOGRAD)).unwrap();
+        let cuts = Plan::Im2col(Im2col {
+            columns: 100,
+            block_rows: 40,
+            out_blocks: 2,
+        });
+        // A second store for the same key replaces the first.
+        store(&path, &entry("A", 2, Pass::Forward, g, cuts)).unwrap();
+        store(&path, &entry("A", 2, Pass::InputGrad, g, WINOGRAD)).unwrap();
+        let (plans, warnings) = load(&path, "A", 2);
+        assert!(warnings.is_empty(), "{warnings:?}");
+        assert_eq!(plans.len(), 2);
+        assert_eq!(plans[&(Pass::Forward, g)], cuts);
+        assert_eq!(plans[&(Pass::InputGrad, g)], WINOGRAD);
+        assert_eq!(load(&path, "B", 2).0.len(), 1);
+    }
+
+    #[test]
+    fn a_cache_from_another_cpu_or_thread_count_warns_and_gives_no_plans() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("conv-plans.json");
+        store(
+            &path,
+            &entry("Other CPU", 2, Pass::Forward, shape(4), WINOGRAD),
+        )
+        .unwrap();
+        for (cpu, threads) in [("This CPU", 2), ("Other CPU", 8)] {
+            let (plans, warnings) = load(&path, cpu, threads);
+            assert!(plans.is_empty());
+            assert_eq!(warnings.len(), 1, "{warnings:?}");
+            assert!(
+                warnings[0].contains("tuned on Other CPU with 2 threads"),
+                "{warnings:?}"
+            );
+            assert!(warnings[0].contains("default plans"), "{warnings:?}");
+        }
+    }
+
+    #[test]
+    fn a_corrupt_or_stale_cache_warns_and_gives_no_plans() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("conv-plans.json");
+        let stale = serde_json::json!({"format": FORMAT + 1, "entries": []}).to_string();
+        for (bytes, says) in [
+            (
+                &b"{\"format\": 1, \"entries\": [{\"cpu\": "[..],
+                "is not a plan cache",
+            ),
+            (&b"\xff\xfe garbage"[..], "is not a plan cache"),
+            (&b"[1, 2, 3]"[..], "is not a plan cache"),
+            (stale.as_bytes(), "in format 2 of another rcfusion version"),
+        ] {
+            std::fs::write(&path, bytes).unwrap();
+            let (plans, warnings) = load(&path, "cpu", 2);
+            assert!(plans.is_empty());
+            assert_eq!(warnings.len(), 1, "{warnings:?}");
+            assert!(warnings[0].contains(says), "{warnings:?}");
+            assert!(warnings[0].contains(&path.display().to_string()));
+        }
+        // Storing over a corrupt file starts it afresh.
+        std::fs::write(&path, b"not json").unwrap();
+        store(&path, &entry("cpu", 2, Pass::Forward, shape(4), WINOGRAD)).unwrap();
+        let (plans, warnings) = load(&path, "cpu", 2);
+        assert!(warnings.is_empty() && plans.len() == 1);
+    }
+
+    #[test]
+    fn plans_that_do_not_fit_their_shape_are_dropped_with_a_warning() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("conv-plans.json");
+        let strided = Geometry {
+            stride: [2, 2],
+            ..shape(4)
+        };
+        let zero = Plan::Im2col(Im2col {
+            columns: 0,
+            block_rows: 8,
+            out_blocks: 1,
+        });
+        store(&path, &entry("cpu", 2, Pass::Forward, strided, WINOGRAD)).unwrap();
+        store(
+            &path,
+            &entry("cpu", 2, Pass::WeightGrad, shape(4), WINOGRAD),
+        )
+        .unwrap();
+        store(&path, &entry("cpu", 2, Pass::InputGrad, shape(4), zero)).unwrap();
+        store(&path, &entry("cpu", 2, Pass::Forward, shape(4), WINOGRAD)).unwrap();
+        let (plans, warnings) = load(&path, "cpu", 2);
+        assert_eq!(plans.len(), 1);
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(
+            warnings[0].contains("3 plan(s) that do not fit"),
+            "{warnings:?}"
+        );
+    }
+
+    #[test]
+    fn candidates_start_with_the_default_and_all_fit() {
+        let machine = Machine {
+            cpu: "test".into(),
+            l1d_bytes: 48 << 10,
+            l2_bytes: 2 << 20,
+            l3_bytes: 32 << 20,
+        };
+        for g in [
+            shape(1),
+            shape(32),
+            Geometry {
+                stride: [2, 2],
+                ..shape(4)
+            },
+        ] {
+            for pass in [Pass::Forward, Pass::InputGrad, Pass::WeightGrad] {
+                let plans = candidates(pass, &g, &machine, 2);
+                assert_eq!(plans[0], Plan::default_for(pass, &g, &machine));
+                assert!(plans.iter().all(|p| p.fits(pass, &g)));
+                let winograd = plans.iter().any(|p| matches!(p, Plan::Winograd(_)));
+                let eligible = pass != Pass::WeightGrad && g.stride == [1, 1];
+                assert_eq!(winograd, eligible, "{pass:?} {g:?}");
+                let groups = plans
+                    .iter()
+                    .any(|p| matches!(p, Plan::Im2col(c) if c.out_blocks > 1));
+                assert_eq!(
+                    groups,
+                    pass == Pass::Forward && g.batch < 4,
+                    "{pass:?} {g:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_environment_names_the_policy() {
+        assert_eq!(Policy::from_env(None), Ok(Policy::On));
+        assert_eq!(Policy::from_env(Some("off")), Ok(Policy::Off));
+        assert_eq!(Policy::from_env(Some(" winograd ")), Ok(Policy::Winograd));
+        assert!(
+            Policy::from_env(Some("fast"))
+                .unwrap_err()
+                .contains("\"fast\"")
+        );
+    }
+
+    #[test]
+    fn a_thread_override_picks_winograd_where_it_applies() {
+        let g = shape(2);
+        let seen = |policy| {
+            let picked = std::cell::RefCell::new(Vec::new());
+            with_policy(policy, || {
+                choose(Pass::Forward, &g, |plan| {
+                    picked.borrow_mut().push(plan);
+                    Vec::new()
+                })
+            });
+            picked.into_inner()
+        };
+        let winograd = seen(Policy::Winograd);
+        assert!(matches!(winograd[..], [Plan::Winograd(_)]), "{winograd:?}");
+        let off = seen(Policy::Off);
+        assert_eq!(
+            off,
+            [Plan::default_for(Pass::Forward, &g, Machine::current())]
+        );
+    }
+}
