@@ -662,12 +662,13 @@ fn forward_with(
     let source = Source::new(x, g);
     let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
     let out = Shared::new(&mut y);
-    let plan = plan(g, cuts.columns, rayon::current_num_threads());
-    let groups: Vec<Range<usize>> = even_split(
-        g.out_channels,
-        cuts.out_blocks.clamp(1, g.out_channels.max(1)),
-    )
-    .collect();
+    // Output-channel groups are tasks of their own, so the columns need cutting only for
+    // the threads the groups leave without one: each thread then packs its share of the
+    // weight once.
+    let out_blocks = cuts.out_blocks.clamp(1, g.out_channels.max(1));
+    let threads = rayon::current_num_threads().div_ceil(out_blocks);
+    let plan = plan(g, cuts.columns, threads);
+    let groups: Vec<Range<usize>> = even_split(g.out_channels, out_blocks).collect();
     let tasks: Vec<(&Chunk, &Range<usize>)> = all_chunks(&plan)
         .into_iter()
         .flat_map(|chunk| groups.iter().map(move |group| (chunk, group)))

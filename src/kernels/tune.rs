@@ -16,6 +16,7 @@
 
 use std::cell::Cell;
 use std::collections::HashMap;
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, OnceLock};
@@ -320,6 +321,7 @@ struct Tuner {
     /// What this process timed, in order.
     tuned: Vec<Entry>,
     announced: bool,
+    progress_shown: bool,
     budget_told: bool,
     store_failed: bool,
 }
@@ -353,6 +355,7 @@ impl Tuner {
             plans: HashMap::new(),
             tuned: Vec::new(),
             announced: false,
+            progress_shown: false,
             budget_told: false,
             store_failed: false,
         }
@@ -462,8 +465,11 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
         if policy == Policy::On && t.spent >= t.budget {
             if !t.budget_told {
                 t.budget_told = true;
+                if t.progress_shown {
+                    eprintln!();
+                }
                 eprintln!(
-                    "tuning: the {:.0} s budget is spent; shapes not yet tuned run on the \
+                    "tuning: the {:.1} s budget is spent; shapes not yet tuned run on the \
                      default plans (a later run goes on, `rcfusion bench --mode tune` tunes all)",
                     t.budget.as_secs_f64()
                 );
@@ -472,13 +478,17 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
         }
         if !t.announced {
             t.announced = true;
+            let budget = match policy {
+                Policy::On => format!("at most {:.1} s this run", t.budget.as_secs_f64()),
+                _ => "every shape".into(),
+            };
             eprintln!(
-                "tuning convolution plans for {} with {} threads{}",
+                "tuning convolution plans for {} with {} threads ({budget}{})",
                 machine.cpu,
                 threads(),
                 t.path
                     .as_ref()
-                    .map(|p| format!(" (kept in {})", p.display()))
+                    .map(|p| format!("; kept in {}", p.display()))
                     .unwrap_or_default()
             );
         }
@@ -487,14 +497,6 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
     let (entry, output) = time_candidates(pass, g, machine, run);
     let mut t = lock();
     t.spent += started.elapsed();
-    eprintln!(
-        "tuning: {:<11} {}: {} ({:.2}× the default) [{:.1} s]",
-        format!("{pass:?}"),
-        describe(g),
-        entry.plan,
-        entry.speedup(),
-        t.spent.as_secs_f64()
-    );
     t.plans.insert(key, entry.plan);
     if let Some(path) = t.path.clone()
         && let Err(e) = store(&path, &entry)
@@ -507,6 +509,15 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
         );
     }
     t.tuned.push(entry);
+    // A line that counts on in place, where someone is watching.
+    if std::io::stderr().is_terminal() {
+        eprint!(
+            "\rtuning: {} shapes in {:.1} s ",
+            t.tuned.len(),
+            t.spent.as_secs_f64()
+        );
+        t.progress_shown = true;
+    }
     output
 }
 

@@ -112,17 +112,36 @@ struct InputScratch {
     /// A row of `down` split by column phase: columns `2k` and `2k + 1`.
     even: Vec<f32>,
     odd: Vec<f32>,
+    /// What it was made for: the padded rows' borders stay zero only for that.
+    made_for: (usize, usize, usize),
 }
 
 impl InputScratch {
-    fn new(cols: usize) -> Self {
+    fn new(g: &Geometry, cols: usize) -> Self {
         let width = 2 * cols + 2;
         Self {
             padded: std::array::from_fn(|_| vec![0.0; width]),
             down: std::array::from_fn(|_| vec![0.0; width]),
             even: vec![0.0; cols + 1],
             odd: vec![0.0; cols + 1],
+            made_for: Self::key(g, cols),
         }
+    }
+
+    fn key(g: &Geometry, cols: usize) -> (usize, usize, usize) {
+        (cols, g.padding[1], g.width)
+    }
+
+    /// The thread's scratch if it was made for this shape, else a fresh one: another padding
+    /// or width would leave input values where this shape's padding must read zeros.
+    fn for_shape<'a>(held: &'a mut Option<Self>, g: &Geometry, cols: usize) -> &'a mut Self {
+        if held
+            .as_ref()
+            .is_none_or(|s| s.made_for != Self::key(g, cols))
+        {
+            *held = Some(Self::new(g, cols));
+        }
+        held.as_mut().expect("made just above")
     }
 }
 
@@ -311,10 +330,7 @@ pub fn forward(
     all_chunks(&chunking).into_par_iter().for_each(|chunk| {
         BUFFERS.with_borrow_mut(|Buffers { v, m, rows }| {
             let chunk_tiles = chunk.images * chunk.rows.len() * tiles.cols;
-            if rows.as_ref().is_none_or(|r| r.even.len() != tiles.cols + 1) {
-                *rows = Some(InputScratch::new(tiles.cols));
-            }
-            let rows = rows.as_mut().expect("made just above");
+            let rows = InputScratch::for_shape(rows, g, tiles.cols);
             // Grown, never shrunk: each element read below is written first.
             grow(m, XI * o_count * chunk_tiles);
             for block in &blocks {
@@ -493,6 +509,28 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_scratch_made_for_another_shape_is_made_anew() {
+        let [a, b] = [(7, 1), (6, 2)].map(|(width, p)| Geometry {
+            width,
+            padding: [p, p],
+            ..geometries()[0]
+        });
+        let cols = Tiles::of(&a).cols;
+        assert_eq!(
+            cols,
+            Tiles::of(&b).cols,
+            "the two shapes share the tile count"
+        );
+        let mut held = None;
+        let dirty = InputScratch::for_shape(&mut held, &a, cols);
+        dirty.padded.iter_mut().for_each(|row| row.fill(1.0));
+        let again = InputScratch::for_shape(&mut held, &a, cols);
+        assert!(again.padded.iter().all(|row| row.iter().all(|&v| v == 1.0)));
+        let fresh = InputScratch::for_shape(&mut held, &b, cols);
+        assert!(fresh.padded.iter().all(|row| row.iter().all(|&v| v == 0.0)));
     }
 
     #[test]
