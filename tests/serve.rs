@@ -87,13 +87,19 @@ struct Server {
 impl Server {
     /// Starts on a free port and waits until it is ready.
     fn start(model: &Model, extra: &[&str]) -> Self {
-        let mut child = common::command()
+        Self::start_with(model, extra, &[])
+    }
+
+    /// [`Server::start`] with `env` set for the server.
+    fn start_with(model: &Model, extra: &[&str], env: &[(&str, &str)]) -> Self {
+        let mut command = common::command();
+        command
             .args(["serve", "--checkpoint", &model.checkpoint])
             .args(["--listen", "127.0.0.1:0"])
             .args(extra)
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
+            .envs(env.iter().copied())
+            .stderr(Stdio::piped());
+        let mut child = command.spawn().unwrap();
         let log = Arc::new(Mutex::new(Vec::new()));
         let stderr = BufReader::new(child.stderr.take().unwrap());
         let lines = log.clone();
@@ -276,6 +282,42 @@ fn a_request_matches_predict_json_for_normals_and_raw_depth() {
     // The corner matters: without it the answer differs.
     let at_origin = model.predict(&["--rgb", s(rgb), "--depth", s(&depth), "--loc", "1,1"]);
     assert!(max_diff(&at_origin, &expected) > 1e-4);
+}
+
+/// With tuning on, the server times its plans while it warms up (at batch 1 and at
+/// `--max-batch`) and never while answering: a request of another batch size runs on the
+/// default plans instead of waiting for its own to be timed.
+#[test]
+fn the_server_tunes_while_warming_up_and_not_while_answering() {
+    let model = Model::new("gru_all_64");
+    let cache = tempfile::tempdir().unwrap();
+    let env = [
+        ("RCFUSION_TUNE", "on"),
+        ("RCFUSION_CACHE_DIR", s(cache.path())),
+    ];
+    let server = Server::start_with(&model, &["--max-batch", "4"], &env);
+    let batches = || {
+        let file = std::fs::read(cache.path().join("conv-plans.json")).unwrap();
+        let file: Value = serde_json::from_slice(&file).unwrap();
+        let mut batches: Vec<u64> = file["entries"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["shape"]["batch"].as_u64().unwrap())
+            .collect();
+        batches.sort();
+        batches.dedup();
+        batches
+    };
+    assert_eq!(batches(), [1, 4]);
+    let n = model.rgb.len();
+    let pairs: Vec<(&Path, &Path)> = (0..3)
+        .map(|i| (model.rgb[i % n].as_path(), model.normals[i % n].as_path()))
+        .collect();
+    let (status, answer) = server.infer(&normals_request(&pairs, 1));
+    assert_eq!(status, 200, "{answer}");
+    assert_eq!(output(&answer, "label")["shape"], json!([3]), "{answer}");
+    assert_eq!(batches(), [1, 4], "a batch of 3 was timed while answering");
 }
 
 #[test]

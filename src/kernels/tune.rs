@@ -324,6 +324,8 @@ struct Tuner {
     progress_shown: bool,
     budget_told: bool,
     store_failed: bool,
+    /// No more timing: see [`close`].
+    closed: bool,
 }
 
 static TUNER: OnceLock<Mutex<Tuner>> = OnceLock::new();
@@ -358,6 +360,7 @@ impl Tuner {
             progress_shown: false,
             budget_told: false,
             store_failed: false,
+            closed: false,
         }
     }
 }
@@ -411,6 +414,12 @@ pub fn with_policy<T>(policy: Policy, f: impl FnOnce() -> T) -> T {
     result
 }
 
+/// Ends timing in this process: shapes the cache lacks run on the default plans from now on.
+/// A server calls it once warmed up, so that no request waits while a new batch size is timed.
+pub fn close() {
+    lock().closed = true;
+}
+
 /// What this process has timed so far.
 pub fn tuned() -> Vec<Entry> {
     lock().tuned.clone()
@@ -461,6 +470,9 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
             (Policy::On, Some(plan)) => return run(plan),
             (Policy::Retune, Some(plan)) if tuned_here => return run(plan),
             _ => {}
+        }
+        if t.closed {
+            return run(default);
         }
         if policy == Policy::On && t.spent >= t.budget {
             if !t.budget_told {

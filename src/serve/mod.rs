@@ -16,6 +16,7 @@ use std::sync::{Arc, OnceLock};
 use anyhow::{Context, Result, anyhow};
 use tokio::sync::oneshot;
 
+use crate::kernels::tune;
 use crate::model::checkpoint::CheckpointInfo;
 use crate::predict::{InputSpec, Predictor};
 use batcher::Batching;
@@ -52,9 +53,16 @@ fn inference_thread(
     std::thread::Builder::new()
         .name("inference".into())
         .spawn(move || {
+            // Warm-up passes at batch 1 and at the largest batch: they fault in the memory a
+            // full batch takes and time the plans of both shapes, after which no request waits
+            // for plans to be timed (`tune::close`).
             let predictor = match open().and_then(|p| {
                 let blank = p.input_spec().blank();
-                p.probabilities(&[&blank]).context("warm-up forward pass")?;
+                for size in [1, batching.max_batch.max(1)] {
+                    p.probabilities(&vec![&blank; size])
+                        .context("warm-up forward pass")?;
+                }
+                tune::close();
                 Ok(p)
             }) {
                 Ok(p) => p,

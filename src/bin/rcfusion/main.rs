@@ -109,13 +109,22 @@ enum Command {
     ///
     /// Example: rcfusion check --config configs/wrgbd.toml
     Check(commands::check::CheckArgs),
-    /// Time the real code paths: inference, training steps, preprocessing, loading.
+    /// Time the real code paths: inference, training steps, preprocessing, loading, serving;
+    /// or tune the convolution plans.
     ///
     /// Reports the median and spread of pairs/s (crops/s for preprocess) after one warm-up
-    /// step, GFLOP/s from the analytic FLOP count, and peak resident memory. infer, train and
-    /// train-frozen need no dataset: they run on random inputs of the configured size.
+    /// step, every step's rate, the page faults the steps took, GFLOP/s from the analytic FLOP
+    /// count, and peak resident memory. infer, train and train-frozen need no dataset: they run
+    /// on random inputs of the configured size.
+    ///
+    /// Convolution plans are timed the first time each shape is met (at most
+    /// RCFUSION_TUNE_BUDGET_S seconds a run, default 5) and kept in the plan cache
+    /// (RCFUSION_CACHE_DIR, else ~/.cache/rcfusion); --mode tune times every shape of a batch
+    /// size at once. RCFUSION_TUNE=off runs the default plans.
     ///
     /// Example: rcfusion bench --config configs/wrgbd.toml --mode infer --batch 8 --steps 5
+    ///
+    /// Example: rcfusion bench --config configs/wrgbd.toml --mode tune --batch 1
     Bench(commands::bench::BenchArgs),
 }
 
