@@ -255,10 +255,12 @@ pub fn run(
                     config.backend.name()
                 );
             }
-            // One training step reaches the three passes of every convolution, inference's
-            // forward among them; then inference runs on what was tuned.
+            // One training step reaches the three passes of every convolution it runs, and one
+            // inference pass the convolutions only inference runs (the projection blocks'
+            // fused form); then inference is timed on what was tuned.
             tune::set_policy(Policy::Retune);
             time_steps(config, batch, 1, classes, false)?;
+            infer(config, batch, 1, classes)?;
             tune::set_policy(Policy::On);
             tuned = tune::tuned();
             infer(config, batch, steps, classes)?

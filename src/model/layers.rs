@@ -100,7 +100,7 @@ pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
 
 /// Whether `bn` normalises with the batch's statistics (burn's rule: an autodiff device and
 /// the layer in training) rather than its running ones.
-fn uses_batch_statistics(bn: &BatchNorm, device: &Device) -> bool {
+pub fn uses_batch_statistics(bn: &BatchNorm, device: &Device) -> bool {
     device.is_autodiff() && bn.training.is_enabled()
 }
 

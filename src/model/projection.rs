@@ -49,13 +49,33 @@ impl ProjectionBlock {
 
     /// `[B, C, H, W]` → `[B, D]`.
     ///
+    /// With running statistics (inference) the block is its two convolutions through
+    /// [`layers`], each with its batch norm and ReLU fused in: the output channels are split
+    /// over the threads however few the rows, where the matrix form below runs the packing of
+    /// its weight on one thread (batch-1 inference 1.25–1.3× faster, batch 32 level). Training
+    /// takes the matrix form, whose backward ran frozen-backbone steps 10% faster.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        if layers::uses_batch_statistics(&self.spatial_bn, &x.device()) {
+            return self.forward_as_products(x);
+        }
+        let [b, ..] = x.dims();
+        let [d, ..] = self.spatial.weight.dims();
+        let x = layers::conv_bn_relu(&self.spatial, &self.spatial_bn, x);
+        let x = layers::conv_bn(&self.point, &self.point_bn, x);
+        let [.., oh, ow] = x.dims();
+        // ReLU is monotone, so it commutes with the max pool (see below).
+        relu(x.reshape([b, d, oh * ow]).max_dim(2).reshape([b, d]))
+    }
+
+    /// [`Self::forward`] as matrix products.
+    ///
     /// The k×k stride-k convolution reads non-overlapping patches, so it is computed as one
     /// matrix product of the patches (a reshape and one permute of the map, no im2col) with the
     /// kernel, and the rest of the block stays in `[positions, D]` matrix form: batch norm over
     /// rows is batch norm over batch and space, the 1×1 convolution is a matrix product, and the
     /// global max pool a max over each sample's positions. The weights keep the convolution
     /// layout (`[D, C, k, k]`, `[D, D, 1, 1]`), so PyTorch state dicts map on unchanged.
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+    fn forward_as_products(&self, x: Tensor<4>) -> Tensor<2> {
         let [b, c, h, w] = x.dims();
         let [d, _, k, _] = self.spatial.weight.dims();
         let (oh, ow) = (h / k, w / k);
