@@ -169,19 +169,19 @@ pub fn batch_norm<const D: usize>(bn: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use burn::module::Module;
     use burn::optim::GradientsParams;
     use burn::tensor::{Device, Distribution, Tensor};
 
     use crate::model::resnet::ResNet18;
 
-    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    pub(crate) fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         t.into_data().convert::<f32>().try_to_vec().unwrap()
     }
 
     /// `|a − b| / |b|` over the whole tensor.
-    fn relative_error(a: &[f32], b: &[f32]) -> f32 {
+    pub(crate) fn relative_error(a: &[f32], b: &[f32]) -> f32 {
         let norm = |v: &mut dyn Iterator<Item = f32>| v.map(|x| x * x).sum::<f32>().sqrt();
         let diff = norm(&mut a.iter().zip(b).map(|(a, b)| a - b));
         diff / norm(&mut b.iter().copied()).max(f32::MIN_POSITIVE)

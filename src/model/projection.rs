@@ -50,10 +50,11 @@ impl ProjectionBlock {
     /// `[B, C, H, W]` → `[B, D]`.
     ///
     /// With running statistics (inference) the block is its two convolutions through
-    /// [`layers`], each with its batch norm and ReLU fused in: the output channels are split
-    /// over the threads however few the rows, where the matrix form below runs the packing of
-    /// its weight on one thread (batch-1 inference 1.25–1.3× faster, batch 32 level). Training
-    /// takes the matrix form, whose backward ran frozen-backbone steps 10% faster.
+    /// [`layers`], each with its batch norm and ReLU fused in: the plan splits the output
+    /// channels over the threads however few the rows, where for the matrix form below gemm
+    /// packs the whole weight on the calling thread before its workers start (batch-1
+    /// inference 1.1–1.3× faster, batch 32 level). Training takes the matrix form, whose
+    /// backward ran frozen-backbone steps 8–10% faster (docs/performance.md).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         if layers::uses_batch_statistics(&self.spatial_bn, &x.device()) {
             return self.forward_as_products(x);
@@ -105,5 +106,47 @@ impl ProjectionBlock {
         // ReLU is monotone, so it commutes with the max pool: applied after, it touches one
         // value per sample instead of every position (same values, same gradients).
         relu(x.reshape([b, oh * ow, d]).max_dim(1).reshape([b, d]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::{Param, RunningState};
+    use burn::tensor::Distribution;
+
+    use super::*;
+    use crate::model::layers::tests::{relative_error, values};
+
+    /// The inference form (two fused convolutions) gives what the matrix form gives, for a map
+    /// the kernel divides, one it does not (its last rows and columns never read) and one
+    /// smaller than 7 (the whole map one patch), with batch-norm statistics and scales away
+    /// from 0 and 1 so that the fused epilogue's every term counts.
+    #[test]
+    fn the_fused_convolutions_equal_the_matrix_form() {
+        let device = Device::flex();
+        let _draws = crate::backend::seed_for_test(&device, 20_261_215);
+        let random = |dims: [usize; 1], low: f64, high: f64| {
+            Tensor::<1>::random(dims, Distribution::Uniform(low, high), &device)
+        };
+        for (channels, height) in [(8, 14), (8, 16), (16, 4)] {
+            let dim = 24;
+            let mut block = ProjectionBlock::new(channels, height, dim, &device);
+            for bn in [&mut block.spatial_bn, &mut block.point_bn] {
+                bn.gamma = Param::from_tensor(random([dim], 0.5, 1.5));
+                bn.beta = Param::from_tensor(random([dim], -0.5, 0.5));
+                bn.running_mean = RunningState::new(random([dim], -0.5, 0.5));
+                bn.running_var = RunningState::new(random([dim], 0.5, 2.0));
+            }
+            let x = Tensor::<4>::random(
+                [3, channels, height, height],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            );
+            let fused = values(block.forward(x.clone()));
+            let products = values(block.forward_as_products(x));
+            assert_eq!(fused.len(), 3 * dim);
+            let e = relative_error(&fused, &products);
+            assert!(e < 1e-5, "{channels}×{height}²: relative error {e}");
+        }
     }
 }
