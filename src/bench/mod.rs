@@ -3,7 +3,7 @@
 use std::time::Instant;
 
 use anyhow::Result;
-use burn::tensor::{Distribution, Tensor, TensorData};
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use serde::Serialize;
 
 use crate::backend::{self, BackendKind, DeviceSpec};
@@ -352,15 +352,7 @@ fn infer(
     let device = backend::device(config.backend);
     let network_config = NetworkConfig::new(config.model.clone(), classes);
     let network = network_config.init(&device)?;
-    let size = config.model.image_size;
-    let input = || {
-        Tensor::<4>::random(
-            [batch, 3, size, size],
-            Distribution::Normal(0.0, 1.0),
-            &device,
-        )
-    };
-    let (rgb, normals) = (input(), input());
+    let [rgb, normals] = random_images(batch, config.model.image_size, &device);
     let timed = time(steps, batch, || {
         let logits = network.forward(rgb.clone(), normals.clone());
         // Reading the result back waits for the device.
@@ -390,40 +382,34 @@ pub fn time_steps(
     if frozen {
         model = model.freeze_backbones();
     }
-    let size = config.model.image_size;
-    let input = || {
-        Tensor::<4>::random(
-            [batch, 3, size, size],
-            Distribution::Normal(0.0, 1.0),
-            &device,
-        )
-    };
+    let [rgb, normals] = random_images(batch, config.model.image_size, &device);
     let labels: Vec<i64> = (0..batch as i64).map(|i| i % classes as i64).collect();
     let batch_data = Batch {
-        rgb: input(),
-        normals: input(),
+        rgb,
+        normals,
         labels: Tensor::from_data(TensorData::new(labels, [batch]), &device),
         indices: (0..batch).collect(),
     };
     let mut stepper = Stepper::new(&config.train, devices);
-    let mut rates = Vec::with_capacity(steps);
-    let mut before = None;
-    for i in 0..=steps.max(1) {
-        if i == 1 {
-            before = PageFaults::now();
-        }
-        let start = Instant::now();
-        let (m, _, _) = stepper.step(model, &batch_data, config.train.learning_rate)?;
-        model = m;
-        if i > 0 {
-            rates.push(batch as f64 / start.elapsed().as_secs_f64());
-        }
-    }
-    rates.sort_by(f64::total_cmp);
-    let faults = PageFaults::now()
-        .zip(before)
-        .map(|(after, before)| after.since(before));
-    Ok(Timed { rates, faults })
+    // A step takes the model and gives back the updated one.
+    let mut model = Some(model);
+    time(steps, batch, || {
+        let current = model.take().expect("each step gives the model back");
+        let (updated, _, _) = stepper.step(current, &batch_data, config.train.learning_rate)?;
+        model = Some(updated);
+        Ok(())
+    })
+}
+
+/// Two `[batch, 3, size, size]` standard-normal images: a batch of RGB and normal inputs.
+fn random_images(batch: usize, size: usize, device: &Device) -> [Tensor<4>; 2] {
+    [(); 2].map(|_| {
+        Tensor::<4>::random(
+            [batch, 3, size, size],
+            Distribution::Normal(0.0, 1.0),
+            device,
+        )
+    })
 }
 
 /// A fresh scratch folder under the system temp dir.
