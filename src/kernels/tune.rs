@@ -548,15 +548,11 @@ fn time_candidates(
         let out = run(plan);
         (start.elapsed(), out)
     };
-    let times: Vec<Duration> = plans.iter().map(|&plan| timed(plan).0).collect();
-    let mut times = times;
+    let mut times: Vec<Duration> = plans.iter().map(|&plan| timed(plan).0).collect();
     let fastest = (0..plans.len()).min_by_key(|&i| times[i]).unwrap_or(0);
+    let again: &[usize] = if fastest == 0 { &[0] } else { &[fastest, 0] };
     let mut results = Vec::with_capacity(2);
-    for i in if fastest == 0 {
-        vec![0]
-    } else {
-        vec![fastest, 0]
-    } {
+    for &i in again {
         let (time, out) = timed(plans[i]);
         times[i] = times[i].min(time);
         results.push((i, out));
