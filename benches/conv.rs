@@ -1,14 +1,21 @@
 //! `cargo bench --bench conv`: ResNet-18's convolutions at batch 32 (`BATCH=1` for a robot's
 //! single image), 224², in GFLOP/s of the direct convolution's count: flex's own `conv2d`,
 //! then for each pass of `kernels::conv` the default plan, the fastest of the tuner's
-//! candidates (and which it is), and Winograd F(2×2, 3×3) where the layer is 3×3 stride 1.
+//! candidates (and which it is), Winograd F(2×2, 3×3) where the layer is 3×3 stride 1, and
+//! im2col's default cut where the tuner offers dot products alone.
+//! Then the projection blocks' convolutions (k×k stride k, and 1×1 into D = 512), which run
+//! only forward through these kernels (in inference).
+//!
+//! Each forward call reads a weight that the calls just before it did not, as the network
+//! does: timed on one weight again and again, a projection's (up to 51 MB) stays in L3 and
+//! the plans that stream it from memory look no better than those that pack it.
 
 use std::time::Instant;
 
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Distribution, Tensor};
-use rcfusion::kernels::conv::{self, Geometry};
+use rcfusion::kernels::conv::{self, Geometry, Im2col};
 use rcfusion::kernels::machine::Machine;
 use rcfusion::kernels::tune::{self, Pass, Plan};
 
@@ -23,12 +30,14 @@ fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// The default plan's rate, the fastest candidate's rate and plan, and the best Winograd rate.
+/// The default plan's rate, the fastest candidate's rate and plan, the best Winograd rate,
+/// and im2col's default where no im2col plan is a candidate.
 struct Rates {
     default: f64,
     tuned: f64,
     plan: Plan,
     winograd: Option<f64>,
+    im2col: Option<f64>,
 }
 
 fn rates(pass: Pass, g: &Geometry, flops: f64, mut run: impl FnMut(Plan)) -> Rates {
@@ -47,13 +56,21 @@ fn rates(pass: Pass, g: &Geometry, flops: f64, mut run: impl FnMut(Plan)) -> Rat
         .filter(|(p, _)| matches!(p, Plan::Winograd(_)))
         .map(|(_, r)| *r)
         .max_by(f64::total_cmp);
+    let im2col = (!timed.iter().any(|(p, _)| matches!(p, Plan::Im2col(_)))).then(|| {
+        let plan = Plan::Im2col(Im2col::default_for(pass, g, machine));
+        flops / best_of(3, || run(plan)) / 1e9
+    });
     Rates {
         default: timed[0].1,
         tuned,
         plan,
         winograd,
+        im2col,
     }
 }
+
+/// (name, channels, height = width, out channels, kernel, stride, padding, with gradients)
+type Layer = (&'static str, usize, usize, usize, usize, usize, usize, bool);
 
 fn main() {
     // As `rcfusion` runs: freed buffers are reused, not returned and faulted in again.
@@ -62,15 +79,25 @@ fn main() {
         .ok()
         .and_then(|b| b.parse().ok())
         .unwrap_or(32);
-    let layers: [(&str, usize, usize, usize, usize, usize, usize); 8] = [
-        ("conv1", 3, 224, 64, 7, 2, 3),
-        ("layer1", 64, 56, 64, 3, 1, 1),
-        ("layer2.0", 64, 56, 128, 3, 2, 1),
-        ("layer2", 128, 28, 128, 3, 1, 1),
-        ("layer3.0", 128, 28, 256, 3, 2, 1),
-        ("layer3", 256, 14, 256, 3, 1, 1),
-        ("layer4.0", 256, 14, 512, 3, 2, 1),
-        ("layer4", 512, 7, 512, 3, 1, 1),
+    let layers: [Layer; 18] = [
+        ("conv1", 3, 224, 64, 7, 2, 3, true),
+        ("layer1", 64, 56, 64, 3, 1, 1, true),
+        ("layer2.0", 64, 56, 128, 3, 2, 1, true),
+        ("layer2", 128, 28, 128, 3, 1, 1, true),
+        ("layer3.0", 128, 28, 256, 3, 2, 1, true),
+        ("layer3", 256, 14, 256, 3, 1, 1, true),
+        ("layer4.0", 256, 14, 512, 3, 2, 1, true),
+        ("layer4", 512, 7, 512, 3, 1, 1, true),
+        ("proj112", 64, 112, 512, 7, 7, 0, false),
+        ("proj56", 64, 56, 512, 7, 7, 0, false),
+        ("proj28", 128, 28, 512, 7, 7, 0, false),
+        ("proj14", 256, 14, 512, 7, 7, 0, false),
+        ("proj7", 512, 7, 512, 7, 7, 0, false),
+        ("point16", 512, 16, 512, 1, 1, 0, false),
+        ("point8", 512, 8, 512, 1, 1, 0, false),
+        ("point4", 512, 4, 512, 1, 1, 0, false),
+        ("point2", 512, 2, 512, 1, 1, 0, false),
+        ("point1", 512, 1, 512, 1, 1, 0, false),
     ];
     let machine = Machine::current();
     println!(
@@ -80,17 +107,8 @@ fn main() {
         machine.l2_bytes >> 10
     );
     let device = Device::flex();
-    for (name, c, hw, o, k, s, p) in layers {
-        let g = Geometry {
-            batch,
-            channels: c,
-            height: hw,
-            width: hw,
-            out_channels: o,
-            kernel: [k, k],
-            stride: [s, s],
-            padding: [p, p],
-        };
+    for (name, c, hw, o, k, s, p, backward) in layers {
+        let g = Geometry::square(batch, c, hw, o, [k, s, p]);
         let flops = 2.0 * (batch * o * g.out_height() * g.out_width() * c * k * k) as f64;
         let x = Tensor::<4>::random([batch, c, hw, hw], Distribution::Normal(0.0, 1.0), &device);
         let w = Tensor::<4>::random([o, c, k, k], Distribution::Normal(0.0, 0.1), &device);
@@ -102,6 +120,14 @@ fn main() {
             / 1e9;
         let xs = x.to_data().try_to_vec::<f32>().unwrap();
         let ws = w.to_data().try_to_vec::<f32>().unwrap();
+        // Copies enough to be read cold in turn (over 256 MB in all), up to 64 of them.
+        let copies = ((256 << 20) / (4 * ws.len())).clamp(2, 64);
+        let weights: Vec<Vec<f32>> = (0..copies).map(|_| ws.clone()).collect();
+        let mut turn = 0;
+        let mut next_weight = || {
+            turn += 1;
+            &weights[turn % copies]
+        };
         let dy = conv::forward_by(
             Plan::default_for(Pass::Forward, &g, machine),
             &xs,
@@ -110,35 +136,37 @@ fn main() {
             None,
         );
         println!("{name:<9} flex conv2d {flex:.1}");
-        let passes: [(Pass, Rates); 3] = [
-            (
-                Pass::Forward,
-                rates(Pass::Forward, &g, flops, |plan| {
-                    drop(conv::forward_by(plan, &xs, &ws, &g, None))
-                }),
-            ),
-            (
+        let mut passes = vec![(
+            Pass::Forward,
+            rates(Pass::Forward, &g, flops, |plan| {
+                drop(conv::forward_by(plan, &xs, next_weight(), &g, None))
+            }),
+        )];
+        if backward {
+            passes.push((
                 Pass::InputGrad,
                 rates(Pass::InputGrad, &g, flops, |plan| {
                     drop(conv::input_grad_by(plan, &dy, &ws, &g))
                 }),
-            ),
-            (
+            ));
+            passes.push((
                 Pass::WeightGrad,
                 rates(Pass::WeightGrad, &g, flops, |plan| {
                     drop(conv::weight_grad_by(plan, &xs, &dy, &g))
                 }),
-            ),
-        ];
+            ));
+        }
         for (pass, r) in passes {
             println!(
-                "  {:<11} {:>6.1} {:>6.1} {:>6}  ({:.2}×: {})",
+                "  {:<11} {:>6.1} {:>6.1} {:>6}  ({:.2}×: {}){}",
                 format!("{pass:?}"),
                 r.default,
                 r.tuned,
                 r.winograd.map_or("-".into(), |w| format!("{w:.1}")),
                 r.tuned / r.default,
-                r.plan
+                r.plan,
+                r.im2col
+                    .map_or(String::new(), |i| format!("; im2col's default {i:.1}"))
             );
         }
     }

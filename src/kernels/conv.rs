@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use super::machine::Machine;
 use super::tune::{self, Pass, Plan};
-use super::winograd;
+use super::{dots, winograd};
 
 /// The shape of one convolution: input `[batch, channels, height, width]`, weight
 /// `[out_channels, channels, kernel[0], kernel[1]]`, symmetric zero padding.
@@ -33,6 +33,26 @@ pub struct Geometry {
 }
 
 impl Geometry {
+    /// A square input and kernel, the same stride and padding on both axes.
+    pub fn square(
+        batch: usize,
+        channels: usize,
+        size: usize,
+        out_channels: usize,
+        [kernel, stride, padding]: [usize; 3],
+    ) -> Self {
+        Self {
+            batch,
+            channels,
+            height: size,
+            width: size,
+            out_channels,
+            kernel: [kernel; 2],
+            stride: [stride; 2],
+            padding: [padding; 2],
+        }
+    }
+
     pub fn out_height(&self) -> usize {
         (self.height + 2 * self.padding[0] - self.kernel[0]) / self.stride[0] + 1
     }
@@ -292,7 +312,7 @@ fn for_each_segment(
 /// …), so the samples a kernel column takes from a row are contiguous and are copied with
 /// one `memcpy` instead of a strided gather (conv1's im2col took as long as its product).
 /// Rows keep their length, so offsets into the input are unchanged.
-struct Source<'a> {
+pub(super) struct Source<'a> {
     data: std::borrow::Cow<'a, [f32]>,
     /// Where phase `p` starts within a row.
     phase_start: Vec<usize>,
@@ -300,7 +320,7 @@ struct Source<'a> {
 }
 
 impl<'a> Source<'a> {
-    fn new(x: &'a [f32], g: &Geometry) -> Self {
+    pub(super) fn new(x: &'a [f32], g: &Geometry) -> Self {
         let (width, stride) = (g.width, g.stride[1]);
         let phase_len = |p: usize| (width.saturating_sub(p)).div_ceil(stride);
         let phase_start: Vec<usize> = (0..stride)
@@ -344,7 +364,13 @@ impl<'a> Source<'a> {
 
 /// Fills `col` (`[rows, columns]`, row-major) with the im2col rows of the input `channels`
 /// for the chunk's columns.
-fn im2col(x: &Source, g: &Geometry, chunk: &Chunk, channels: Range<usize>, col: &mut [f32]) {
+pub(super) fn im2col(
+    x: &Source,
+    g: &Geometry,
+    chunk: &Chunk,
+    channels: Range<usize>,
+    col: &mut [f32],
+) {
     let out_w = g.out_width();
     let columns = chunk.columns(out_w);
     for_each_segment(g, chunk, channels, |row, input, span, start| {
@@ -633,6 +659,7 @@ pub fn forward_by(
     match plan {
         Plan::Im2col(cuts) => forward_with(x, w, g, epilogue, cuts),
         Plan::Winograd(tiling) => winograd::forward(x, w, g, epilogue, tiling),
+        Plan::Dots(cuts) => dots::forward(x, w, g, epilogue, cuts),
     }
 }
 
@@ -743,6 +770,13 @@ pub fn input_grad_by(plan: Plan, dy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32
     match plan {
         Plan::Im2col(cuts) => input_grad_with(dy, w, g, cuts),
         Plan::Winograd(tiling) => winograd::input_grad(dy, w, g, tiling),
+        // Dot products compute the forward pass only (`Plan::fits` says so).
+        Plan::Dots(_) => input_grad_with(
+            dy,
+            w,
+            g,
+            Im2col::default_for(Pass::InputGrad, g, Machine::current()),
+        ),
     }
 }
 
@@ -793,12 +827,15 @@ pub fn weight_grad(x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
     tune::choose(Pass::WeightGrad, g, |plan| weight_grad_by(plan, x, dy, g))
 }
 
-/// [`weight_grad`] by a given plan. Winograd computes no weight gradient ([`Plan::fits`]
-/// says so, and the tuner offers none), so a Winograd plan runs im2col's default cut.
+/// [`weight_grad`] by a given plan. Winograd and dot products compute no weight gradient
+/// ([`Plan::fits`] says so, and the tuner offers neither), so those plans run im2col's
+/// default cut.
 pub fn weight_grad_by(plan: Plan, x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
     let cuts = match plan {
         Plan::Im2col(cuts) => cuts,
-        Plan::Winograd(_) => Im2col::default_for(Pass::WeightGrad, g, Machine::current()),
+        Plan::Winograd(_) | Plan::Dots(_) => {
+            Im2col::default_for(Pass::WeightGrad, g, Machine::current())
+        }
     };
     weight_grad_with(x, dy, g, cuts)
 }

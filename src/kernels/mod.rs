@@ -4,6 +4,7 @@
 //! runs a convolution is read off the machine (`machine`) and timed on it (`tune`).
 
 pub mod conv;
+pub mod dots;
 pub mod machine;
 pub mod norm;
 pub mod pool;

@@ -25,6 +25,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::conv::{Geometry, Im2col};
+use super::dots::{self, Dots};
 use super::machine::Machine;
 use super::winograd::{self, Tiling};
 
@@ -43,11 +44,16 @@ pub enum Pass {
 pub enum Plan {
     Im2col(Im2col),
     Winograd(Tiling),
+    Dots(Dots),
 }
 
 impl Plan {
-    /// The plan used where nothing was tuned.
+    /// The plan used where nothing was tuned: dot products for a forward pass with few
+    /// output columns and a weight that streams from memory, else im2col.
     pub fn default_for(pass: Pass, g: &Geometry, machine: &Machine) -> Plan {
+        if pass == Pass::Forward && dots::streams(g, machine) {
+            return Plan::Dots(Dots::default_for(g, rayon::current_num_threads()));
+        }
         Plan::Im2col(Im2col::default_for(pass, g, machine))
     }
 
@@ -56,6 +62,7 @@ impl Plan {
         match self {
             Plan::Im2col(cuts) => cuts.fits(pass, g),
             Plan::Winograd(tiling) => pass != Pass::WeightGrad && tiling.fits(g),
+            Plan::Dots(cuts) => pass == Pass::Forward && cuts.fits(),
         }
     }
 }
@@ -71,6 +78,7 @@ impl std::fmt::Display for Plan {
                 Ok(())
             }
             Plan::Winograd(t) => write!(f, "winograd {} tiles × {} channels", t.tiles, t.channels),
+            Plan::Dots(d) => write!(f, "dot products, {} output channels a task", d.rows),
         }
     }
 }
@@ -93,8 +101,13 @@ pub fn describe(g: &Geometry) -> String {
 
 /// The candidates timed for `pass` on `g`, the default first: im2col's default with its
 /// chunk and block halved and doubled, the output channels split over the threads where the
-/// batch is too small to split the columns, and Winograd where it applies.
+/// batch is too small to split the columns, dot products in bands of three sizes where the
+/// output has few columns, and Winograd where it applies.
 pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -> Vec<Plan> {
+    let dot_products = || {
+        let d = Dots::default_for(g, threads);
+        [d.rows, d.rows / 2, d.rows * 2].map(|rows| Plan::Dots(Dots { rows: rows.max(1) }))
+    };
     let d = Im2col::default_for(pass, g, machine);
     let mut im2col = vec![
         d,
@@ -123,7 +136,11 @@ pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -
             });
         }
     }
-    let mut plans: Vec<Plan> = im2col.into_iter().map(Plan::Im2col).collect();
+    let mut plans = vec![Plan::default_for(pass, g, machine)];
+    plans.extend(im2col.into_iter().map(Plan::Im2col));
+    if pass == Pass::Forward && dots::eligible(g) {
+        plans.extend(dot_products());
+    }
     if pass != Pass::WeightGrad && winograd::eligible(g) {
         // A chunk's transformed input and products (16 × (channels + out_channels) × tiles
         // floats) about the size of L2, and twice and four times that (wider products).
@@ -208,8 +225,10 @@ struct CacheFile {
     entries: Vec<Entry>,
 }
 
-/// Bumped whenever a plan's meaning changes, so an older file is not read as this one.
-const FORMAT: u32 = 1;
+/// Bumped whenever a plan's meaning or the set of candidates changes, so an older file is
+/// not read as this one and its shapes are timed again against the new candidates
+/// (format 2: dot products).
+const FORMAT: u32 = 2;
 const FILE_NAME: &str = "conv-plans.json";
 
 type Key = (Pass, Geometry);
@@ -670,6 +689,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("conv-plans.json");
         let stale = serde_json::json!({"format": FORMAT + 1, "entries": []}).to_string();
+        let stale_says = format!("in format {} of another rcfusion version", FORMAT + 1);
         for (bytes, says) in [
             (
                 &b"{\"format\": 1, \"entries\": [{\"cpu\": "[..],
@@ -677,7 +697,7 @@ mod tests {
             ),
             (&b"\xff\xfe garbage"[..], "is not a plan cache"),
             (&b"[1, 2, 3]"[..], "is not a plan cache"),
-            (stale.as_bytes(), "in format 2 of another rcfusion version"),
+            (stale.as_bytes(), &stale_says[..]),
         ] {
             std::fs::write(&path, bytes).unwrap();
             let (plans, warnings) = load(&path, "cpu", 2);
@@ -756,6 +776,51 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn dot_products_are_offered_for_few_columns_and_the_default_where_the_weight_streams() {
+        let machine = Machine {
+            cpu: "test".into(),
+            l1d_bytes: 48 << 10,
+            l2_bytes: 2 << 20,
+            l3_bytes: 32 << 20,
+        };
+        let is_dots = |p: &Plan| matches!(p, Plan::Dots(_));
+        // 16 columns and a 192-byte weight: offered beside im2col, which stays the default.
+        let small = Geometry {
+            height: 4,
+            width: 4,
+            kernel: [1, 1],
+            padding: [0, 0],
+            ..shape(1)
+        };
+        // The deepest projection: one column and a 51 MB weight.
+        let deep = Geometry::square(1, 512, 7, 512, [7, 7, 0]);
+        let forward = candidates(Pass::Forward, &small, &machine, 2);
+        assert!(
+            forward.iter().any(is_dots) && !is_dots(&forward[0]),
+            "{forward:?}"
+        );
+        let forward = candidates(Pass::Forward, &deep, &machine, 2);
+        assert!(is_dots(&forward[0]), "{forward:?}");
+        assert!(
+            forward.iter().any(|p| matches!(p, Plan::Im2col(_))),
+            "{forward:?}"
+        );
+        for pass in [Pass::InputGrad, Pass::WeightGrad] {
+            for g in [small, deep] {
+                let plans = candidates(pass, &g, &machine, 2);
+                assert!(!plans.iter().any(is_dots), "{pass:?} {plans:?}");
+                assert!(!is_dots(&Plan::default_for(pass, &g, &machine)));
+            }
+        }
+        // Many columns: not offered.
+        assert!(
+            !candidates(Pass::Forward, &shape(1), &machine, 2)
+                .iter()
+                .any(is_dots)
+        );
     }
 
     #[test]

@@ -1,0 +1,580 @@
+//! Forward convolutions with few output columns (batch × output positions): the projection
+//! blocks' k×k stride-k and 1×1 convolutions on the deep levels, and any layer of a small
+//! batch at a small map. Each output is the dot product of a weight row with one patch, so
+//! the weight is read once, in its own layout, straight from memory.
+//!
+//! Through im2col a product with a handful of columns is as much packing as arithmetic: the
+//! matrix library copies every weight row it multiplies (up to 51 MB a call at batch 1), and
+//! its thin kernels keep few accumulators busy. Here the patches (at most a few MB) stay in
+//! cache while the weight streams past them once; a task is a band of output channels. Below
+//! 16 columns a vector's lanes split each dot product along the patch; from 16 on they hold
+//! 16 columns, each weight element broadcast to them.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::conv::{
+    Chunk, Epilogue, Geometry, Source, check_epilogue, check_input, check_weight, im2col,
+};
+use super::machine::Machine;
+
+/// How the work is cut: `rows` output channels per task.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Dots {
+    pub rows: usize,
+}
+
+/// The most output columns (batch × positions) the plan is offered for. Beyond, a band of
+/// weight rows is reused by so many columns that packing it pays, and im2col's products win.
+pub const MAX_COLUMNS: usize = 64;
+
+/// Lanes of a vector: one AVX-512 register.
+const LANES: usize = 16;
+
+/// From this many columns on, the lanes run along the columns (each weight element
+/// broadcast); below, along the patch (each lane a part of the dot product), so a single
+/// column still fills them.
+const BROADCAST_COLUMNS: usize = LANES;
+
+impl Dots {
+    /// Bands that give each thread four tasks.
+    pub fn default_for(g: &Geometry, threads: usize) -> Self {
+        Self {
+            rows: g.out_channels.div_ceil(4 * threads.max(1)).max(1),
+        }
+    }
+
+    pub fn fits(&self) -> bool {
+        self.rows >= 1
+    }
+}
+
+/// Whether `g`'s output has few enough columns for the plan to be offered.
+pub fn eligible(g: &Geometry) -> bool {
+    g.batch * g.positions() <= MAX_COLUMNS
+}
+
+/// Whether the default plan for `g`'s forward pass is dot products: few columns and a weight
+/// larger than L2, which the network reads from memory once per call. Measured so (weights
+/// read cold, `BATCH=1 cargo bench --bench conv`), dot products beat im2col's default
+/// 1.4–3.8× on the projection blocks' such shapes; the tuner settles the backbone's (layer 4
+/// at batch 1 ran 15% faster by im2col).
+pub fn streams(g: &Geometry, machine: &Machine) -> bool {
+    eligible(g) && 4 * g.out_channels * g.patch_len() > machine.l2_bytes
+}
+
+/// `y = conv(x, w)`, then `epilogue`, by dot products: `[batch, out_channels, out_h, out_w]`.
+pub fn forward(
+    x: &[f32],
+    w: &[f32],
+    g: &Geometry,
+    epilogue: Option<Epilogue>,
+    cuts: Dots,
+) -> Vec<f32> {
+    check_input(g, x);
+    check_weight(g, w);
+    check_epilogue(g, &epilogue);
+    let (k, positions) = (g.patch_len(), g.positions());
+    let columns = g.batch * positions;
+    let patches = Patches::new(x, g);
+    // `[out_channels, columns]`, which is `y` itself for one image.
+    let mut products = vec![0.0f32; g.out_channels * columns];
+    let rows = cuts.rows.max(1);
+    products
+        .par_chunks_mut(rows * columns)
+        .zip(w.par_chunks(rows * k))
+        .enumerate()
+        .for_each(|(band, (out, w))| {
+            patches.multiply(w, k, out);
+            if g.batch == 1
+                && let Some(e) = &epilogue
+            {
+                for (r, row) in out.chunks_exact_mut(positions).enumerate() {
+                    let o = band * rows + r;
+                    e.apply(o, row, o * positions);
+                }
+            }
+        });
+    if g.batch == 1 {
+        return products;
+    }
+    let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
+    y.par_chunks_mut(g.out_channels * positions)
+        .enumerate()
+        .for_each(|(image, planes)| {
+            for (o, plane) in planes.chunks_exact_mut(positions).enumerate() {
+                plane.copy_from_slice(&products[o * columns + image * positions..][..positions]);
+                if let Some(e) = &epilogue {
+                    e.apply(o, plane, (image * g.out_channels + o) * positions);
+                }
+            }
+        });
+    y
+}
+
+/// The im2col matrix of the whole batch, laid out for the kernel that reads it.
+enum Patches {
+    /// `[columns, patch_len]`: a patch per row, for dot products along it.
+    Rows { data: Vec<f32>, columns: usize },
+    /// `[patch_len, width]`, the columns zero-padded to `width`, a whole number of vectors:
+    /// a vector of columns per weight element.
+    Columns {
+        data: Vec<f32>,
+        columns: usize,
+        width: usize,
+    },
+}
+
+impl Patches {
+    fn new(x: &[f32], g: &Geometry) -> Self {
+        let k = g.patch_len();
+        let columns = g.batch * g.positions();
+        let source = Source::new(x, g);
+        let mut col = vec![0.0f32; k * columns];
+        let batch = Chunk {
+            image: 0,
+            images: g.batch,
+            rows: 0..g.out_height(),
+        };
+        // Bands of input channels, each its own rows of the matrix, on every thread.
+        let taps = g.kernel[0] * g.kernel[1];
+        let per_task = g.channels.div_ceil(4 * rayon::current_num_threads()).max(1);
+        col.par_chunks_mut(per_task * taps * columns)
+            .enumerate()
+            .for_each(|(task, rows)| {
+                let first = task * per_task;
+                let channels = first..(first + per_task).min(g.channels);
+                im2col(&source, g, &batch, channels, rows);
+            });
+        if columns >= BROADCAST_COLUMNS {
+            let width = columns.next_multiple_of(LANES);
+            if width == columns {
+                return Patches::Columns {
+                    data: col,
+                    columns,
+                    width,
+                };
+            }
+            let mut data = vec![0.0f32; k * width];
+            for (dst, src) in data.chunks_exact_mut(width).zip(col.chunks_exact(columns)) {
+                dst[..columns].copy_from_slice(src);
+            }
+            return Patches::Columns {
+                data,
+                columns,
+                width,
+            };
+        }
+        // One column needs no transposing.
+        let mut data = col.clone();
+        if columns > 1 {
+            for (e, line) in col.chunks_exact(columns).enumerate() {
+                for (n, &v) in line.iter().enumerate() {
+                    data[n * k + e] = v;
+                }
+            }
+        }
+        Patches::Rows { data, columns }
+    }
+
+    /// `out[r][n] = Σ_e w[r][e] · patch_n[e]` for a band of weight rows (`[rows, k]`).
+    fn multiply(&self, w: &[f32], k: usize, out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, checked just above; the function is the portable
+            // driver over the AVX-512 kernels (`the_portable_kernels_match_the_cpus_own`).
+            return unsafe { self.multiply_avx512(w, k, out) };
+        }
+        self.multiply_by::<Portable>(w, k, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn multiply_avx512(&self, w: &[f32], k: usize, out: &mut [f32]) {
+        self.multiply_by::<Avx512>(w, k, out)
+    }
+
+    #[inline(always)]
+    fn multiply_by<L: Lanes>(&self, w: &[f32], k: usize, out: &mut [f32]) {
+        match self {
+            Patches::Rows { data, columns } => along_patches::<L>(w, data, k, *columns, out),
+            Patches::Columns {
+                data,
+                columns,
+                width,
+            } => along_columns::<L>(w, data, k, *columns, *width, out),
+        }
+    }
+}
+
+/// Rows of a register tile along the patches, and its columns at most: 16 accumulators.
+const TILE_ROWS: usize = 4;
+const TILE_COLUMNS: usize = 4;
+
+/// [`Patches::multiply`] over patch rows, in register tiles of up to 4 weight rows × 4 patches
+/// (each weight row read once from memory and from cache for the other patches).
+#[inline(always)]
+fn along_patches<L: Lanes>(w: &[f32], patches: &[f32], k: usize, columns: usize, out: &mut [f32]) {
+    let rows = out.len() / columns;
+    for r in (0..rows).step_by(TILE_ROWS) {
+        for n in (0..columns).step_by(TILE_COLUMNS) {
+            let tile = Tile {
+                w,
+                patches,
+                k,
+                row: r,
+                column: n,
+            };
+            match (TILE_ROWS.min(rows - r), TILE_COLUMNS.min(columns - n)) {
+                (4, 4) => tile.write::<L, 4, 4>(out, columns),
+                (4, 3) => tile.write::<L, 4, 3>(out, columns),
+                (4, 2) => tile.write::<L, 4, 2>(out, columns),
+                (4, 1) => tile.write::<L, 4, 1>(out, columns),
+                (tile_rows, 4) => tile.rows_one_by_one::<L, 4>(tile_rows, out, columns),
+                (tile_rows, 3) => tile.rows_one_by_one::<L, 3>(tile_rows, out, columns),
+                (tile_rows, 2) => tile.rows_one_by_one::<L, 2>(tile_rows, out, columns),
+                (tile_rows, _) => tile.rows_one_by_one::<L, 1>(tile_rows, out, columns),
+            }
+        }
+    }
+}
+
+/// A register tile of [`along_patches`]: weight rows from `row`, patches from `column`.
+#[derive(Clone, Copy)]
+struct Tile<'a> {
+    w: &'a [f32],
+    patches: &'a [f32],
+    k: usize,
+    row: usize,
+    column: usize,
+}
+
+impl Tile<'_> {
+    #[inline(always)]
+    fn write<L: Lanes, const R: usize, const Q: usize>(&self, out: &mut [f32], columns: usize) {
+        let w: [&[f32]; R] = std::array::from_fn(|r| &self.w[(self.row + r) * self.k..][..self.k]);
+        let p: [&[f32]; Q] =
+            std::array::from_fn(|q| &self.patches[(self.column + q) * self.k..][..self.k]);
+        let sums = L::dots(
+            w.map(|row| row.as_chunks::<LANES>().0),
+            p.map(|row| row.as_chunks::<LANES>().0),
+        );
+        let tail = self.k / LANES * LANES;
+        for r in 0..R {
+            for q in 0..Q {
+                let rest: f32 = (tail..self.k).map(|e| w[r][e] * p[q][e]).sum();
+                out[(self.row + r) * columns + self.column + q] = sums[r][q] + rest;
+            }
+        }
+    }
+
+    /// The last rows of a band that is not a whole number of tiles.
+    #[inline(always)]
+    fn rows_one_by_one<L: Lanes, const Q: usize>(
+        &self,
+        rows: usize,
+        out: &mut [f32],
+        columns: usize,
+    ) {
+        for r in 0..rows {
+            let tile = Tile {
+                row: self.row + r,
+                ..*self
+            };
+            tile.write::<L, 1, Q>(out, columns);
+        }
+    }
+}
+
+/// [`Patches::multiply`] over columns, `width / 16` vectors of them, in tiles of as many
+/// weight rows as keep 24 accumulators busy; each weight row is read once.
+#[inline(always)]
+fn along_columns<L: Lanes>(
+    w: &[f32],
+    patches: &[f32],
+    k: usize,
+    columns: usize,
+    width: usize,
+    out: &mut [f32],
+) {
+    let rows = out.len() / columns;
+    let vectors: &[[f32; LANES]] = patches.as_chunks::<LANES>().0;
+    let mut r = 0;
+    while r < rows {
+        let left = rows - r;
+        // The widest tile that the rows left fill: 24 accumulators, then fewer.
+        r += match (width / LANES, left) {
+            (1, 16..) => broadcast::<L, 16, 1>(w, vectors, k, r, columns, out),
+            (2, 12..) => broadcast::<L, 12, 2>(w, vectors, k, r, columns, out),
+            (3, 8..) => broadcast::<L, 8, 3>(w, vectors, k, r, columns, out),
+            (4, 6..) => broadcast::<L, 6, 4>(w, vectors, k, r, columns, out),
+            (1 | 2, 8..) => match width / LANES {
+                1 => broadcast::<L, 8, 1>(w, vectors, k, r, columns, out),
+                _ => broadcast::<L, 8, 2>(w, vectors, k, r, columns, out),
+            },
+            (v, 4..) => match v {
+                1 => broadcast::<L, 4, 1>(w, vectors, k, r, columns, out),
+                2 => broadcast::<L, 4, 2>(w, vectors, k, r, columns, out),
+                3 => broadcast::<L, 4, 3>(w, vectors, k, r, columns, out),
+                _ => broadcast::<L, 4, 4>(w, vectors, k, r, columns, out),
+            },
+            (v, 2..) => match v {
+                1 => broadcast::<L, 2, 1>(w, vectors, k, r, columns, out),
+                2 => broadcast::<L, 2, 2>(w, vectors, k, r, columns, out),
+                3 => broadcast::<L, 2, 3>(w, vectors, k, r, columns, out),
+                _ => broadcast::<L, 2, 4>(w, vectors, k, r, columns, out),
+            },
+            (v, _) => match v {
+                1 => broadcast::<L, 1, 1>(w, vectors, k, r, columns, out),
+                2 => broadcast::<L, 1, 2>(w, vectors, k, r, columns, out),
+                3 => broadcast::<L, 1, 3>(w, vectors, k, r, columns, out),
+                _ => broadcast::<L, 1, 4>(w, vectors, k, r, columns, out),
+            },
+        };
+    }
+}
+
+/// `R` weight rows from `row` times the `V` vectors of columns; returns `R`.
+#[inline(always)]
+fn broadcast<L: Lanes, const R: usize, const V: usize>(
+    w: &[f32],
+    vectors: &[[f32; LANES]],
+    k: usize,
+    row: usize,
+    columns: usize,
+    out: &mut [f32],
+) -> usize {
+    let w: [&[f32]; R] = std::array::from_fn(|r| &w[(row + r) * k..][..k]);
+    let sums = L::broadcasts::<R, V>(w, &vectors[..k * V]);
+    for (r, sums) in sums.iter().enumerate() {
+        let flat = sums.as_flattened();
+        out[(row + r) * columns..][..columns].copy_from_slice(&flat[..columns]);
+    }
+    R
+}
+
+/// The inner loops, on the CPU's vectors.
+trait Lanes {
+    /// `[r][q] = Σ_i w[r][i] · p[q][i]`, each lane summing a sixteenth of the products.
+    fn dots<const R: usize, const Q: usize>(
+        w: [&[[f32; LANES]]; R],
+        p: [&[[f32; LANES]]; Q],
+    ) -> [[f32; Q]; R];
+
+    /// `[r][v] = Σ_e w[r][e] · p[e · V + v]`: a vector of columns per weight element.
+    fn broadcasts<const R: usize, const V: usize>(
+        w: [&[f32]; R],
+        p: &[[f32; LANES]],
+    ) -> [[[f32; LANES]; V]; R];
+}
+
+/// Arrays that the compiler vectorises for the CPU the binary was built for.
+struct Portable;
+
+impl Lanes for Portable {
+    #[inline(always)]
+    fn dots<const R: usize, const Q: usize>(
+        w: [&[[f32; LANES]]; R],
+        p: [&[[f32; LANES]]; Q],
+    ) -> [[f32; Q]; R] {
+        let mut acc = [[[0.0f32; LANES]; Q]; R];
+        for i in 0..p[0].len() {
+            for r in 0..R {
+                for q in 0..Q {
+                    for l in 0..LANES {
+                        acc[r][q][l] += w[r][i][l] * p[q][i][l];
+                    }
+                }
+            }
+        }
+        acc.map(|row| row.map(|v| v.iter().sum()))
+    }
+
+    #[inline(always)]
+    fn broadcasts<const R: usize, const V: usize>(
+        w: [&[f32]; R],
+        p: &[[f32; LANES]],
+    ) -> [[[f32; LANES]; V]; R] {
+        let mut acc = [[[0.0f32; LANES]; V]; R];
+        for (e, pv) in p.chunks_exact(V).enumerate() {
+            for r in 0..R {
+                let b = w[r][e];
+                for v in 0..V {
+                    for l in 0..LANES {
+                        acc[r][v][l] += b * pv[v][l];
+                    }
+                }
+            }
+        }
+        acc
+    }
+}
+
+/// AVX-512 registers and fused multiply-adds: the compiler's own vectorisation of the
+/// portable tiles spread their accumulators over 128-bit registers and spilled them.
+#[cfg(target_arch = "x86_64")]
+struct Avx512;
+
+/// The intrinsics [`Avx512`]'s kernels use. They are inlined into `multiply_avx512`, the only
+/// caller of those kernels, which runs only where the CPU has AVX-512F (`Patches::multiply`
+/// checks); `dot_products_match_the_definition` runs both kernels.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    #[inline(always)]
+    pub fn zero() -> __m512 {
+        // SAFETY: AVX-512F is there (see the module); no memory is touched.
+        unsafe { _mm512_setzero_ps() }
+    }
+
+    #[inline(always)]
+    pub fn load(v: &[f32; 16]) -> __m512 {
+        // SAFETY: AVX-512F is there; the pointer is to sixteen valid floats, and the load
+        // needs no alignment.
+        unsafe { _mm512_loadu_ps(v.as_ptr()) }
+    }
+
+    #[inline(always)]
+    pub fn splat(x: f32) -> __m512 {
+        // SAFETY: AVX-512F is there; no memory is touched.
+        unsafe { _mm512_set1_ps(x) }
+    }
+
+    /// `a · b + c`, lane by lane.
+    #[inline(always)]
+    pub fn fma(a: __m512, b: __m512, c: __m512) -> __m512 {
+        // SAFETY: AVX-512F is there; no memory is touched.
+        unsafe { _mm512_fmadd_ps(a, b, c) }
+    }
+
+    #[inline(always)]
+    pub fn sum(v: __m512) -> f32 {
+        // SAFETY: AVX-512F is there; no memory is touched.
+        unsafe { _mm512_reduce_add_ps(v) }
+    }
+
+    #[inline(always)]
+    pub fn lanes(v: __m512) -> [f32; 16] {
+        let mut lanes = [0.0f32; 16];
+        // SAFETY: AVX-512F is there; the pointer is to sixteen writable floats, and the
+        // store needs no alignment.
+        unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), v) };
+        lanes
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes for Avx512 {
+    #[inline(always)]
+    fn dots<const R: usize, const Q: usize>(
+        w: [&[[f32; LANES]]; R],
+        p: [&[[f32; LANES]]; Q],
+    ) -> [[f32; Q]; R] {
+        use avx512::*;
+        let mut acc = [[zero(); Q]; R];
+        for i in 0..p[0].len() {
+            let pv: [_; Q] = std::array::from_fn(|q| load(&p[q][i]));
+            for r in 0..R {
+                let wv = load(&w[r][i]);
+                for q in 0..Q {
+                    acc[r][q] = fma(wv, pv[q], acc[r][q]);
+                }
+            }
+        }
+        acc.map(|row| row.map(sum))
+    }
+
+    #[inline(always)]
+    fn broadcasts<const R: usize, const V: usize>(
+        w: [&[f32]; R],
+        p: &[[f32; LANES]],
+    ) -> [[[f32; LANES]; V]; R] {
+        use avx512::*;
+        let mut acc = [[zero(); V]; R];
+        for (e, pv) in p.chunks_exact(V).enumerate() {
+            let pv: [_; V] = std::array::from_fn(|v| load(&pv[v]));
+            for r in 0..R {
+                let b = splat(w[r][e]);
+                for v in 0..V {
+                    acc[r][v] = fma(b, pv[v], acc[r][v]);
+                }
+            }
+        }
+        acc.map(|row| row.map(lanes))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::conv::tests::{Maps, close, reference, values};
+
+    fn g(
+        batch: usize,
+        channels: usize,
+        size: usize,
+        out: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+    ) -> Geometry {
+        Geometry::square(batch, channels, size, out, [k, s, p])
+    }
+
+    /// Along the patches: the projection blocks' shapes in small (k×k stride k with the last
+    /// rows and columns unread, 1×1), a depth with a tail that is not a whole vector. Along
+    /// the columns: one to four vectors of them, each with whole tiles of weight rows and
+    /// rows left over, and a padded strided kernel.
+    fn geometries() -> Vec<Geometry> {
+        vec![
+            g(1, 5, 14, 9, 7, 7, 0),
+            g(3, 4, 16, 6, 7, 7, 0),
+            g(2, 37, 2, 11, 1, 1, 0),
+            g(1, 43, 5, 7, 5, 5, 0),
+            g(1, 3, 4, 37, 1, 1, 0),
+            g(1, 2, 5, 25, 1, 1, 0),
+            g(1, 5, 6, 19, 1, 1, 0),
+            g(2, 4, 5, 29, 1, 1, 0),
+            g(1, 3, 9, 5, 3, 2, 1),
+            g(5, 2, 3, 13, 3, 1, 1),
+        ]
+    }
+
+    #[test]
+    fn dot_products_match_the_definition() {
+        for g in geometries() {
+            assert!(eligible(&g), "{g:?}");
+            let x = values(g.batch * g.input_len(), 21);
+            let w = values(g.out_channels * g.patch_len(), 22);
+            let dy = vec![0.0; g.batch * g.out_channels * g.positions()];
+            let [y, ..] = reference(&x, &w, &dy, &g);
+            let maps = Maps::new(&g);
+            for rows in [1, 3, 4, 5, 17, g.out_channels] {
+                for (e, expected) in maps.cases(&g, &y) {
+                    let got = forward(&x, &w, &g, e, Dots { rows });
+                    close(
+                        &got,
+                        &expected,
+                        &format!("y with {e:?}, {g:?}, {rows} rows"),
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_portable_kernels_match_the_cpus_own() {
+        for g in [g(1, 43, 5, 7, 5, 5, 0), g(2, 4, 5, 29, 1, 1, 0)] {
+            let x = values(g.batch * g.input_len(), 23);
+            let w = values(g.out_channels * g.patch_len(), 24);
+            let patches = Patches::new(&x, &g);
+            let outputs = g.out_channels * g.batch * g.positions();
+            let mut fast = vec![0.0; outputs];
+            patches.multiply(&w, g.patch_len(), &mut fast);
+            let mut portable = vec![0.0; outputs];
+            patches.multiply_by::<Portable>(&w, g.patch_len(), &mut portable);
+            close(&portable, &fast, &format!("{g:?}"));
+        }
+    }
+}
