@@ -184,10 +184,7 @@ mod tests {
 
     use super::*;
     use crate::backend::{self, BackendKind};
-
-    fn values(t: Tensor<2>) -> Vec<f32> {
-        t.into_data().convert::<f32>().try_to_vec().unwrap()
-    }
+    use crate::model::layers::tests::values;
 
     /// GRU dropout as the authors ran it: active in training only, one mask per sequence on
     /// the inputs and one on the state, and no change at all to evaluation.

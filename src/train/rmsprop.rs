@@ -225,9 +225,7 @@ mod tests {
     use burn::optim::decay::WeightDecayConfig;
     use burn::optim::{GradientsParams, ModuleOptimizer, RmsPropConfig};
 
-    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().convert::<f32>().try_to_vec().unwrap()
-    }
+    use crate::model::layers::tests::values;
 
     /// Fixed values, not from the device's generator, which other tests draw from concurrently.
     fn wave(n: usize, rate: f32, phase: f32) -> Vec<f32> {
