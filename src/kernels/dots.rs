@@ -58,7 +58,7 @@ pub fn eligible(g: &Geometry) -> bool {
 /// larger than L2, which the network reads from memory once per call. Measured so (weights
 /// read cold, `BATCH=1 cargo bench --bench conv`), dot products beat im2col's default
 /// 1.4–3.8× on the projection blocks' such shapes; the tuner settles the backbone's (layer 4
-/// at batch 1 ran 15% faster by im2col).
+/// at batch 1 goes either way between runs).
 pub fn streams(g: &Geometry, machine: &Machine) -> bool {
     eligible(g) && 4 * g.out_channels * g.patch_len() > machine.l2_bytes
 }
@@ -76,6 +76,16 @@ pub fn forward(
     check_epilogue(g, &epilogue);
     let (k, positions) = (g.patch_len(), g.positions());
     let columns = g.batch * positions;
+    if columns == 0 || k == 0 || g.out_channels == 0 {
+        // Nothing to multiply: an empty batch, or no input channels (every sum is empty).
+        let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
+        if let Some(e) = &epilogue {
+            for (i, plane) in y.chunks_exact_mut(positions.max(1)).enumerate() {
+                e.apply(i % g.out_channels.max(1), plane, i * positions);
+            }
+        }
+        return y;
+    }
     let patches = Patches::new(x, g);
     // `[out_channels, columns]`, which is `y` itself for one image.
     let mut products = vec![0.0f32; g.out_channels * columns];
@@ -148,17 +158,18 @@ impl Patches {
             });
         if columns >= BROADCAST_COLUMNS {
             let width = columns.next_multiple_of(LANES);
-            if width == columns {
-                return Patches::Columns {
-                    data: col,
-                    columns,
-                    width,
-                };
-            }
-            let mut data = vec![0.0f32; k * width];
-            for (dst, src) in data.chunks_exact_mut(width).zip(col.chunks_exact(columns)) {
-                dst[..columns].copy_from_slice(src);
-            }
+            let data = if width == columns {
+                col
+            } else {
+                let mut padded = vec![0.0f32; k * width];
+                for (dst, src) in padded
+                    .chunks_exact_mut(width)
+                    .zip(col.chunks_exact(columns))
+                {
+                    dst[..columns].copy_from_slice(src);
+                }
+                padded
+            };
             return Patches::Columns {
                 data,
                 columns,
@@ -166,14 +177,17 @@ impl Patches {
             };
         }
         // One column needs no transposing.
-        let mut data = col.clone();
-        if columns > 1 {
+        let data = if columns == 1 {
+            col
+        } else {
+            let mut rows = vec![0.0f32; k * columns];
             for (e, line) in col.chunks_exact(columns).enumerate() {
                 for (n, &v) in line.iter().enumerate() {
-                    data[n * k + e] = v;
+                    rows[n * k + e] = v;
                 }
             }
-        }
+            rows
+        };
         Patches::Rows { data, columns }
     }
 
@@ -525,7 +539,8 @@ mod tests {
     /// Along the patches: the projection blocks' shapes in small (k×k stride k with the last
     /// rows and columns unread, 1×1), a depth with a tail that is not a whole vector. Along
     /// the columns: one to four vectors of them, each with whole tiles of weight rows and
-    /// rows left over, and a padded strided kernel.
+    /// rows left over, and a padded strided kernel. And nothing to multiply: an empty batch, no
+    /// input channels.
     fn geometries() -> Vec<Geometry> {
         vec![
             g(1, 5, 14, 9, 7, 7, 0),
@@ -538,6 +553,8 @@ mod tests {
             g(2, 4, 5, 29, 1, 1, 0),
             g(1, 3, 9, 5, 3, 2, 1),
             g(5, 2, 3, 13, 3, 1, 1),
+            g(0, 4, 7, 5, 7, 7, 0),
+            g(2, 0, 7, 5, 7, 7, 0),
         ]
     }
 
