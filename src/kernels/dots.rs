@@ -367,155 +367,146 @@ fn broadcast<L: Lanes, const R: usize, const V: usize>(
     R
 }
 
-/// The inner loops, on the CPU's vectors.
+/// The inner loops, written once over a vector of [`LANES`] floats and its few operations.
 trait Lanes {
+    type Vector: Copy;
+
+    fn zero() -> Self::Vector;
+    fn load(v: &[f32; LANES]) -> Self::Vector;
+    fn splat(x: f32) -> Self::Vector;
+    /// `a · b + c`, lane by lane.
+    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector;
+    fn sum(v: Self::Vector) -> f32;
+    fn lanes(v: Self::Vector) -> [f32; LANES];
+
     /// `[r][q] = Σ_i w[r][i] · p[q][i]`, each lane summing a sixteenth of the products.
-    fn dots<const R: usize, const Q: usize>(
-        w: [&[[f32; LANES]]; R],
-        p: [&[[f32; LANES]]; Q],
-    ) -> [[f32; Q]; R];
-
-    /// `[r][v] = Σ_e w[r][e] · p[e · V + v]`: a vector of columns per weight element.
-    fn broadcasts<const R: usize, const V: usize>(
-        w: [&[f32]; R],
-        p: &[[f32; LANES]],
-    ) -> [[[f32; LANES]; V]; R];
-}
-
-/// Arrays that the compiler vectorises for the CPU the binary was built for.
-struct Portable;
-
-impl Lanes for Portable {
     #[inline(always)]
     fn dots<const R: usize, const Q: usize>(
         w: [&[[f32; LANES]]; R],
         p: [&[[f32; LANES]]; Q],
     ) -> [[f32; Q]; R] {
-        let mut acc = [[[0.0f32; LANES]; Q]; R];
+        let mut acc = [[Self::zero(); Q]; R];
         for i in 0..p[0].len() {
+            let pv: [_; Q] = std::array::from_fn(|q| Self::load(&p[q][i]));
             for r in 0..R {
+                let wv = Self::load(&w[r][i]);
                 for q in 0..Q {
-                    for l in 0..LANES {
-                        acc[r][q][l] += w[r][i][l] * p[q][i][l];
-                    }
+                    acc[r][q] = Self::mul_add(wv, pv[q], acc[r][q]);
                 }
             }
         }
-        acc.map(|row| row.map(|v| v.iter().sum()))
+        acc.map(|row| row.map(Self::sum))
     }
 
+    /// `[r][v] = Σ_e w[r][e] · p[e · V + v]`: a vector of columns per weight element.
     #[inline(always)]
     fn broadcasts<const R: usize, const V: usize>(
         w: [&[f32]; R],
         p: &[[f32; LANES]],
     ) -> [[[f32; LANES]; V]; R] {
-        let mut acc = [[[0.0f32; LANES]; V]; R];
+        let mut acc = [[Self::zero(); V]; R];
         for (e, pv) in p.chunks_exact(V).enumerate() {
+            let pv: [_; V] = std::array::from_fn(|v| Self::load(&pv[v]));
             for r in 0..R {
-                let b = w[r][e];
+                let b = Self::splat(w[r][e]);
                 for v in 0..V {
-                    for l in 0..LANES {
-                        acc[r][v][l] += b * pv[v][l];
-                    }
+                    acc[r][v] = Self::mul_add(b, pv[v], acc[r][v]);
                 }
             }
         }
-        acc
+        acc.map(|row| row.map(Self::lanes))
+    }
+}
+
+/// Arrays that the compiler vectorises for the CPU the binary was built for (a separate
+/// multiply and add: without a fused instruction `mul_add` is a library call).
+struct Portable;
+
+impl Lanes for Portable {
+    type Vector = [f32; LANES];
+
+    #[inline(always)]
+    fn zero() -> Self::Vector {
+        [0.0; LANES]
+    }
+
+    #[inline(always)]
+    fn load(v: &[f32; LANES]) -> Self::Vector {
+        *v
+    }
+
+    #[inline(always)]
+    fn splat(x: f32) -> Self::Vector {
+        [x; LANES]
+    }
+
+    #[inline(always)]
+    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
+        std::array::from_fn(|l| a[l] * b[l] + c[l])
+    }
+
+    #[inline(always)]
+    fn sum(v: Self::Vector) -> f32 {
+        v.iter().sum()
+    }
+
+    #[inline(always)]
+    fn lanes(v: Self::Vector) -> [f32; LANES] {
+        v
     }
 }
 
 /// AVX-512 registers and fused multiply-adds: the compiler's own vectorisation of the
 /// portable tiles spread their accumulators over 128-bit registers and spilled them.
+///
+/// Its operations are inlined into `multiply_avx512`, the only caller of the kernels over
+/// them, which runs only where the CPU has AVX-512F (`Patches::multiply` checks);
+/// `dot_products_match_the_definition` runs both kernels on it.
 #[cfg(target_arch = "x86_64")]
 struct Avx512;
 
-/// The intrinsics [`Avx512`]'s kernels use. They are inlined into `multiply_avx512`, the only
-/// caller of those kernels, which runs only where the CPU has AVX-512F (`Patches::multiply`
-/// checks); `dot_products_match_the_definition` runs both kernels.
-#[cfg(target_arch = "x86_64")]
-mod avx512 {
-    use std::arch::x86_64::*;
-
-    #[inline(always)]
-    pub fn zero() -> __m512 {
-        // SAFETY: AVX-512F is there (see the module); no memory is touched.
-        unsafe { _mm512_setzero_ps() }
-    }
-
-    #[inline(always)]
-    pub fn load(v: &[f32; 16]) -> __m512 {
-        // SAFETY: AVX-512F is there; the pointer is to sixteen valid floats, and the load
-        // needs no alignment.
-        unsafe { _mm512_loadu_ps(v.as_ptr()) }
-    }
-
-    #[inline(always)]
-    pub fn splat(x: f32) -> __m512 {
-        // SAFETY: AVX-512F is there; no memory is touched.
-        unsafe { _mm512_set1_ps(x) }
-    }
-
-    /// `a · b + c`, lane by lane.
-    #[inline(always)]
-    pub fn fma(a: __m512, b: __m512, c: __m512) -> __m512 {
-        // SAFETY: AVX-512F is there; no memory is touched.
-        unsafe { _mm512_fmadd_ps(a, b, c) }
-    }
-
-    #[inline(always)]
-    pub fn sum(v: __m512) -> f32 {
-        // SAFETY: AVX-512F is there; no memory is touched.
-        unsafe { _mm512_reduce_add_ps(v) }
-    }
-
-    #[inline(always)]
-    pub fn lanes(v: __m512) -> [f32; 16] {
-        let mut lanes = [0.0f32; 16];
-        // SAFETY: AVX-512F is there; the pointer is to sixteen writable floats, and the
-        // store needs no alignment.
-        unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), v) };
-        lanes
-    }
-}
-
 #[cfg(target_arch = "x86_64")]
 impl Lanes for Avx512 {
+    type Vector = std::arch::x86_64::__m512;
+
     #[inline(always)]
-    fn dots<const R: usize, const Q: usize>(
-        w: [&[[f32; LANES]]; R],
-        p: [&[[f32; LANES]]; Q],
-    ) -> [[f32; Q]; R] {
-        use avx512::*;
-        let mut acc = [[zero(); Q]; R];
-        for i in 0..p[0].len() {
-            let pv: [_; Q] = std::array::from_fn(|q| load(&p[q][i]));
-            for r in 0..R {
-                let wv = load(&w[r][i]);
-                for q in 0..Q {
-                    acc[r][q] = fma(wv, pv[q], acc[r][q]);
-                }
-            }
-        }
-        acc.map(|row| row.map(sum))
+    fn zero() -> Self::Vector {
+        // SAFETY: AVX-512F is there (see `Avx512`); no memory is touched.
+        unsafe { std::arch::x86_64::_mm512_setzero_ps() }
     }
 
     #[inline(always)]
-    fn broadcasts<const R: usize, const V: usize>(
-        w: [&[f32]; R],
-        p: &[[f32; LANES]],
-    ) -> [[[f32; LANES]; V]; R] {
-        use avx512::*;
-        let mut acc = [[zero(); V]; R];
-        for (e, pv) in p.chunks_exact(V).enumerate() {
-            let pv: [_; V] = std::array::from_fn(|v| load(&pv[v]));
-            for r in 0..R {
-                let b = splat(w[r][e]);
-                for v in 0..V {
-                    acc[r][v] = fma(b, pv[v], acc[r][v]);
-                }
-            }
-        }
-        acc.map(|row| row.map(lanes))
+    fn load(v: &[f32; LANES]) -> Self::Vector {
+        // SAFETY: AVX-512F is there; the pointer is to sixteen valid floats, and the load
+        // needs no alignment.
+        unsafe { std::arch::x86_64::_mm512_loadu_ps(v.as_ptr()) }
+    }
+
+    #[inline(always)]
+    fn splat(x: f32) -> Self::Vector {
+        // SAFETY: AVX-512F is there; no memory is touched.
+        unsafe { std::arch::x86_64::_mm512_set1_ps(x) }
+    }
+
+    #[inline(always)]
+    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
+        // SAFETY: AVX-512F is there; no memory is touched.
+        unsafe { std::arch::x86_64::_mm512_fmadd_ps(a, b, c) }
+    }
+
+    #[inline(always)]
+    fn sum(v: Self::Vector) -> f32 {
+        // SAFETY: AVX-512F is there; no memory is touched.
+        unsafe { std::arch::x86_64::_mm512_reduce_add_ps(v) }
+    }
+
+    #[inline(always)]
+    fn lanes(v: Self::Vector) -> [f32; LANES] {
+        let mut lanes = [0.0f32; LANES];
+        // SAFETY: AVX-512F is there; the pointer is to sixteen writable floats, and the
+        // store needs no alignment.
+        unsafe { std::arch::x86_64::_mm512_storeu_ps(lanes.as_mut_ptr(), v) };
+        lanes
     }
 }
 
