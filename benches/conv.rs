@@ -1,10 +1,14 @@
 //! `cargo bench --bench conv`: ResNet-18's convolutions at batch 32 (`BATCH=1` for a robot's
-//! single image), 224², in GFLOP/s of the direct convolution's count: flex's own `conv2d`,
-//! then for each pass of `kernels::conv` the default plan, the fastest of the tuner's
-//! candidates (and which it is), Winograd F(2×2, 3×3) where the layer is 3×3 stride 1, and
-//! im2col's default cut where the tuner offers dot products alone.
+//! single image), 224², in GFLOP/s of the definition's multiply-add count: flex's own
+//! `conv2d`, then for each pass of `kernels::conv` the default plan, the fastest of the tuner's
+//! candidates (and which it is), the fastest Winograd F(2×2, 3×3) where the layer is 3×3 stride
+//! 1, the fastest direct convolution (forward passes), and im2col's default cut where no
+//! im2col plan is a candidate.
 //! Then the projection blocks' convolutions (k×k stride k, and 1×1 into D = 512), which run
 //! only forward through these kernels (in inference).
+//!
+//! `RUNS=n` times each plan n times (default 3) and keeps the fastest; `LAYERS=a,b` times
+//! those layers alone.
 //!
 //! Each forward call reads a weight that the calls just before it did not, as the network
 //! does: timed on one weight again and again, a projection's (up to 51 MB) stays in L3 and
@@ -19,7 +23,12 @@ use rcfusion::kernels::conv::{self, Geometry, Im2col};
 use rcfusion::kernels::machine::Machine;
 use rcfusion::kernels::tune::{self, Pass, Plan};
 
-fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
+/// The fastest of `RUNS` timed calls (default 3) after a first untimed one.
+fn best_of(mut f: impl FnMut()) -> f64 {
+    let runs = std::env::var("RUNS")
+        .ok()
+        .and_then(|r| r.parse().ok())
+        .unwrap_or(3);
     f();
     (0..runs)
         .map(|_| {
@@ -30,13 +39,14 @@ fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// The default plan's rate, the fastest candidate's rate and plan, the best Winograd rate,
-/// and im2col's default where no im2col plan is a candidate.
+/// The default plan's rate, the fastest candidate's rate and plan, the best Winograd and
+/// direct-convolution rates, and im2col's default where no im2col plan is a candidate.
 struct Rates {
     default: f64,
     tuned: f64,
     plan: Plan,
     winograd: Option<f64>,
+    direct: Option<f64>,
     im2col: Option<f64>,
 }
 
@@ -44,27 +54,32 @@ fn rates(pass: Pass, g: &Geometry, flops: f64, mut run: impl FnMut(Plan)) -> Rat
     let machine = Machine::current();
     let timed: Vec<(Plan, f64)> = tune::candidates(pass, g, machine, rayon::current_num_threads())
         .into_iter()
-        .map(|plan| (plan, flops / best_of(3, || run(plan)) / 1e9))
+        .map(|plan| (plan, flops / best_of(|| run(plan)) / 1e9))
         .collect();
     let (plan, tuned) = timed
         .iter()
         .copied()
         .max_by(|a, b| a.1.total_cmp(&b.1))
         .expect("the default is a candidate");
-    let winograd = timed
-        .iter()
-        .filter(|(p, _)| matches!(p, Plan::Winograd(_)))
-        .map(|(_, r)| *r)
-        .max_by(f64::total_cmp);
+    let best = |algorithm: fn(&Plan) -> bool| {
+        timed
+            .iter()
+            .filter(|(p, _)| algorithm(p))
+            .map(|(_, r)| *r)
+            .max_by(f64::total_cmp)
+    };
+    let winograd = best(|p| matches!(p, Plan::Winograd(_)));
+    let direct = best(|p| matches!(p, Plan::Direct(_)));
     let im2col = (!timed.iter().any(|(p, _)| matches!(p, Plan::Im2col(_)))).then(|| {
         let plan = Plan::Im2col(Im2col::default_for(pass, g, machine));
-        flops / best_of(3, || run(plan)) / 1e9
+        flops / best_of(|| run(plan)) / 1e9
     });
     Rates {
         default: timed[0].1,
         tuned,
         plan,
         winograd,
+        direct,
         im2col,
     }
 }
@@ -101,20 +116,29 @@ fn main() {
     ];
     let machine = Machine::current();
     println!(
-        "{} ({} threads, L2 {} KiB), batch {batch}; GFLOP/s; default / tuned / Winograd",
+        "{} ({} threads, L2 {} KiB), batch {batch}; GFLOP/s; default / tuned / Winograd / direct",
         machine.cpu,
         rayon::current_num_threads(),
         machine.l2_bytes >> 10
     );
     let device = Device::flex();
+    // `LAYERS=layer1,proj7` times those alone.
+    let only = std::env::var("LAYERS").ok();
+    let wanted = |name: &str| {
+        only.as_ref()
+            .is_none_or(|o| o.split(',').any(|l| l == name))
+    };
     for (name, c, hw, o, k, s, p, backward) in layers {
+        if !wanted(name) {
+            continue;
+        }
         let g = Geometry::square(batch, c, hw, o, [k, s, p]);
         let flops = 2.0 * (batch * o * g.out_height() * g.out_width() * c * k * k) as f64;
         let x = Tensor::<4>::random([batch, c, hw, hw], Distribution::Normal(0.0, 1.0), &device);
         let w = Tensor::<4>::random([o, c, k, k], Distribution::Normal(0.0, 0.1), &device);
         let options = ConvOptions::new([s, s], [p, p], [1, 1], 1);
         let flex = flops
-            / best_of(3, || {
+            / best_of(|| {
                 conv2d(x.clone(), w.clone(), None, options.clone()).into_data();
             })
             / 1e9;
@@ -158,11 +182,12 @@ fn main() {
         }
         for (pass, r) in passes {
             println!(
-                "  {:<11} {:>6.1} {:>6.1} {:>6}  ({:.2}×: {}){}",
+                "  {:<11} {:>6.1} {:>6.1} {:>6} {:>6}  ({:.2}×: {}){}",
                 format!("{pass:?}"),
                 r.default,
                 r.tuned,
                 r.winograd.map_or("-".into(), |w| format!("{w:.1}")),
+                r.direct.map_or("-".into(), |d| format!("{d:.1}")),
                 r.tuned / r.default,
                 r.plan,
                 r.im2col

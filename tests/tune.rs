@@ -33,7 +33,7 @@ fn stderr(out: &Output) -> String {
 fn entries(cache: &Path) -> Vec<serde_json::Value> {
     let text = std::fs::read(cache.join("conv-plans.json")).unwrap();
     let file: serde_json::Value = serde_json::from_slice(&text).unwrap();
-    assert_eq!(file["format"], 2);
+    assert_eq!(file["format"], 3);
     file["entries"].as_array().unwrap().clone()
 }
 
@@ -71,8 +71,11 @@ fn bench_tune_fills_the_cache_and_later_runs_reuse_it() {
         assert_eq!(e["threads"], rayon::current_num_threads());
         assert!(e["micros"].as_u64().unwrap() > 0, "{e}");
         let algorithm = e["plan"]["algorithm"].as_str().unwrap();
-        assert!(["im2col", "winograd", "dots"].contains(&algorithm), "{e}");
-        if algorithm == "dots" {
+        assert!(
+            ["im2col", "winograd", "dots", "direct"].contains(&algorithm),
+            "{e}"
+        );
+        if algorithm == "dots" || algorithm == "direct" {
             assert_eq!(e["pass"], "forward", "{e}");
         }
     }
@@ -132,7 +135,7 @@ fn tuning_off_runs_the_defaults_and_writes_nothing() {
 #[test]
 fn corrupt_stale_and_foreign_caches_fall_back_with_a_warning() {
     let foreign = serde_json::json!({
-        "format": 2,
+        "format": 3,
         "entries": [{
             "cpu": "Some Other CPU", "threads": 64, "pass": "forward",
             "shape": {"batch": 2, "channels": 64, "height": 16, "width": 16, "out_channels": 64,

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use super::machine::Machine;
 use super::tune::{self, Pass, Plan};
-use super::{dots, winograd};
+use super::{direct, dots, winograd};
 
 /// The shape of one convolution: input `[batch, channels, height, width]`, weight
 /// `[out_channels, channels, kernel[0], kernel[1]]`, symmetric zero padding.
@@ -239,7 +239,13 @@ fn plan(g: &Geometry, target: usize, threads: usize) -> Chunking {
 
 /// The output columns `[lo, hi)` of a row whose input column is `ow * stride + offset - pad`
 /// that land inside the input (`0 ≤ iw < width`).
-fn valid_range(out: usize, stride: usize, offset: usize, pad: usize, width: usize) -> Range<usize> {
+pub(super) fn valid_range(
+    out: usize,
+    stride: usize,
+    offset: usize,
+    pad: usize,
+    width: usize,
+) -> Range<usize> {
     // iw = ow * stride + offset - pad ≥ 0  ⇔  ow ≥ ceil((pad - offset) / stride)
     let lo = if pad > offset {
         (pad - offset).div_ceil(stride)
@@ -660,7 +666,21 @@ pub fn forward_by(
         Plan::Im2col(cuts) => forward_with(x, w, g, epilogue, cuts),
         Plan::Winograd(tiling) => winograd::forward(x, w, g, epilogue, tiling),
         Plan::Dots(cuts) => dots::forward(x, w, g, epilogue, cuts),
+        Plan::Direct(cut) => direct::forward(x, w, g, epilogue, cut),
     }
+}
+
+/// The output of a convolution with nothing to multiply (an empty batch, or no input
+/// channels, so that every sum is empty): zeros, mapped by the epilogue.
+pub(super) fn mapped_zeros(g: &Geometry, epilogue: &Option<Epilogue>) -> Vec<f32> {
+    let positions = g.positions();
+    let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
+    if let Some(e) = epilogue {
+        for (i, plane) in y.chunks_exact_mut(positions.max(1)).enumerate() {
+            e.apply(i % g.out_channels.max(1), plane, i * positions);
+        }
+    }
+    y
 }
 
 pub(super) fn check_epilogue(g: &Geometry, epilogue: &Option<Epilogue>) {
@@ -770,8 +790,9 @@ pub fn input_grad_by(plan: Plan, dy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32
     match plan {
         Plan::Im2col(cuts) => input_grad_with(dy, w, g, cuts),
         Plan::Winograd(tiling) => winograd::input_grad(dy, w, g, tiling),
-        // Dot products compute the forward pass only (`Plan::fits` says so).
-        Plan::Dots(_) => input_grad_with(
+        // Dot products and direct convolutions compute the forward pass only (`Plan::fits`
+        // says so).
+        Plan::Dots(_) | Plan::Direct(_) => input_grad_with(
             dy,
             w,
             g,
@@ -827,13 +848,13 @@ pub fn weight_grad(x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
     tune::choose(Pass::WeightGrad, g, |plan| weight_grad_by(plan, x, dy, g))
 }
 
-/// [`weight_grad`] by a given plan. Winograd and dot products compute no weight gradient
-/// ([`Plan::fits`] says so, and the tuner offers neither), so those plans run im2col's
-/// default cut.
+/// [`weight_grad`] by a given plan. Winograd, dot products and direct convolutions compute no
+/// weight gradient ([`Plan::fits`] says so, and the tuner offers none of them), so those plans
+/// run im2col's default cut.
 pub fn weight_grad_by(plan: Plan, x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
     let cuts = match plan {
         Plan::Im2col(cuts) => cuts,
-        Plan::Winograd(_) | Plan::Dots(_) => {
+        Plan::Winograd(_) | Plan::Dots(_) | Plan::Direct(_) => {
             Im2col::default_for(Pass::WeightGrad, g, Machine::current())
         }
     };

@@ -15,7 +15,11 @@ use serde::{Deserialize, Serialize};
 
 use super::conv::{
     Chunk, Epilogue, Geometry, Source, check_epilogue, check_input, check_weight, im2col,
+    mapped_zeros,
 };
+#[cfg(target_arch = "x86_64")]
+use super::lanes::Avx512;
+use super::lanes::{LANES, Lanes, Portable};
 use super::machine::Machine;
 
 /// How the work is cut: `rows` output channels per task.
@@ -27,9 +31,6 @@ pub struct Dots {
 /// The most output columns (batch × positions) the plan is offered for. Beyond, a band of
 /// weight rows is reused by so many columns that packing it pays, and im2col's products win.
 pub const MAX_COLUMNS: usize = 64;
-
-/// Lanes of a vector: one AVX-512 register.
-const LANES: usize = 16;
 
 /// From this many columns on, the lanes run along the columns (each weight element
 /// broadcast); below, along the patch (each lane a part of the dot product), so a single
@@ -77,14 +78,7 @@ pub fn forward(
     let (k, positions) = (g.patch_len(), g.positions());
     let columns = g.batch * positions;
     if columns == 0 || k == 0 || g.out_channels == 0 {
-        // Nothing to multiply: an empty batch, or no input channels (every sum is empty).
-        let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
-        if let Some(e) = &epilogue {
-            for (i, plane) in y.chunks_exact_mut(positions.max(1)).enumerate() {
-                e.apply(i % g.out_channels.max(1), plane, i * positions);
-            }
-        }
-        return y;
+        return mapped_zeros(g, &epilogue);
     }
     let patches = Patches::new(x, g);
     // `[out_channels, columns]`, which is `y` itself for one image.
@@ -365,149 +359,6 @@ fn broadcast<L: Lanes, const R: usize, const V: usize>(
         out[(row + r) * columns..][..columns].copy_from_slice(&flat[..columns]);
     }
     R
-}
-
-/// The inner loops, written once over a vector of [`LANES`] floats and its few operations.
-trait Lanes {
-    type Vector: Copy;
-
-    fn zero() -> Self::Vector;
-    fn load(v: &[f32; LANES]) -> Self::Vector;
-    fn splat(x: f32) -> Self::Vector;
-    /// `a · b + c`, lane by lane.
-    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector;
-    fn sum(v: Self::Vector) -> f32;
-    fn lanes(v: Self::Vector) -> [f32; LANES];
-
-    /// `[r][q] = Σ_i w[r][i] · p[q][i]`, each lane summing a sixteenth of the products.
-    #[inline(always)]
-    fn dots<const R: usize, const Q: usize>(
-        w: [&[[f32; LANES]]; R],
-        p: [&[[f32; LANES]]; Q],
-    ) -> [[f32; Q]; R] {
-        let mut acc = [[Self::zero(); Q]; R];
-        for i in 0..p[0].len() {
-            let pv: [_; Q] = std::array::from_fn(|q| Self::load(&p[q][i]));
-            for r in 0..R {
-                let wv = Self::load(&w[r][i]);
-                for q in 0..Q {
-                    acc[r][q] = Self::mul_add(wv, pv[q], acc[r][q]);
-                }
-            }
-        }
-        acc.map(|row| row.map(Self::sum))
-    }
-
-    /// `[r][v] = Σ_e w[r][e] · p[e · V + v]`: a vector of columns per weight element.
-    #[inline(always)]
-    fn broadcasts<const R: usize, const V: usize>(
-        w: [&[f32]; R],
-        p: &[[f32; LANES]],
-    ) -> [[[f32; LANES]; V]; R] {
-        let mut acc = [[Self::zero(); V]; R];
-        for (e, pv) in p.chunks_exact(V).enumerate() {
-            let pv: [_; V] = std::array::from_fn(|v| Self::load(&pv[v]));
-            for r in 0..R {
-                let b = Self::splat(w[r][e]);
-                for v in 0..V {
-                    acc[r][v] = Self::mul_add(b, pv[v], acc[r][v]);
-                }
-            }
-        }
-        acc.map(|row| row.map(Self::lanes))
-    }
-}
-
-/// Arrays that the compiler vectorises for the CPU the binary was built for (a separate
-/// multiply and add: without a fused instruction `mul_add` is a library call).
-struct Portable;
-
-impl Lanes for Portable {
-    type Vector = [f32; LANES];
-
-    #[inline(always)]
-    fn zero() -> Self::Vector {
-        [0.0; LANES]
-    }
-
-    #[inline(always)]
-    fn load(v: &[f32; LANES]) -> Self::Vector {
-        *v
-    }
-
-    #[inline(always)]
-    fn splat(x: f32) -> Self::Vector {
-        [x; LANES]
-    }
-
-    #[inline(always)]
-    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
-        std::array::from_fn(|l| a[l] * b[l] + c[l])
-    }
-
-    #[inline(always)]
-    fn sum(v: Self::Vector) -> f32 {
-        v.iter().sum()
-    }
-
-    #[inline(always)]
-    fn lanes(v: Self::Vector) -> [f32; LANES] {
-        v
-    }
-}
-
-/// AVX-512 registers and fused multiply-adds: the compiler's own vectorisation of the
-/// portable tiles spread their accumulators over 128-bit registers and spilled them.
-///
-/// Its operations are inlined into `multiply_avx512`, the only caller of the kernels over
-/// them, which runs only where the CPU has AVX-512F (`Patches::multiply` checks);
-/// `dot_products_match_the_definition` runs both kernels on it.
-#[cfg(target_arch = "x86_64")]
-struct Avx512;
-
-#[cfg(target_arch = "x86_64")]
-impl Lanes for Avx512 {
-    type Vector = std::arch::x86_64::__m512;
-
-    #[inline(always)]
-    fn zero() -> Self::Vector {
-        // SAFETY: AVX-512F is there (see `Avx512`); no memory is touched.
-        unsafe { std::arch::x86_64::_mm512_setzero_ps() }
-    }
-
-    #[inline(always)]
-    fn load(v: &[f32; LANES]) -> Self::Vector {
-        // SAFETY: AVX-512F is there; the pointer is to sixteen valid floats, and the load
-        // needs no alignment.
-        unsafe { std::arch::x86_64::_mm512_loadu_ps(v.as_ptr()) }
-    }
-
-    #[inline(always)]
-    fn splat(x: f32) -> Self::Vector {
-        // SAFETY: AVX-512F is there; no memory is touched.
-        unsafe { std::arch::x86_64::_mm512_set1_ps(x) }
-    }
-
-    #[inline(always)]
-    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
-        // SAFETY: AVX-512F is there; no memory is touched.
-        unsafe { std::arch::x86_64::_mm512_fmadd_ps(a, b, c) }
-    }
-
-    #[inline(always)]
-    fn sum(v: Self::Vector) -> f32 {
-        // SAFETY: AVX-512F is there; no memory is touched.
-        unsafe { std::arch::x86_64::_mm512_reduce_add_ps(v) }
-    }
-
-    #[inline(always)]
-    fn lanes(v: Self::Vector) -> [f32; LANES] {
-        let mut lanes = [0.0f32; LANES];
-        // SAFETY: AVX-512F is there; the pointer is to sixteen writable floats, and the
-        // store needs no alignment.
-        unsafe { std::arch::x86_64::_mm512_storeu_ps(lanes.as_mut_ptr(), v) };
-        lanes
-    }
 }
 
 #[cfg(test)]

@@ -25,6 +25,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::conv::{Geometry, Im2col};
+use super::direct::{self, Direct};
 use super::dots::{self, Dots};
 use super::machine::Machine;
 use super::winograd::{self, Tiling};
@@ -45,14 +46,19 @@ pub enum Plan {
     Im2col(Im2col),
     Winograd(Tiling),
     Dots(Dots),
+    Direct(Direct),
 }
 
 impl Plan {
     /// The plan used where nothing was tuned: dot products for a forward pass with few
-    /// output columns and a weight that streams from memory, else im2col.
+    /// output columns and a weight that streams from memory, a direct convolution for the
+    /// other strided forward passes on AVX-512, else im2col.
     pub fn default_for(pass: Pass, g: &Geometry, machine: &Machine) -> Plan {
         if pass == Pass::Forward && dots::streams(g, machine) {
             return Plan::Dots(Dots::default_for(g, rayon::current_num_threads()));
+        }
+        if pass == Pass::Forward && direct::by_default(g) {
+            return Plan::Direct(Direct::default_for(g));
         }
         Plan::Im2col(Im2col::default_for(pass, g, machine))
     }
@@ -63,6 +69,7 @@ impl Plan {
             Plan::Im2col(cuts) => cuts.fits(pass, g),
             Plan::Winograd(tiling) => pass != Pass::WeightGrad && tiling.fits(g),
             Plan::Dots(cuts) => pass == Pass::Forward && cuts.fits(),
+            Plan::Direct(cut) => pass == Pass::Forward && cut.fits(),
         }
     }
 }
@@ -79,6 +86,13 @@ impl std::fmt::Display for Plan {
             }
             Plan::Winograd(t) => write!(f, "winograd {} tiles × {} channels", t.tiles, t.channels),
             Plan::Dots(d) => write!(f, "dot products, {} output channels a task", d.rows),
+            Plan::Direct(d) => write!(
+                f,
+                "direct {}×{} tiles × {} channels",
+                d.rows,
+                d.vectors * 16,
+                d.channels
+            ),
         }
     }
 }
@@ -140,6 +154,20 @@ pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -
     plans.extend(im2col.into_iter().map(Plan::Im2col));
     if pass == Pass::Forward && dots::eligible(g) {
         plans.extend(dot_products());
+    }
+    if pass == Pass::Forward {
+        // Each register tile, with blocks of input channels whose reads for a tile fill half
+        // of L1, and with them all in one block.
+        for (rows, vectors) in direct::TILES {
+            let l1 = direct::block_channels(g, vectors, machine.l1d_bytes / 2);
+            for channels in [l1, g.channels] {
+                plans.push(Plan::Direct(Direct {
+                    rows,
+                    vectors,
+                    channels,
+                }));
+            }
+        }
     }
     if pass != Pass::WeightGrad && winograd::eligible(g) {
         // A chunk's transformed input and products (16 × (channels + out_channels) × tiles
@@ -227,8 +255,8 @@ struct CacheFile {
 
 /// Bumped whenever a plan's meaning or the set of candidates changes, so an older file is
 /// not read as this one and its shapes are timed again against the new candidates
-/// (format 2: dot products).
-const FORMAT: u32 = 2;
+/// (format 2: dot products; 3: direct convolutions).
+const FORMAT: u32 = 3;
 const FILE_NAME: &str = "conv-plans.json";
 
 type Key = (Pass, Geometry);
@@ -603,6 +631,16 @@ fn time_candidates(
 mod tests {
     use super::*;
 
+    /// A 2 MiB-L2 core, whatever this one is.
+    fn test_machine() -> Machine {
+        Machine {
+            cpu: "test".into(),
+            l1d_bytes: 48 << 10,
+            l2_bytes: 2 << 20,
+            l3_bytes: 32 << 20,
+        }
+    }
+
     fn shape(batch: usize) -> Geometry {
         Geometry {
             batch,
@@ -745,12 +783,7 @@ mod tests {
 
     #[test]
     fn candidates_start_with_the_default_and_all_fit() {
-        let machine = Machine {
-            cpu: "test".into(),
-            l1d_bytes: 48 << 10,
-            l2_bytes: 2 << 20,
-            l3_bytes: 32 << 20,
-        };
+        let machine = test_machine();
         for g in [
             shape(1),
             shape(32),
@@ -780,12 +813,7 @@ mod tests {
 
     #[test]
     fn dot_products_are_offered_for_few_columns_and_the_default_where_the_weight_streams() {
-        let machine = Machine {
-            cpu: "test".into(),
-            l1d_bytes: 48 << 10,
-            l2_bytes: 2 << 20,
-            l3_bytes: 32 << 20,
-        };
+        let machine = test_machine();
         let is_dots = |p: &Plan| matches!(p, Plan::Dots(_));
         // 16 columns and a 192-byte weight: offered beside im2col, which stays the default.
         let small = Geometry {
@@ -821,6 +849,45 @@ mod tests {
                 .iter()
                 .any(is_dots)
         );
+    }
+
+    #[test]
+    fn direct_convolutions_are_offered_forward_and_the_default_for_strided_layers() {
+        let machine = test_machine();
+        let is_direct = |p: &Plan| matches!(p, Plan::Direct(_));
+        let stem = Geometry::square(2, 3, 32, 8, [7, 2, 3]);
+        let shortcut = Geometry::square(2, 8, 16, 16, [1, 2, 0]);
+        let same = Geometry::square(2, 8, 16, 8, [3, 1, 1]);
+        let patchify = Geometry::square(2, 8, 14, 16, [7, 7, 0]);
+        for g in [stem, shortcut, same, patchify] {
+            let forward = candidates(Pass::Forward, &g, &machine, 2);
+            let tiles: Vec<(usize, usize)> = forward
+                .iter()
+                .filter_map(|p| match p {
+                    Plan::Direct(d) => Some((d.rows, d.vectors)),
+                    _ => None,
+                })
+                .collect();
+            assert!(
+                direct::TILES.iter().all(|t| tiles.contains(t)),
+                "{g:?}: {forward:?}"
+            );
+            for pass in [Pass::InputGrad, Pass::WeightGrad] {
+                let plans = candidates(pass, &g, &machine, 2);
+                assert!(!plans.iter().any(is_direct), "{pass:?} {plans:?}");
+                assert!(!is_direct(&Plan::default_for(pass, &g, &machine)));
+            }
+        }
+        // The default for a strided kernel that is not a patchify projection, where the CPU
+        // runs the AVX-512 kernels; im2col's elsewhere.
+        for g in [stem, shortcut] {
+            let default = Plan::default_for(Pass::Forward, &g, &machine);
+            assert_eq!(is_direct(&default), super::super::lanes::avx512(), "{g:?}");
+        }
+        for g in [same, patchify] {
+            let default = Plan::default_for(Pass::Forward, &g, &machine);
+            assert!(matches!(default, Plan::Im2col(_)), "{g:?}: {default:?}");
+        }
     }
 
     #[test]

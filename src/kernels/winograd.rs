@@ -19,6 +19,7 @@ use super::conv::{
     Chunk, Epilogue, Geometry, Shared, View, all_chunks, check_epilogue, check_input, check_output,
     check_weight, chunking, even_split, matmul,
 };
+use super::lanes::avx512;
 
 /// How the tiles are cut: about `tiles` 4×4 tiles per chunk, `channels` input channels per
 /// block of the transformed input.
@@ -253,13 +254,6 @@ fn transform_output_avx512(
     epilogue: Option<&Epilogue>,
 ) {
     transform_output_portable(m, g, tiles, chunk, out, epilogue)
-}
-
-fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx512f");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
 }
 
 fn transform_input(
