@@ -58,10 +58,10 @@ impl Direct {
 }
 
 /// Whether the default plan for `g`'s forward pass is a direct convolution: a strided kernel
-/// that is not a patchify (k×k stride k) projection, on a CPU with AVX-512. im2col gathers
-/// such an input sample by sample; measured with `cargo bench --bench conv` and the tuner on
-/// an AVX-512 Xeon, the direct plan beat im2col's default 1.2–4× on conv1 and the 1×1 and
-/// 3×3 stride-2 layers at batch 1 and 32. Elsewhere the tuner decides.
+/// that is not a patchify (k×k stride k) projection, on a CPU with AVX-512. Measured with
+/// `cargo bench --bench conv` and the tuner on an AVX-512 Xeon, the direct plan beat im2col's
+/// default 1.2–4× on conv1 and the 1×1 and 3×3 stride-2 layers at batch 1 and 32; elsewhere
+/// the tuner decides.
 pub fn by_default(g: &Geometry) -> bool {
     g.stride.iter().any(|&s| s > 1) && g.kernel != g.stride && super::lanes::avx512()
 }
@@ -280,8 +280,9 @@ impl Task<'_> {
         self.run_by::<Avx512>(y, scratch)
     }
 
-    /// Block by block of input channels, tile by tile of positions, each tile's inputs (in L1)
-    /// multiplied by the weight rows of every output channel of the band in turn.
+    /// Block by block of input channels and group by group of weight rows (sized to stay in
+    /// L2), tile by tile of positions: each tile's inputs (in L1) multiplied by every row tile
+    /// of the group in turn.
     #[inline(always)]
     fn run_by<L: Lanes>(&self, y: Shared, scratch: &mut Scratch) {
         let taps = self.g.kernel[0] * self.g.kernel[1];
