@@ -670,9 +670,13 @@ pub fn forward_by(
     }
 }
 
-/// The output of a convolution with nothing to multiply (an empty batch, or no input
-/// channels, so that every sum is empty): zeros, mapped by the epilogue.
-pub(super) fn mapped_zeros(g: &Geometry, epilogue: &Option<Epilogue>) -> Vec<f32> {
+/// The output of a convolution with nothing to multiply (an empty batch or map, no input or
+/// output channels, so that every sum is empty): zeros, mapped by the epilogue; `None` where
+/// there is something to multiply.
+pub(super) fn empty_product(g: &Geometry, epilogue: &Option<Epilogue>) -> Option<Vec<f32>> {
+    if g.batch * g.positions() * g.patch_len() * g.out_channels != 0 {
+        return None;
+    }
     let positions = g.positions();
     let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
     if let Some(e) = epilogue {
@@ -680,7 +684,7 @@ pub(super) fn mapped_zeros(g: &Geometry, epilogue: &Option<Epilogue>) -> Vec<f32
             e.apply(i % g.out_channels.max(1), plane, i * positions);
         }
     }
-    y
+    Some(y)
 }
 
 pub(super) fn check_epilogue(g: &Geometry, epilogue: &Option<Epilogue>) {
@@ -1043,6 +1047,27 @@ pub(super) mod tests {
                 cases.push((Some(e), mapped));
             }
             cases
+        }
+    }
+
+    /// Holds a forward-only plan against the definition on `g`: each of `cuts`, with each
+    /// epilogue of [`Maps::cases`], inputs drawn from `seed`.
+    pub(in crate::kernels) fn forward_matches_the_definition<C: Copy + std::fmt::Debug>(
+        g: &Geometry,
+        seed: u32,
+        cuts: impl IntoIterator<Item = C>,
+        forward: impl Fn(&[f32], &[f32], Option<Epilogue>, C) -> Vec<f32>,
+    ) {
+        let x = values(g.batch * g.input_len(), seed);
+        let w = values(g.out_channels * g.patch_len(), seed + 1);
+        let dy = vec![0.0; g.batch * g.out_channels * g.positions()];
+        let [y, ..] = reference(&x, &w, &dy, g);
+        let maps = Maps::new(g);
+        for cut in cuts {
+            for (e, expected) in maps.cases(g, &y) {
+                let got = forward(&x, &w, e, cut);
+                close(&got, &expected, &format!("y with {e:?}, {g:?}, {cut:?}"));
+            }
         }
     }
 

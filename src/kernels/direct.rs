@@ -20,8 +20,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::conv::{
-    Epilogue, Geometry, Shared, check_epilogue, check_input, check_weight, even_split,
-    mapped_zeros, valid_range,
+    Epilogue, Geometry, Shared, check_epilogue, check_input, check_weight, empty_product,
+    even_split, valid_range,
 };
 #[cfg(target_arch = "x86_64")]
 use super::lanes::Avx512;
@@ -190,8 +190,8 @@ pub fn forward(
     check_weight(g, w);
     check_epilogue(g, &epilogue);
     assert!(cut.fits(), "{cut:?} is not a direct-convolution tile");
-    if g.batch * g.positions() == 0 || g.patch_len() == 0 || g.out_channels == 0 {
-        return mapped_zeros(g, &epilogue);
+    if let Some(y) = empty_product(g, &epilogue) {
+        return y;
     }
     let layout = Layout::new(g);
     let image_len = layout.image_len(g);
@@ -441,7 +441,7 @@ struct Block {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::conv::tests::{Maps, close, reference, values};
+    use crate::kernels::conv::tests::{close, forward_matches_the_definition, values};
 
     fn g(
         batch: usize,
@@ -491,25 +491,16 @@ mod tests {
 
     fn match_the_definition() {
         for g in geometries() {
-            let x = values(g.batch * g.input_len(), 31);
-            let w = values(g.out_channels * g.patch_len(), 32);
-            let dy = vec![0.0; g.batch * g.out_channels * g.positions()];
-            let [y, ..] = reference(&x, &w, &dy, &g);
-            let maps = Maps::new(&g);
-            for (rows, vectors) in TILES {
-                // One block of input channels, two or more, and one channel a block.
-                for channels in [g.channels.max(1), g.channels.div_ceil(2).max(1), 1] {
-                    let cut = Direct {
-                        rows,
-                        vectors,
-                        channels,
-                    };
-                    for (e, expected) in maps.cases(&g, &y) {
-                        let got = forward(&x, &w, &g, e, cut);
-                        close(&got, &expected, &format!("y with {e:?}, {g:?}, {cut:?}"));
-                    }
-                }
-            }
+            // One block of input channels, two or more, and one channel a block.
+            let blocks = [g.channels.max(1), g.channels.div_ceil(2).max(1), 1];
+            let cuts = TILES.into_iter().flat_map(|(rows, vectors)| {
+                blocks.map(|channels| Direct {
+                    rows,
+                    vectors,
+                    channels,
+                })
+            });
+            forward_matches_the_definition(&g, 31, cuts, |x, w, e, cut| forward(x, w, &g, e, cut));
         }
     }
 

@@ -14,8 +14,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::conv::{
-    Chunk, Epilogue, Geometry, Source, check_epilogue, check_input, check_weight, im2col,
-    mapped_zeros,
+    Chunk, Epilogue, Geometry, Source, check_epilogue, check_input, check_weight, empty_product,
+    im2col,
 };
 #[cfg(target_arch = "x86_64")]
 use super::lanes::Avx512;
@@ -77,8 +77,8 @@ pub fn forward(
     check_epilogue(g, &epilogue);
     let (k, positions) = (g.patch_len(), g.positions());
     let columns = g.batch * positions;
-    if columns == 0 || k == 0 || g.out_channels == 0 {
-        return mapped_zeros(g, &epilogue);
+    if let Some(y) = empty_product(g, &epilogue) {
+        return y;
     }
     let patches = Patches::new(x, g);
     // `[out_channels, columns]`, which is `y` itself for one image.
@@ -364,7 +364,7 @@ fn broadcast<L: Lanes, const R: usize, const V: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::conv::tests::{Maps, close, reference, values};
+    use crate::kernels::conv::tests::{close, forward_matches_the_definition, values};
 
     fn g(
         batch: usize,
@@ -404,21 +404,8 @@ mod tests {
     fn dot_products_match_the_definition() {
         for g in geometries() {
             assert!(eligible(&g), "{g:?}");
-            let x = values(g.batch * g.input_len(), 21);
-            let w = values(g.out_channels * g.patch_len(), 22);
-            let dy = vec![0.0; g.batch * g.out_channels * g.positions()];
-            let [y, ..] = reference(&x, &w, &dy, &g);
-            let maps = Maps::new(&g);
-            for rows in [1, 3, 4, 5, 17, g.out_channels] {
-                for (e, expected) in maps.cases(&g, &y) {
-                    let got = forward(&x, &w, &g, e, Dots { rows });
-                    close(
-                        &got,
-                        &expected,
-                        &format!("y with {e:?}, {g:?}, {rows} rows"),
-                    );
-                }
-            }
+            let bands = [1, 3, 4, 5, 17, g.out_channels].map(|rows| Dots { rows });
+            forward_matches_the_definition(&g, 21, bands, |x, w, e, cut| forward(x, w, &g, e, cut));
         }
     }
 

@@ -85,7 +85,7 @@ pub(super) trait Lanes {
                 // SAFETY: `at + v · LANES + LANES ≤ b.len()` by the function's contract, so
                 // the vector lies inside `b` (`direct_convolutions_match_the_definition` runs
                 // every tile to the planes' last read). Unchecked, layers 1, 3 and 4 at batch 1
-                // ran 2–7% faster (docs/performance.md).
+                // ran faster in eight of nine alternating runs (docs/performance.md).
                 Self::load(unsafe { &*b.add(at + v * LANES).cast::<[f32; LANES]>() })
             });
             for r in 0..R {
