@@ -147,6 +147,11 @@ pub fn of(spec: DeviceSpec) -> Device {
 /// threshold with fresh mappings and returns them to the kernel when freed, so every step would
 /// fault their pages in again. Raising the threshold and never trimming the heap costs a few
 /// percent of peak memory (docs/performance.md has the figures).
+///
+/// Every thread allocates from that one heap: the forward pass runs on rayon's threads
+/// ([`on_worker_thread`]), and a thread's own glibc arena (heaps of at most 64 MB) maps larger
+/// blocks afresh whatever the threshold, which took batch-32 inference from 53 thousand page
+/// faults to 630 thousand. Call it before any thread starts.
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt takes plain integers and only changes allocator parameters; glibc
@@ -155,7 +160,21 @@ pub fn keep_freed_memory() {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
         libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
         libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+        libc::mallopt(libc::M_ARENA_MAX, 1);
     }
+}
+
+/// Runs `work` on a thread of rayon's pool (where the caller is already one, in place).
+/// A forward pass starts a few hundred parallel loops; started from a thread outside the pool,
+/// each is handed to the workers while the caller sleeps until it ends, and those hand-offs
+/// cost up to 7 % of a batch-1 pair's time on a 2-core Xeon. From a worker, the caller takes part
+/// in each loop instead (docs/performance.md).
+///
+/// Only for passes that update no state: burn keeps a batch norm's running statistics per
+/// thread and averages the threads' latest updates, so training steps that ran on whichever
+/// worker was free would average stale statistics in, differently from run to run.
+pub fn on_worker_thread<R: Send>(work: impl FnOnce() -> R + Send) -> R {
+    rayon::scope(|_| work())
 }
 
 /// Checks a `devices` list against the `backend`: the first device keeps the model, so it
@@ -201,4 +220,25 @@ pub(crate) fn seed_for_test(device: &Device, seed: u64) -> std::sync::MutexGuard
         .unwrap_or_else(|poisoned| poisoned.into_inner());
     device.seed(seed);
     guard
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn work_runs_on_a_pool_thread_from_outside_the_pool_and_within_it() {
+        // A test's own thread is outside rayon's pool.
+        assert_eq!(rayon::current_thread_index(), None);
+        let index = on_worker_thread(rayon::current_thread_index);
+        assert!(index.is_some(), "ran outside the pool");
+        // From a worker it runs in place.
+        let (outer, inner) = on_worker_thread(|| {
+            (
+                rayon::current_thread_index(),
+                on_worker_thread(rayon::current_thread_index),
+            )
+        });
+        assert_eq!(outer, inner);
+    }
 }

@@ -632,19 +632,62 @@ pub struct Epilogue<'a> {
 
 impl Epilogue<'_> {
     /// Maps `row`, the output channel `o` of `y` from element `start` on.
+    #[inline(always)]
     pub(super) fn apply(&self, o: usize, row: &mut [f32], start: usize) {
+        let len = row.len();
+        self.map_each(o, start, len, row.iter_mut().map(|v| (*v, v)));
+    }
+
+    /// Writes each `(value, output)` pair's value, mapped, to its output: `len` elements of
+    /// output channel `o` of `y` from element `start` on.
+    #[inline(always)]
+    fn map_each<'y>(
+        &self,
+        o: usize,
+        start: usize,
+        len: usize,
+        pairs: impl Iterator<Item = (f32, &'y mut f32)>,
+    ) {
         let (s, t) = (self.scale[o], self.shift[o]);
         match (self.residual, self.relu) {
-            (None, false) => row.iter_mut().for_each(|v| *v = *v * s + t),
-            (None, true) => row.iter_mut().for_each(|v| *v = (*v * s + t).max(0.0)),
+            (None, false) => pairs.for_each(|(v, out)| *out = v * s + t),
+            (None, true) => pairs.for_each(|(v, out)| *out = (v * s + t).max(0.0)),
             (Some(r), relu) => {
-                let r = &r[start..start + row.len()];
-                for (v, &r) in row.iter_mut().zip(r) {
-                    let mapped = *v * s + t + r;
-                    *v = if relu { mapped.max(0.0) } else { mapped };
+                for ((v, out), &r) in pairs.zip(&r[start..start + len]) {
+                    let mapped = v * s + t + r;
+                    *out = if relu { mapped.max(0.0) } else { mapped };
                 }
             }
         }
+    }
+}
+
+/// `buffer`'s first `len` elements, grown with zeros where it is shorter.
+pub(super) fn grow(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if buffer.len() < len {
+        buffer.resize(len, 0.0);
+    }
+    &mut buffer[..len]
+}
+
+/// Writes `values`, the sums of output channel `o`, to `dst`, the elements of `y` from `start`
+/// on, mapped by `epilogue` where there is one: the copy and the map in one pass.
+#[inline(always)]
+pub(super) fn write_mapped(
+    epilogue: Option<&Epilogue>,
+    o: usize,
+    values: &[f32],
+    dst: &mut [f32],
+    start: usize,
+) {
+    match epilogue {
+        Some(e) => e.map_each(
+            o,
+            start,
+            dst.len(),
+            values.iter().copied().zip(dst.iter_mut()),
+        ),
+        None => dst.copy_from_slice(values),
     }
 }
 
@@ -768,14 +811,12 @@ fn forward_with(
             } else {
                 for (i, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
                     for (r, o) in group.clone().enumerate() {
-                        let src = &mut scratch[r * columns + i * positions..][..positions];
+                        let src = &scratch[r * columns + i * positions..][..positions];
                         let start = (image * g.out_channels + o) * positions;
-                        if let Some(e) = &epilogue {
-                            e.apply(o, src, start);
-                        }
                         // SAFETY: image `image`'s plane `o` of `y` belongs to this task alone
                         // (the plan covers each output once, the groups split the channels).
-                        unsafe { out.slice_mut(start, positions) }.copy_from_slice(src);
+                        let dst = unsafe { out.slice_mut(start, positions) };
+                        write_mapped(epilogue.as_ref(), o, src, dst, start);
                     }
                 }
             }

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::conv::{
     Chunk, Epilogue, Geometry, Source, check_epilogue, check_input, check_weight, empty_product,
-    im2col,
+    im2col, write_mapped,
 };
 #[cfg(target_arch = "x86_64")]
 use super::lanes::Avx512;
@@ -107,10 +107,9 @@ pub fn forward(
         .enumerate()
         .for_each(|(image, planes)| {
             for (o, plane) in planes.chunks_exact_mut(positions).enumerate() {
-                plane.copy_from_slice(&products[o * columns + image * positions..][..positions]);
-                if let Some(e) = &epilogue {
-                    e.apply(o, plane, (image * g.out_channels + o) * positions);
-                }
+                let values = &products[o * columns + image * positions..][..positions];
+                let start = (image * g.out_channels + o) * positions;
+                write_mapped(epilogue.as_ref(), o, values, plane, start);
             }
         });
     y

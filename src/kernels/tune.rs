@@ -580,9 +580,17 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
     output
 }
 
-/// Times every candidate once, then the fastest and the default once more each (a first run
-/// also pays for cold caches and fresh pages), and returns the winner's entry and the result
-/// of its last run.
+/// Candidates timed again after the first round: those within this factor of the fastest...
+const CLOSE_TO_FASTEST: f64 = 1.3;
+/// ...at most this many of them (the default is timed again besides)...
+const FINALISTS: usize = 4;
+/// ...this many times more each, keeping each one's fastest time.
+const RETIMES: usize = 2;
+
+/// Times every candidate once, then the fastest few and the default [`RETIMES`] more times
+/// each, and returns the winner's entry and the result of a run of it. One timing is not
+/// enough where calls vary from run to run: on a 2-core Xeon the mean of a batch-1 layer is
+/// 15–40 % above its fastest run, more than the gaps between the best plans.
 fn time_candidates(
     pass: Pass,
     g: &Geometry,
@@ -596,24 +604,38 @@ fn time_candidates(
         (start.elapsed(), out)
     };
     let mut times: Vec<Duration> = plans.iter().map(|&plan| timed(plan).0).collect();
-    let fastest = (0..plans.len()).min_by_key(|&i| times[i]).unwrap_or(0);
-    let again: &[usize] = if fastest == 0 { &[0] } else { &[fastest, 0] };
-    let mut results = Vec::with_capacity(2);
-    for &i in again {
-        let (time, out) = timed(plans[i]);
-        times[i] = times[i].min(time);
-        results.push((i, out));
-    }
-    // A tie keeps the default.
-    let winner = if times[0] <= times[fastest] {
-        0
-    } else {
-        fastest
-    };
-    let output = results
+    let mut by_time: Vec<usize> = (0..plans.len()).collect();
+    by_time.sort_by_key(|&i| times[i]);
+    let close = times[by_time[0]].mul_f64(CLOSE_TO_FASTEST);
+    let mut finalists: Vec<usize> = by_time
         .into_iter()
-        .find_map(|(i, out)| (i == winner).then_some(out))
-        .expect("the winner was run again");
+        .filter(|&i| times[i] <= close)
+        .take(FINALISTS)
+        .collect();
+    if !finalists.contains(&0) {
+        finalists.push(0);
+    }
+    // The fastest so far (a tie keeps the default), and the output of its latest run.
+    let leader = |times: &[Duration]| {
+        (0..times.len())
+            .min_by_key(|&i| (times[i], i != 0))
+            .unwrap_or(0)
+    };
+    let mut kept: Option<(usize, Vec<f32>)> = None;
+    for _ in 0..RETIMES {
+        for &i in &finalists {
+            let (time, out) = timed(plans[i]);
+            times[i] = times[i].min(time);
+            if leader(&times) == i {
+                kept = Some((i, out));
+            }
+        }
+    }
+    let winner = leader(&times);
+    let output = match kept {
+        Some((i, out)) if i == winner => out,
+        _ => run(plans[winner]),
+    };
     let micros = |d: Duration| d.as_micros().min(u64::MAX as u128) as u64;
     let entry = Entry {
         cpu: machine.cpu.clone(),
@@ -888,6 +910,44 @@ mod tests {
             let default = Plan::default_for(Pass::Forward, &g, &machine);
             assert!(matches!(default, Plan::Im2col(_)), "{g:?}: {default:?}");
         }
+    }
+
+    #[test]
+    fn the_closest_candidates_are_timed_again_and_the_fastest_of_them_wins() {
+        // The second candidate is the fastest, but its first run is slow; the third's first
+        // run is its fastest. One timing each would keep the third.
+        let machine = test_machine();
+        let g = Geometry::square(1, 16, 28, 16, [3, 1, 1]);
+        let plans = candidates(Pass::Forward, &g, &machine, threads());
+        assert!(plans.len() >= 3, "{plans:?}");
+        let runs = std::cell::RefCell::new(vec![0usize; plans.len()]);
+        let run = |plan: Plan| {
+            let i = plans.iter().position(|&p| p == plan).expect("a candidate");
+            let n = {
+                let mut runs = runs.borrow_mut();
+                runs[i] += 1;
+                runs[i]
+            };
+            let ms = match (i, n) {
+                (0, _) => 60,
+                (1, 1) => 22,
+                (1, _) => 10,
+                (2, 1) => 20,
+                (2, _) => 30,
+                _ => 80,
+            };
+            std::thread::sleep(Duration::from_millis(ms));
+            vec![i as f32]
+        };
+        let (entry, output) = time_candidates(Pass::Forward, &g, &machine, run);
+        assert_eq!(entry.plan, plans[1]);
+        assert_eq!(output, [1.0], "the output is the winner's");
+        assert!(entry.micros < 20_000, "{}", entry.micros);
+        assert!(entry.default_micros >= 60_000, "{}", entry.default_micros);
+        // The distant candidates ran once; the two close ones and the default three times.
+        let runs = runs.into_inner();
+        assert_eq!(&runs[..3], [3, 3, 3]);
+        assert!(runs[3..].iter().all(|&n| n == 1), "{runs:?}");
     }
 
     #[test]

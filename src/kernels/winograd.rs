@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::conv::{
     Chunk, Epilogue, Geometry, Shared, View, all_chunks, check_epilogue, check_input, check_output,
-    check_weight, chunking, even_split, matmul,
+    check_weight, chunking, even_split, grow, matmul,
 };
 use super::lanes::avx512;
 
@@ -216,14 +216,6 @@ struct Buffers {
 
 thread_local! {
     static BUFFERS: std::cell::RefCell<Buffers> = std::cell::RefCell::default();
-}
-
-/// `buffer`'s first `len` elements, grown with zeros where it is shorter.
-fn grow(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
-    if buffer.len() < len {
-        buffer.resize(len, 0.0);
-    }
-    &mut buffer[..len]
 }
 
 // The transforms' loops are element-wise; compiled for the baseline's 128-bit vectors they

@@ -17,6 +17,8 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::backend;
+
 pub use config::{Fusion, Levels, Modality, ModelConfig};
 pub use fusion::{FusionTrace, RcFusion, SingleStream};
 
@@ -208,7 +210,7 @@ impl Network {
     /// The representation the classifier reads (the fusion network's last GRU state, or a
     /// stream's pooled features) and the class scores.
     pub fn outputs(&self, rgb: Tensor<4>, normals: Tensor<4>) -> (Tensor<2>, Tensor<2>) {
-        match self {
+        backend::on_worker_thread(|| match self {
             Network::Fusion(net) => {
                 let trace = net.trace(rgb, normals);
                 (trace.features, trace.logits)
@@ -217,7 +219,7 @@ impl Network {
                 Modality::Depth => net.outputs(normals),
                 _ => net.outputs(rgb),
             },
-        }
+        })
     }
 }
 
