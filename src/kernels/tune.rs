@@ -928,13 +928,14 @@ mod tests {
                 runs[i] += 1;
                 runs[i]
             };
+            // Margins of 10 ms and more, as a sleep on a busy machine runs over: the second
+            // is within 30% of the third's first run, the others far outside it.
             let ms = match (i, n) {
-                (0, _) => 60,
-                (1, 1) => 22,
-                (1, _) => 10,
-                (2, 1) => 20,
-                (2, _) => 30,
-                _ => 80,
+                (1, 1) => 42,
+                (1, _) => 20,
+                (2, 1) => 40,
+                (2, _) => 60,
+                _ => 100,
             };
             std::thread::sleep(Duration::from_millis(ms));
             vec![i as f32]
@@ -942,8 +943,8 @@ mod tests {
         let (entry, output) = time_candidates(Pass::Forward, &g, &machine, run);
         assert_eq!(entry.plan, plans[1]);
         assert_eq!(output, [1.0], "the output is the winner's");
-        assert!(entry.micros < 20_000, "{}", entry.micros);
-        assert!(entry.default_micros >= 60_000, "{}", entry.default_micros);
+        assert!(entry.micros < 40_000, "{}", entry.micros);
+        assert!(entry.default_micros >= 100_000, "{}", entry.default_micros);
         // The distant candidates ran once; the two close ones and the default three times.
         let runs = runs.into_inner();
         assert_eq!(&runs[..3], [3, 3, 3]);
