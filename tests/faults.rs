@@ -346,7 +346,9 @@ fn preprocess_into(dir: &Path) -> String {
 fn a_full_disk_stops_preprocess_with_the_path_and_leaves_no_partial_file() {
     let dir = tempfile::tempdir().unwrap();
     let processed = dir.path().join("processed");
-    let Some(_disk) = Tmpfs::mount(&processed, "256k") else {
+    // Room for about two thirds of the 4.7 MB of images and for every small file: a run
+    // that took a failed write for a bad sample would skip the rest and finish "successfully".
+    let Some(_disk) = Tmpfs::mount(&processed, "3m") else {
         return;
     };
     let err = preprocess_into(dir.path());

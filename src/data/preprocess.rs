@@ -361,28 +361,36 @@ fn up_to_date(raw: &RawSample, outputs: &[PathBuf; 2]) -> bool {
     matches!((oldest_output, newest_input), (Some(o), Some(i)) if o >= i)
 }
 
-/// The result of one sample: its sums and whether it was written now.
-fn process_one(
-    raw: &RawSample,
-    settings: &Settings,
-    out: &Path,
-    reuse: bool,
-) -> Result<(Sums, bool)> {
+/// What became of one sample.
+enum Outcome {
+    /// Its sums, and whether its images were written now (not reused).
+    Kept(Sums, bool),
+    /// Its inputs could not be encoded: a skip, reported with the reason.
+    Skipped(anyhow::Error),
+}
+
+/// One sample through encoding and writing. A bad input is a skip; a failure to write the
+/// outputs (a full disk, a read-only mount) is an error that stops the run, since every
+/// sample after it would fail the same way and the processed set would be silently short.
+fn process_one(raw: &RawSample, settings: &Settings, out: &Path, reuse: bool) -> Result<Outcome> {
     let rel = relative_outputs(raw);
     let outputs = [out.join(&rel[0]), out.join(&rel[1])];
     if reuse && up_to_date(raw, &outputs) {
         let read = |p: &Path| open_image(p, "processed image").map(|i| i.to_rgb8());
         if let (Ok(a), Ok(b)) = (read(&outputs[0]), read(&outputs[1])) {
-            return Ok((Sums::of(&a, &b), false));
+            return Ok(Outcome::Kept(Sums::of(&a, &b), false));
         }
     }
-    let (rgb, normals) = encode_pair(raw, settings)?;
+    let (rgb, normals) = match encode_pair(raw, settings) {
+        Ok(pair) => pair,
+        Err(e) => return Ok(Outcome::Skipped(e)),
+    };
     if let Some(dir) = outputs[0].parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     save_png(&rgb, &outputs[0])?;
     save_png(&normals, &outputs[1])?;
-    Ok((Sums::of(&rgb, &normals), true))
+    Ok(Outcome::Kept(Sums::of(&rgb, &normals), true))
 }
 
 fn relative_outputs(raw: &RawSample) -> [String; 2] {
@@ -438,7 +446,8 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
         options.progress,
         "{bar:40} {pos}/{len} pairs  {per_sec}  eta {eta}",
     );
-    let results: Vec<Result<(Sums, bool)>> = raw
+    // The first write failure ends the loop (rayon stops handing out samples).
+    let outcomes: Result<Vec<Outcome>> = raw
         .par_iter()
         .map(|s| {
             let r = process_one(s, &settings, out, reuse);
@@ -450,13 +459,13 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
 
     let mut kept: Vec<(&RawSample, Sums)> = Vec::new();
     let mut written = 0;
-    for (s, r) in raw.iter().zip(results) {
-        match r {
-            Ok((sums, fresh)) => {
+    for (s, outcome) in raw.iter().zip(outcomes?) {
+        match outcome {
+            Outcome::Kept(sums, fresh) => {
                 written += fresh as usize;
                 kept.push((s, sums));
             }
-            Err(e) => skips.push(Skip {
+            Outcome::Skipped(e) => skips.push(Skip {
                 item: s.id.clone(),
                 reason: format!("{e:#}"),
             }),

@@ -73,8 +73,9 @@ enum Command {
     /// Encode depth, square and resize a dataset into a training-ready processed set.
     ///
     /// Writes [data] processed: image pairs, manifest.json, classes.txt, splits.json, stats.json
-    /// and report.json (every skipped sample with the reason). A second run only redoes what is
-    /// missing or changed.
+    /// and report.json (every skipped sample with the reason). A sample whose inputs cannot be
+    /// read is skipped; an output that cannot be written (a full disk) stops the run. A second
+    /// run only redoes what is missing or changed.
     ///
     /// Example: rcfusion preprocess --config configs/wrgbd.toml --json
     Preprocess(commands::preprocess::PreprocessArgs),
