@@ -10,6 +10,8 @@ use burn::tensor::Device;
 use burn::tensor::DeviceKind;
 use serde::{Deserialize, Serialize};
 
+use crate::kernels::tune;
+
 /// Which burn backend runs the tensors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -174,7 +176,22 @@ pub fn keep_freed_memory() {
 /// thread and averages the threads' latest updates, so training steps that ran on whichever
 /// worker was free would average stale statistics in, differently from run to run.
 pub fn on_worker_thread<R: Send>(work: impl FnOnce() -> R + Send) -> R {
+    let work = tune::carried(work);
     rayon::scope(|_| work())
+}
+
+/// Runs `a` and `b` side by side on rayon's threads, each thread that finishes its own part
+/// helping with the other's loops: for the two ResNet streams of an inference pass, which
+/// share nothing until the fusion. Each convolution then mostly runs on one thread, with no
+/// hand-over between the threads for each of its parallel loops.
+///
+/// Only for passes that update no state, as for [`on_worker_thread`]; both carry the
+/// caller's [`tune::with_policy`] to the threads they run on.
+pub fn side_by_side<A: Send, B: Send>(
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    rayon::join(tune::carried(a), tune::carried(b))
 }
 
 /// Checks a `devices` list against the `backend`: the first device keeps the model, so it

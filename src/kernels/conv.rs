@@ -519,6 +519,28 @@ pub(super) unsafe fn matmul_raw(
     }
 }
 
+/// A buffer of `len` outputs left as the allocator hands it over, for a plan that writes
+/// every element before anything reads it (its first block of products overwrites, later
+/// blocks add to what the first wrote). Zeroing it first was a pass over the whole output on
+/// the calling thread while the others waited: conv1's 102 MB at batch 32.
+///
+/// In the crate's own tests the buffer is filled with NaN instead, so a plan that leaves an
+/// element unwritten fails the definition tests (`forward_matches_the_definition` runs every
+/// plan on every shape it lists).
+///
+/// # Safety
+/// The caller writes every element before it reads any or hands the buffer on.
+pub(super) unsafe fn unwritten(len: usize) -> Vec<f32> {
+    let mut y = Vec::with_capacity(len);
+    if cfg!(test) {
+        y.resize(len, f32::NAN);
+    }
+    // SAFETY: the capacity is `len`; the elements are plain floats, each written before it
+    // is read, as the caller promises.
+    unsafe { y.set_len(len) };
+    y
+}
+
 /// An output buffer that the threads of a parallel loop write disjoint elements of: each
 /// output position belongs to exactly one chunk of the plan
 /// (`plans_cover_every_output_once_in_even_parts`).
@@ -754,7 +776,11 @@ fn forward_with(
     let positions = g.positions();
     let k = g.patch_len();
     let source = Source::new(x, g);
-    let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
+    // SAFETY: the tasks write every output before the function returns: the plan's chunks
+    // cover each column once, the groups each output channel, and a chunk's first block of
+    // products overwrites what later blocks add to; `forward_and_gradients_match_the_definitions`
+    // sees a NaN wherever one is missed.
+    let mut y = unsafe { unwritten(g.batch * g.out_channels * positions) };
     let out = Shared::new(&mut y);
     // Output-channel groups are tasks of their own, so the columns need cutting only for
     // the threads the groups leave without one: each thread then packs its share of the

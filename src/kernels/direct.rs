@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::conv::{
     Epilogue, Geometry, Shared, check_epilogue, check_input, check_weight, empty_product,
-    even_split, grow, valid_range, write_mapped,
+    even_split, grow, unwritten, valid_range, write_mapped,
 };
 #[cfg(target_arch = "x86_64")]
 use super::lanes::Avx512;
@@ -214,7 +214,11 @@ pub fn forward(
     // Taken, not borrowed: a thread waiting on the tasks below may run another call's.
     let mut planes = PLANES.take();
     grow(&mut planes, per_fill * image_len + slack);
-    let mut y = vec![0.0f32; g.batch * g.out_channels * g.positions()];
+    // SAFETY: every output is written before the function returns: the tasks cover each
+    // image's output channels and tiles once, and a tile's last block writes each of its
+    // positions that exist (the earlier blocks' sums are kept in the task's scratch);
+    // `direct_convolutions_match_the_definition` sees a NaN wherever one is missed.
+    let mut y = unsafe { unwritten(g.batch * g.out_channels * g.positions()) };
     let out = Shared::new(&mut y);
     for first in (0..g.batch).step_by(per_fill) {
         let images = first..(first + per_fill).min(g.batch);

@@ -373,6 +373,8 @@ struct Tuner {
     store_failed: bool,
     /// No more timing: see [`close`].
     closed: bool,
+    /// A thread is timing a shape's candidates.
+    timing: bool,
 }
 
 static TUNER: OnceLock<Mutex<Tuner>> = OnceLock::new();
@@ -408,7 +410,45 @@ impl Tuner {
             budget_told: false,
             store_failed: false,
             closed: false,
+            timing: false,
         }
+    }
+
+    /// Says once that the budget is spent and the shapes left run on the defaults.
+    fn tell_budget_spent(&mut self) {
+        if self.budget_told {
+            return;
+        }
+        self.budget_told = true;
+        if self.progress_shown {
+            eprintln!();
+        }
+        eprintln!(
+            "tuning: the {:.1} s budget is spent; shapes not yet tuned run on the default plans \
+             (a later run goes on, `rcfusion bench --mode tune` tunes all)",
+            self.budget.as_secs_f64()
+        );
+    }
+
+    /// Says once, before the first shape is timed, what is tuned and where it is kept.
+    fn announce(&mut self, policy: Policy, machine: &Machine) {
+        if self.announced {
+            return;
+        }
+        self.announced = true;
+        let budget = match policy {
+            Policy::On => format!("at most {:.1} s this run", self.budget.as_secs_f64()),
+            _ => "every shape".into(),
+        };
+        eprintln!(
+            "tuning convolution plans for {} with {} threads ({budget}{})",
+            machine.cpu,
+            threads(),
+            self.path
+                .as_ref()
+                .map(|p| format!("; kept in {}", p.display()))
+                .unwrap_or_default()
+        );
     }
 }
 
@@ -461,6 +501,16 @@ pub fn with_policy<T>(policy: Policy, f: impl FnOnce() -> T) -> T {
     result
 }
 
+/// `f`, to be run on another thread under the policy that [`with_policy`] set for this one
+/// (the work a forward pass hands to rayon's threads).
+pub fn carried<T>(f: impl FnOnce() -> T + Send) -> impl FnOnce() -> T + Send {
+    let policy = OVERRIDE.with(Cell::get);
+    move || match policy {
+        Some(policy) => with_policy(policy, f),
+        None => f(),
+    }
+}
+
 /// Ends timing in this process: shapes the cache lacks run on the default plans from now on.
 /// A server calls it once warmed up, so that no request waits while a new batch size is timed.
 pub fn close() {
@@ -509,52 +559,38 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
         Policy::On | Policy::Retune => {}
     }
     let key = (pass, *g);
-    {
+    // Decided under the lock, run after it is released: a thread waiting inside a
+    // convolution's parallel loop may take up another convolution (the other stream's, or
+    // another request's) and would block on the lock it holds itself. One thread times at
+    // a time; a shape met while another is timing runs on what is held for it, and is timed
+    // at a later call.
+    let decided = {
         let mut t = lock();
         let tuned_here = t.tuned.iter().any(|e| e.key() == key);
         let cached = t.plans.get(&key).copied();
         match (policy, cached) {
-            (Policy::On, Some(plan)) => return run(plan),
-            (Policy::Retune, Some(plan)) if tuned_here => return run(plan),
-            _ => {}
-        }
-        if t.closed {
-            return run(default);
-        }
-        if policy == Policy::On && t.spent >= t.budget {
-            if !t.budget_told {
-                t.budget_told = true;
-                if t.progress_shown {
-                    eprintln!();
-                }
-                eprintln!(
-                    "tuning: the {:.1} s budget is spent; shapes not yet tuned run on the \
-                     default plans (a later run goes on, `rcfusion bench --mode tune` tunes all)",
-                    t.budget.as_secs_f64()
-                );
+            (Policy::On, Some(plan)) => Some(plan),
+            (Policy::Retune, Some(plan)) if tuned_here => Some(plan),
+            _ if t.closed => Some(default),
+            _ if policy == Policy::On && t.spent >= t.budget => {
+                t.tell_budget_spent();
+                Some(default)
             }
-            return run(default);
+            _ if t.timing => Some(cached.unwrap_or(default)),
+            _ => {
+                t.announce(policy, machine);
+                t.timing = true;
+                None
+            }
         }
-        if !t.announced {
-            t.announced = true;
-            let budget = match policy {
-                Policy::On => format!("at most {:.1} s this run", t.budget.as_secs_f64()),
-                _ => "every shape".into(),
-            };
-            eprintln!(
-                "tuning convolution plans for {} with {} threads ({budget}{})",
-                machine.cpu,
-                threads(),
-                t.path
-                    .as_ref()
-                    .map(|p| format!("; kept in {}", p.display()))
-                    .unwrap_or_default()
-            );
-        }
+    };
+    if let Some(plan) = decided {
+        return run(plan);
     }
     let started = Instant::now();
     let (entry, output) = time_candidates(pass, g, machine, run);
     let mut t = lock();
+    t.timing = false;
     t.spent += started.elapsed();
     t.plans.insert(key, entry.plan);
     if let Some(path) = t.path.clone()

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::conv::{
     Chunk, Epilogue, Geometry, Shared, View, all_chunks, check_epilogue, check_input, check_output,
-    check_weight, chunking, even_split, grow, matmul,
+    check_weight, chunking, even_split, grow, matmul, unwritten,
 };
 use super::lanes::avx512;
 
@@ -301,7 +301,10 @@ pub fn forward(
     let positions = out_h * out_w;
     let tiles = Tiles::of(g);
     let u = transform_weight(w, g.out_channels, g.channels);
-    let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
+    // SAFETY: every output is written before the function returns: the chunks cover each
+    // tile row once, and tile row `ty` writes output rows `2ty` and `2ty + 1` whole;
+    // `winograd_matches_the_definitions` sees a NaN wherever one is missed.
+    let mut y = unsafe { unwritten(g.batch * g.out_channels * positions) };
     let out = Shared::new(&mut y);
     let chunking = chunking(
         g.batch,

@@ -9,6 +9,7 @@ use super::config::{Fusion, Levels, ModelConfig};
 use super::gru::PaperGru;
 use super::projection::{ProjectionBlock, XAVIER};
 use super::resnet::{FEATURE_DIM, LEVEL_CHANNELS, LEVEL_STRIDES, ResNet18};
+use crate::backend;
 
 fn classifier(d_in: usize, classes: usize, device: &Device) -> Linear {
     LinearConfig::new(d_in, classes)
@@ -96,8 +97,16 @@ impl RcFusion {
                 .map(|(block, map)| block.forward(map))
                 .collect::<Vec<_>>()
         };
-        let p_rgb = project(&self.rgb, &self.proj_rgb, rgb);
-        let p_depth = project(&self.depth, &self.proj_depth, normals);
+        let training = rgb.device().is_autodiff();
+        let rgb_stream = || project(&self.rgb, &self.proj_rgb, rgb);
+        let depth_stream = || project(&self.depth, &self.proj_depth, normals);
+        // Training keeps one thread: burn's batch norms keep their running statistics per
+        // thread (`backend::on_worker_thread`).
+        let (p_rgb, p_depth) = if training {
+            (rgb_stream(), depth_stream())
+        } else {
+            backend::side_by_side(rgb_stream, depth_stream)
+        };
         let steps: Vec<Tensor<2>> = p_rgb
             .iter()
             .zip(&p_depth)
