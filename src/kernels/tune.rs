@@ -588,9 +588,10 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
         return run(plan);
     }
     let started = Instant::now();
+    let timing = Timing;
     let (entry, output) = time_candidates(pass, g, machine, run);
+    drop(timing);
     let mut t = lock();
-    t.timing = false;
     t.spent += started.elapsed();
     t.plans.insert(key, entry.plan);
     if let Some(path) = t.path.clone()
@@ -614,6 +615,16 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
         t.progress_shown = true;
     }
     output
+}
+
+/// Clears [`Tuner::timing`] when a timing ends, returned or unwound: a candidate that panicked
+/// (in a server, which lives on) must not leave every later shape untimed.
+struct Timing;
+
+impl Drop for Timing {
+    fn drop(&mut self) {
+        lock().timing = false;
+    }
 }
 
 /// Candidates timed again after the first round: those within this factor of the fastest...
@@ -997,6 +1008,25 @@ mod tests {
                 .unwrap_err()
                 .contains("\"fast\"")
         );
+    }
+
+    #[test]
+    fn a_candidate_that_panics_leaves_later_shapes_to_be_timed() {
+        // No other test of this binary times (the process's policy stays off), so the flag
+        // that one thread is timing is this test's alone.
+        with_policy(Policy::Retune, || {
+            let failed = Geometry::square(1, 5, 9, 7, [3, 1, 1]);
+            let panicked = std::panic::catch_unwind(|| {
+                choose(Pass::Forward, &failed, |_| panic!("a candidate failed"))
+            });
+            assert!(panicked.is_err());
+            let runs = std::cell::Cell::new(0);
+            choose(Pass::Forward, &shape(3), |_| {
+                runs.set(runs.get() + 1);
+                Vec::new()
+            });
+            assert!(runs.get() > 1, "the next shape ran once, untimed");
+        });
     }
 
     #[test]
