@@ -97,12 +97,12 @@ impl RcFusion {
                 .map(|(block, map)| block.forward(map))
                 .collect::<Vec<_>>()
         };
-        let training = rgb.device().is_autodiff();
+        let autodiff = rgb.device().is_autodiff();
         let rgb_stream = || project(&self.rgb, &self.proj_rgb, rgb);
         let depth_stream = || project(&self.depth, &self.proj_depth, normals);
-        // Training keeps one thread: burn's batch norms keep their running statistics per
-        // thread (`backend::on_worker_thread`).
-        let (p_rgb, p_depth) = if training {
+        // A pass on an autodiff device (a training step) keeps one thread: burn's batch norms
+        // keep their running statistics per thread (`backend::on_worker_thread`).
+        let (p_rgb, p_depth) = if autodiff {
             (rgb_stream(), depth_stream())
         } else {
             backend::side_by_side(rgb_stream, depth_stream)
