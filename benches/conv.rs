@@ -1,8 +1,8 @@
 //! `cargo bench --bench conv`: ResNet-18's convolutions at batch 32 (`BATCH=1` for a robot's
 //! single image), 224², in GFLOP/s of the definition's multiply-add count: flex's own
 //! `conv2d`, then for each pass of `kernels::conv` the default plan, the fastest of the tuner's
-//! candidates (and which it is), the fastest Winograd F(2×2, 3×3) where the layer is 3×3 stride
-//! 1, the fastest direct convolution (forward passes), and im2col's default cut where no
+//! candidates (and which it is), the fastest Winograd F(2×2, 3×3) and F(4×4, 3×3) where the
+//! layer is 3×3 stride 1, the fastest direct convolution (forward passes), and im2col's default cut where no
 //! im2col plan is a candidate.
 //! Then the projection blocks' convolutions (k×k stride k, and 1×1 into D = 512), which run
 //! only forward through these kernels (in inference).
@@ -22,6 +22,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use rcfusion::kernels::conv::{self, Geometry, Im2col};
 use rcfusion::kernels::machine::Machine;
 use rcfusion::kernels::tune::{self, Pass, Plan};
+use rcfusion::kernels::winograd::Form;
 
 /// The fastest of `RUNS` timed calls (default 3) after a first untimed one.
 fn best_of(mut f: impl FnMut()) -> f64 {
@@ -39,13 +40,13 @@ fn best_of(mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// The default plan's rate, the fastest candidate's rate and plan, the best Winograd and
-/// direct-convolution rates, and im2col's default where no im2col plan is a candidate.
+/// The default plan's rate, the fastest candidate's rate and plan, the best rates of each
+/// Winograd form and of the direct convolution, and im2col's default where no im2col plan is a candidate.
 struct Rates {
     default: f64,
     tuned: f64,
     plan: Plan,
-    winograd: Option<f64>,
+    winograd: [Option<f64>; 2],
     direct: Option<f64>,
     im2col: Option<f64>,
 }
@@ -61,15 +62,16 @@ fn rates(pass: Pass, g: &Geometry, flops: f64, mut run: impl FnMut(Plan)) -> Rat
         .copied()
         .max_by(|a, b| a.1.total_cmp(&b.1))
         .expect("the default is a candidate");
-    let best = |algorithm: fn(&Plan) -> bool| {
+    let best = |algorithm: &dyn Fn(&Plan) -> bool| {
         timed
             .iter()
             .filter(|(p, _)| algorithm(p))
             .map(|(_, r)| *r)
             .max_by(f64::total_cmp)
     };
-    let winograd = best(|p| matches!(p, Plan::Winograd(_)));
-    let direct = best(|p| matches!(p, Plan::Direct(_)));
+    let winograd =
+        Form::ALL.map(|form| best(&|p| matches!(p, Plan::Winograd(t) if t.form == form)));
+    let direct = best(&|p| matches!(p, Plan::Direct(_)));
     let im2col = (!timed.iter().any(|(p, _)| matches!(p, Plan::Im2col(_)))).then(|| {
         let plan = Plan::Im2col(Im2col::default_for(pass, g, machine));
         flops / best_of(|| run(plan)) / 1e9
@@ -116,7 +118,7 @@ fn main() {
     ];
     let machine = Machine::current();
     println!(
-        "{} ({} threads, L2 {} KiB), batch {batch}; GFLOP/s; default / tuned / Winograd / direct",
+        "{} ({} threads, L2 {} KiB), batch {batch}; GFLOP/s; default / tuned / Winograd F(2×2) / F(4×4) / direct",
         machine.cpu,
         rayon::current_num_threads(),
         machine.l2_bytes >> 10
@@ -182,11 +184,12 @@ fn main() {
         }
         for (pass, r) in passes {
             println!(
-                "  {:<11} {:>6.1} {:>6.1} {:>6} {:>6}  ({:.2}×: {}){}",
+                "  {:<11} {:>6.1} {:>6.1} {:>6} {:>6} {:>6}  ({:.2}×: {}){}",
                 format!("{pass:?}"),
                 r.default,
                 r.tuned,
-                r.winograd.map_or("-".into(), |w| format!("{w:.1}")),
+                r.winograd[0].map_or("-".into(), |w| format!("{w:.1}")),
+                r.winograd[1].map_or("-".into(), |w| format!("{w:.1}")),
                 r.direct.map_or("-".into(), |d| format!("{d:.1}")),
                 r.tuned / r.default,
                 r.plan,

@@ -12,6 +12,7 @@ use rcfusion::backend;
 use rcfusion::backend::BackendKind;
 use rcfusion::data::image::{batch, normalised_chw, read_rgb};
 use rcfusion::kernels::tune::{self, Pass, Policy};
+use rcfusion::kernels::winograd::Form;
 use rcfusion::model::Network;
 use rcfusion::predict::import_network;
 
@@ -85,22 +86,24 @@ fn gru_fusion_224_matches_pytorch_on_flex() {
     );
 }
 
-/// The same network with every 3×3 stride-1 convolution run as Winograd F(2×2, 3×3), at the
+/// The same network with every 3×3 stride-1 convolution run as Winograd, in each form, at the
 /// same tolerance.
 #[test]
 fn gru_fusion_224_matches_pytorch_on_flex_with_winograd() {
-    let before = tune::winograd_runs(Pass::Forward);
-    tune::with_policy(Policy::Winograd, || {
-        check_case(
-            "gru_all_224",
-            BackendKind::Flex,
-            tempfile::tempdir().unwrap().path(),
-        )
-    });
-    assert!(
-        tune::winograd_runs(Pass::Forward) > before,
-        "no convolution ran as Winograd"
-    );
+    for form in Form::ALL {
+        let before = tune::winograd_runs(Pass::Forward);
+        tune::with_policy(Policy::Winograd(form), || {
+            check_case(
+                "gru_all_224",
+                BackendKind::Flex,
+                tempfile::tempdir().unwrap().path(),
+            )
+        });
+        assert!(
+            tune::winograd_runs(Pass::Forward) > before,
+            "no convolution ran as Winograd {form}"
+        );
+    }
 }
 
 #[test]

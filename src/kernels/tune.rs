@@ -4,7 +4,8 @@
 //!
 //! Set by the environment, read once by [`configure_from_env`]:
 //! - `RCFUSION_TUNE`: `on` (time what the cache lacks, within a budget), `off` (the default
-//!   plans, bit for bit the same from run to run) or `winograd` (Winograd wherever it applies).
+//!   plans, bit for bit the same from run to run), `winograd` (Winograd F(4×4, 3×3) wherever
+//!   it applies) or `winograd-2x2` (F(2×2, 3×3) wherever it applies).
 //!   A program that never calls [`configure_from_env`] runs `off`.
 //! - `RCFUSION_TUNE_BUDGET_S`: seconds a process may spend timing (default 5); what is left
 //!   runs on the defaults and is tuned by a later run or by `rcfusion bench --mode tune`.
@@ -28,7 +29,7 @@ use super::conv::{Geometry, Im2col};
 use super::direct::{self, Direct};
 use super::dots::{self, Dots};
 use super::machine::Machine;
-use super::winograd::{self, Tiling};
+use super::winograd::{self, Form, Tiling};
 
 /// Which of a convolution's three products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -84,7 +85,11 @@ impl std::fmt::Display for Plan {
                 }
                 Ok(())
             }
-            Plan::Winograd(t) => write!(f, "winograd {} tiles × {} channels", t.tiles, t.channels),
+            Plan::Winograd(t) => write!(
+                f,
+                "winograd {} {} tiles × {} channels",
+                t.form, t.tiles, t.channels
+            ),
             Plan::Dots(d) => write!(f, "dot products, {} output channels a task", d.rows),
             Plan::Direct(d) => write!(
                 f,
@@ -116,7 +121,7 @@ pub fn describe(g: &Geometry) -> String {
 /// The candidates timed for `pass` on `g`, the default first: im2col's default with its
 /// chunk and block halved and doubled, the output channels split over the threads where the
 /// batch is too small to split the columns, dot products in bands of three sizes where the
-/// output has few columns, and Winograd where it applies.
+/// output has few columns, and both Winograd forms where they apply.
 pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -> Vec<Plan> {
     let dot_products = || {
         let d = Dots::default_for(g, threads);
@@ -170,20 +175,25 @@ pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -
         }
     }
     if pass != Pass::WeightGrad && winograd::eligible(g) {
-        // A chunk's transformed input and products (16 × (channels + out_channels) × tiles
-        // floats) about the size of L2, and twice and four times that (wider products).
-        for channels in [g.channels.min(64), g.channels.min(128)] {
-            let tiles = (machine.l2_bytes / (64 * (channels + g.out_channels))).max(16);
-            let sizes: &[usize] = if channels == g.channels.min(64) {
-                &[1, 2, 4]
-            } else {
-                &[2]
-            };
-            for &times in sizes {
-                plans.push(Plan::Winograd(Tiling {
-                    tiles: tiles * times,
-                    channels,
-                }));
+        // A chunk's transformed input and products (ξ × (channels + out_channels) × tiles
+        // floats, ξ the form's 16 or 36 positions) about the size of L2, and twice and four
+        // times that (wider products).
+        for form in Form::ALL {
+            for channels in [g.channels.min(64), g.channels.min(128)] {
+                let bytes = 4 * form.positions() * (channels + g.out_channels);
+                let tiles = (machine.l2_bytes / bytes).max(16);
+                let sizes: &[usize] = if channels == g.channels.min(64) {
+                    &[1, 2, 4]
+                } else {
+                    &[2]
+                };
+                for &times in sizes {
+                    plans.push(Plan::Winograd(Tiling {
+                        form,
+                        tiles: tiles * times,
+                        channels,
+                    }));
+                }
             }
         }
     }
@@ -205,8 +215,8 @@ pub enum Policy {
     On,
     /// Time every shape once in this process, whatever the cache holds, with no budget.
     Retune,
-    /// Winograd wherever it applies, else the default.
-    Winograd,
+    /// Winograd in this form wherever it applies, else the default.
+    Winograd(Form),
 }
 
 impl Policy {
@@ -214,9 +224,10 @@ impl Policy {
         match value.map(str::trim) {
             None | Some("" | "on" | "1") => Ok(Policy::On),
             Some("off" | "0") => Ok(Policy::Off),
-            Some("winograd") => Ok(Policy::Winograd),
+            Some("winograd" | "winograd-4x4") => Ok(Policy::Winograd(Form::F4x4)),
+            Some("winograd-2x2") => Ok(Policy::Winograd(Form::F2x2)),
             Some(other) => Err(format!(
-                "RCFUSION_TUNE={other:?} is not one of on, off, winograd; tuning is on"
+                "RCFUSION_TUNE={other:?} is not one of on, off, winograd, winograd-4x4, winograd-2x2; tuning is on"
             )),
         }
     }
@@ -255,8 +266,8 @@ struct CacheFile {
 
 /// Bumped whenever a plan's meaning or the set of candidates changes, so an older file is
 /// not read as this one and its shapes are timed again against the new candidates
-/// (format 2: dot products; 3: direct convolutions).
-const FORMAT: u32 = 3;
+/// (format 2: dot products; 3: direct convolutions; 4: Winograd F(4×4, 3×3)).
+const FORMAT: u32 = 4;
 const FILE_NAME: &str = "conv-plans.json";
 
 type Key = (Pass, Geometry);
@@ -550,10 +561,10 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
     let policy = OVERRIDE.with(Cell::get).unwrap_or_else(|| lock().policy);
     match policy {
         Policy::Off => return run(default),
-        Policy::Winograd => {
+        Policy::Winograd(form) => {
             let winograd = candidates(pass, g, machine, threads())
                 .into_iter()
-                .find(|p| matches!(p, Plan::Winograd(_)));
+                .find(|p| matches!(p, Plan::Winograd(t) if t.form == form));
             return run(winograd.unwrap_or(default));
         }
         Policy::On | Policy::Retune => {}
@@ -736,6 +747,7 @@ mod tests {
     }
 
     const WINOGRAD: Plan = Plan::Winograd(Tiling {
+        form: Form::F4x4,
         tiles: 64,
         channels: 8,
     });
@@ -1002,7 +1014,14 @@ mod tests {
     fn the_environment_names_the_policy() {
         assert_eq!(Policy::from_env(None), Ok(Policy::On));
         assert_eq!(Policy::from_env(Some("off")), Ok(Policy::Off));
-        assert_eq!(Policy::from_env(Some(" winograd ")), Ok(Policy::Winograd));
+        assert_eq!(
+            Policy::from_env(Some(" winograd ")),
+            Ok(Policy::Winograd(Form::F4x4))
+        );
+        assert_eq!(
+            Policy::from_env(Some("winograd-2x2")),
+            Ok(Policy::Winograd(Form::F2x2))
+        );
         assert!(
             Policy::from_env(Some("fast"))
                 .unwrap_err()
@@ -1042,8 +1061,13 @@ mod tests {
             });
             picked.into_inner()
         };
-        let winograd = seen(Policy::Winograd);
-        assert!(matches!(winograd[..], [Plan::Winograd(_)]), "{winograd:?}");
+        for form in Form::ALL {
+            let winograd = seen(Policy::Winograd(form));
+            assert!(
+                matches!(winograd[..], [Plan::Winograd(t)] if t.form == form),
+                "{winograd:?}"
+            );
+        }
         let off = seen(Policy::Off);
         assert_eq!(
             off,

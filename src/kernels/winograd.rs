@@ -1,8 +1,10 @@
-//! Winograd F(2×2, 3×3) for 3×3 stride-1 convolutions: each 2×2 block of outputs from a 4×4
-//! tile of input with 16 multiplies instead of 36, as NNPACK, XNNPACK and ncnn do on CPUs.
+//! Winograd F(m×m, 3×3) for 3×3 stride-1 convolutions, as NNPACK, XNNPACK and ncnn do on CPUs:
+//! each m×m block of outputs from an (m + 2)×(m + 2) tile of input, with (m + 2)² multiplies
+//! instead of 9m². Two forms: F(2×2, 3×3) (16 multiplies for 4 outputs) and F(4×4, 3×3) (36
+//! for 16: 2.25 an output against 4, at the price of larger transforms and more rounding).
 //!
-//! The weight goes to `U = G g Gᵀ` and each input tile to `V = Bᵀ d B` (4×4 each); the 16
-//! positions ξ of those 4×4 matrices are 16 independent matrix products
+//! The weight goes to `U = G g Gᵀ` and each input tile to `V = Bᵀ d B`; the (m + 2)²
+//! positions ξ of those matrices are as many independent matrix products
 //! `M[ξ] = U[ξ] · V[ξ]` (`[out_channels, channels] · [channels, tiles]`), and each output block
 //! is `Aᵀ m A`. The tiles are cut into chunks and the input channels into blocks as im2col's
 //! columns and rows are, so one chunk's transformed input stays in cache while it is used.
@@ -21,10 +23,46 @@ use super::conv::{
 };
 use super::lanes::avx512;
 
-/// How the tiles are cut: about `tiles` 4×4 tiles per chunk, `channels` input channels per
-/// block of the transformed input.
+/// Which Winograd form: the side of the block of outputs a tile gives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Form {
+    /// F(2×2, 3×3): 4×4 tiles.
+    #[serde(rename = "2x2")]
+    F2x2,
+    /// F(4×4, 3×3): 6×6 tiles.
+    #[serde(rename = "4x4")]
+    F4x4,
+}
+
+impl Form {
+    pub const ALL: [Form; 2] = [Form::F2x2, Form::F4x4];
+
+    /// Outputs along a side of a tile's block.
+    pub fn block(self) -> usize {
+        match self {
+            Form::F2x2 => F2x2::M,
+            Form::F4x4 => F4x4::M,
+        }
+    }
+
+    /// Positions ξ of a transformed tile: the matrix products a chunk runs.
+    pub fn positions(self) -> usize {
+        (self.block() + 2).pow(2)
+    }
+}
+
+impl std::fmt::Display for Form {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let m = self.block();
+        write!(f, "F({m}×{m}, 3×3)")
+    }
+}
+
+/// How the tiles are cut: the form, about `tiles` tiles per chunk, `channels` input channels
+/// per block of the transformed input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct Tiling {
+    pub form: Form,
     pub tiles: usize,
     pub channels: usize,
 }
@@ -44,35 +82,190 @@ pub fn eligible(g: &Geometry) -> bool {
         && g.width + 2 * g.padding[1] >= 3
 }
 
-/// Positions ξ of a transformed tile.
-const XI: usize = 16;
+/// The largest tile side of the forms, the length of the arrays of rows the transforms take.
+const MAX_SIDE: usize = 6;
+const _: () = assert!(F2x2::A <= MAX_SIDE && F4x4::A <= MAX_SIDE);
 
-/// `U[ξ][o][c] = (G g Gᵀ)[ξ]` for every filter `g = w[o][c]`, with
-/// `G = [[1, 0, 0], [½, ½, ½], [½, -½, ½], [0, 0, 1]]`.
-fn transform_weight(w: &[f32], out_channels: usize, channels: usize) -> Vec<f32> {
-    let mut u = vec![0.0f32; XI * out_channels * channels];
-    let g_rows = |a: f32, b: f32, c: f32| [a, 0.5 * (a + b + c), 0.5 * (a - b + c), c];
-    for (oc, filter) in w.chunks_exact(9).enumerate() {
-        // G g: 4×3, one column of g at a time.
-        let mut gg = [[0.0f32; 3]; 4];
-        for j in 0..3 {
-            let col = g_rows(filter[j], filter[3 + j], filter[6 + j]);
-            for i in 0..4 {
-                gg[i][j] = col[i];
+/// One form's three transforms. The input and output transforms are applied to whole rows of
+/// values at once, element by element, so that their loops are vectors.
+trait Transforms {
+    /// Outputs along a side of a block.
+    const M: usize;
+    /// A tile's side.
+    const A: usize = Self::M + 2;
+    /// `G`, `A × 3`.
+    const G: &'static [[f32; 3]];
+
+    /// `dst = row j of Bᵀ d`, where `d` holds the `A` rows `d[0..A]`.
+    fn input_row(j: usize, d: &[&[f32]; MAX_SIDE], dst: &mut [f32]);
+
+    /// `dst = row r of Aᵀ m`, where `m` holds the `A` rows `m[0..A]`.
+    fn output_row(r: usize, m: &[&[f32]; MAX_SIDE], dst: &mut [f32]);
+}
+
+// `dst[t] = f(a[t], b[t], …)` for two to five rows, written out as zipped iterators: the
+// form the compiler vectorises (indexing an array of rows in one loop left it scalar).
+
+#[inline(always)]
+fn zip2(dst: &mut [f32], [a, b]: [&[f32]; 2], f: impl Fn(f32, f32) -> f32) {
+    for (d, (&a, &b)) in dst.iter_mut().zip(a.iter().zip(b)) {
+        *d = f(a, b);
+    }
+}
+
+#[inline(always)]
+fn zip3(dst: &mut [f32], [a, b, c]: [&[f32]; 3], f: impl Fn(f32, f32, f32) -> f32) {
+    for (d, ((&a, &b), &c)) in dst.iter_mut().zip(a.iter().zip(b).zip(c)) {
+        *d = f(a, b, c);
+    }
+}
+
+#[inline(always)]
+fn zip4(dst: &mut [f32], [a, b, c, e]: [&[f32]; 4], f: impl Fn(f32, f32, f32, f32) -> f32) {
+    for (d, (((&a, &b), &c), &e)) in dst.iter_mut().zip(a.iter().zip(b).zip(c).zip(e)) {
+        *d = f(a, b, c, e);
+    }
+}
+
+#[inline(always)]
+fn zip5(dst: &mut [f32], [a, b, c, e, g]: [&[f32]; 5], f: impl Fn(f32, f32, f32, f32, f32) -> f32) {
+    let rows = a.iter().zip(b).zip(c).zip(e).zip(g);
+    for (d, ((((&a, &b), &c), &e), &g)) in dst.iter_mut().zip(rows) {
+        *d = f(a, b, c, e, g);
+    }
+}
+
+/// F(2×2, 3×3): `Bᵀ = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]`,
+/// `Aᵀ = [[1, 1, 1, 0], [0, 1, -1, -1]]`.
+struct F2x2;
+
+impl Transforms for F2x2 {
+    const M: usize = 2;
+    const G: &'static [[f32; 3]] = &[
+        [1.0, 0.0, 0.0],
+        [0.5, 0.5, 0.5],
+        [0.5, -0.5, 0.5],
+        [0.0, 0.0, 1.0],
+    ];
+
+    #[inline(always)]
+    fn input_row(j: usize, d: &[&[f32]; MAX_SIDE], dst: &mut [f32]) {
+        match j {
+            0 => zip2(dst, [d[0], d[2]], |a, c| a - c),
+            1 => zip2(dst, [d[1], d[2]], |b, c| b + c),
+            2 => zip2(dst, [d[2], d[1]], |c, b| c - b),
+            3 => zip2(dst, [d[1], d[3]], |b, e| b - e),
+            _ => unreachable!("F(2×2, 3×3) tiles have 4 rows"),
+        }
+    }
+
+    #[inline(always)]
+    fn output_row(r: usize, m: &[&[f32]; MAX_SIDE], dst: &mut [f32]) {
+        match r {
+            0 => zip3(dst, [m[0], m[1], m[2]], |a, b, c| a + b + c),
+            1 => zip3(dst, [m[1], m[2], m[3]], |b, c, e| b - c - e),
+            _ => unreachable!("F(2×2, 3×3) blocks have 2 rows"),
+        }
+    }
+}
+
+/// F(4×4, 3×3) with the points 0, ±1, ±2 (Lavin and Gray's matrices):
+/// `Bᵀ = [[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0],
+/// [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]]`,
+/// `Aᵀ = [[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]]`.
+struct F4x4;
+
+impl Transforms for F4x4 {
+    const M: usize = 4;
+    const G: &'static [[f32; 3]] = &[
+        [1.0 / 4.0, 0.0, 0.0],
+        [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+        [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+        [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+        [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+        [0.0, 0.0, 1.0],
+    ];
+
+    #[inline(always)]
+    fn input_row(j: usize, d: &[&[f32]; MAX_SIDE], dst: &mut [f32]) {
+        let inner = [d[1], d[2], d[3], d[4]];
+        match j {
+            0 => zip3(dst, [d[0], d[2], d[4]], |a, c, e| 4.0 * a - 5.0 * c + e),
+            1 => zip4(dst, inner, |b, c, e, f| (e + f) - 4.0 * (b + c)),
+            2 => zip4(dst, inner, |b, c, e, f| (f - e) + 4.0 * (b - c)),
+            3 => zip4(dst, inner, |b, c, e, f| (f - c) + 2.0 * (e - b)),
+            4 => zip4(dst, inner, |b, c, e, f| (f - c) - 2.0 * (e - b)),
+            5 => zip3(dst, [d[1], d[3], d[5]], |b, e, h| 4.0 * b - 5.0 * e + h),
+            _ => unreachable!("F(4×4, 3×3) tiles have 6 rows"),
+        }
+    }
+
+    #[inline(always)]
+    fn output_row(r: usize, m: &[&[f32]; MAX_SIDE], dst: &mut [f32]) {
+        let inner = [m[1], m[2], m[3], m[4]];
+        match r {
+            0 => zip5(dst, [m[0], m[1], m[2], m[3], m[4]], |a, b, c, e, f| {
+                a + b + c + e + f
+            }),
+            1 => zip4(dst, inner, |b, c, e, f| (b - c) + 2.0 * (e - f)),
+            2 => zip4(dst, inner, |b, c, e, f| (b + c) + 4.0 * (e + f)),
+            3 => zip5(dst, [m[1], m[2], m[3], m[4], m[5]], |b, c, e, f, h| {
+                (b - c) + 8.0 * (e - f) + h
+            }),
+            _ => unreachable!("F(4×4, 3×3) blocks have 4 rows"),
+        }
+    }
+}
+
+/// The first [`MAX_SIDE`] of `rows` as an array (empty where there are fewer).
+#[inline(always)]
+fn sides(rows: &[Vec<f32>]) -> [&[f32]; MAX_SIDE] {
+    let mut sides = [&[][..]; MAX_SIDE];
+    for (side, row) in sides.iter_mut().zip(rows) {
+        *side = row;
+    }
+    sides
+}
+
+/// Sixteen filters' values at one place, a vector over the filters.
+type Across = [f32; 16];
+
+/// `g · [a, b, c]` for each of the sixteen filters.
+#[inline(always)]
+fn combine(g: &[f32; 3], a: &Across, b: &Across, c: &Across) -> Across {
+    std::array::from_fn(|f| g[0] * a[f] + g[1] * b[f] + g[2] * c[f])
+}
+
+/// `U[ξ][o][c] = (G g Gᵀ)[ξ]` for every filter `g = w[o][c]`, sixteen filters at a time so
+/// that each step is one vector over them.
+fn transform_weight<F: Transforms>(w: &[f32], out_channels: usize, channels: usize) -> Vec<f32> {
+    let n = out_channels * channels;
+    let side = F::A;
+    let mut u = vec![0.0f32; side * side * n];
+    let lanes = Across::default().len();
+    for start in (0..n).step_by(lanes) {
+        let len = lanes.min(n - start);
+        // taps[k][f]: tap k of filter `start + f`.
+        let mut taps = [Across::default(); 9];
+        for (f, filter) in w[start * 9..(start + len) * 9].chunks_exact(9).enumerate() {
+            for (tap, &v) in taps.iter_mut().zip(filter) {
+                tap[f] = v;
             }
         }
-        // (G g) Gᵀ: 4×4, one row at a time.
-        for (i, row) in gg.iter().enumerate() {
-            let r = g_rows(row[0], row[1], row[2]);
-            for (j, v) in r.into_iter().enumerate() {
-                u[(i * 4 + j) * out_channels * channels + oc] = v;
+        for (i, g_row) in F::G.iter().enumerate() {
+            // Row i of G g, its three columns.
+            let gg: [Across; 3] =
+                std::array::from_fn(|l| combine(g_row, &taps[l], &taps[3 + l], &taps[6 + l]));
+            for (j, g_col) in F::G.iter().enumerate() {
+                let value = combine(g_col, &gg[0], &gg[1], &gg[2]);
+                u[(i * side + j) * n + start..][..len].copy_from_slice(&value[..len]);
             }
         }
     }
     u
 }
 
-/// The tiles of a convolution's output: `rows × cols` per image, each 2×2 outputs.
+/// The tiles of a convolution's output: `rows × cols` per image, each `m × m` outputs.
 #[derive(Clone, Copy)]
 struct Tiles {
     rows: usize,
@@ -80,78 +273,66 @@ struct Tiles {
 }
 
 impl Tiles {
-    fn of(g: &Geometry) -> Self {
+    fn of(g: &Geometry, m: usize) -> Self {
         Self {
-            rows: g.out_height().div_ceil(2),
-            cols: g.out_width().div_ceil(2),
+            rows: g.out_height().div_ceil(m),
+            cols: g.out_width().div_ceil(m),
         }
-    }
-}
-
-/// `dst[t] = f(a[t], b[t])`, in a form the compiler vectorises.
-#[inline(always)]
-fn zip2(dst: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) {
-    for (d, (&a, &b)) in dst.iter_mut().zip(a.iter().zip(b)) {
-        *d = f(a, b);
-    }
-}
-
-/// `dst[t] = f(a[t], b[t], c[t])`.
-#[inline(always)]
-fn zip3(dst: &mut [f32], a: &[f32], b: &[f32], c: &[f32], f: impl Fn(f32, f32, f32) -> f32) {
-    for (d, ((&a, &b), &c)) in dst.iter_mut().zip(a.iter().zip(b).zip(c)) {
-        *d = f(a, b, c);
     }
 }
 
 /// Scratch rows for one channel and tile row of the input transform.
 struct InputScratch {
-    /// The tile row's four input rows, zero-padded to `2 × cols + 2` columns.
-    padded: [Vec<f32>; 4],
-    /// `Bᵀ` down the four rows, one padded row each.
-    down: [Vec<f32>; 4],
-    /// A row of `down` split by column phase: columns `2k` and `2k + 1`.
-    even: Vec<f32>,
-    odd: Vec<f32>,
+    /// The tile row's `m + 2` input rows, zero-padded to `m × (cols + 1)` columns.
+    padded: Vec<Vec<f32>>,
+    /// `Bᵀ` down those rows, one padded row each.
+    down: Vec<Vec<f32>>,
+    /// A row of `down` split by column phase: phase `p` holds columns `m k + p`.
+    phases: Vec<Vec<f32>>,
     /// What it was made for: the padded rows' borders stay zero only for that.
-    made_for: (usize, usize, usize),
+    made_for: (Form, usize, usize, usize),
 }
 
 impl InputScratch {
-    fn new(g: &Geometry, cols: usize) -> Self {
-        let width = 2 * cols + 2;
+    fn new(form: Form, g: &Geometry, cols: usize) -> Self {
+        let m = form.block();
+        let width = m * (cols + 1);
         Self {
-            padded: std::array::from_fn(|_| vec![0.0; width]),
-            down: std::array::from_fn(|_| vec![0.0; width]),
-            even: vec![0.0; cols + 1],
-            odd: vec![0.0; cols + 1],
-            made_for: Self::key(g, cols),
+            padded: vec![vec![0.0; width]; m + 2],
+            down: vec![vec![0.0; width]; m + 2],
+            phases: vec![vec![0.0; cols + 1]; m],
+            made_for: Self::key(form, g, cols),
         }
     }
 
-    fn key(g: &Geometry, cols: usize) -> (usize, usize, usize) {
-        (cols, g.padding[1], g.width)
+    fn key(form: Form, g: &Geometry, cols: usize) -> (Form, usize, usize, usize) {
+        (form, cols, g.padding[1], g.width)
     }
 
-    /// The thread's scratch if it was made for this shape, else a fresh one: another padding
-    /// or width would leave input values where this shape's padding must read zeros.
-    fn for_shape<'a>(held: &'a mut Option<Self>, g: &Geometry, cols: usize) -> &'a mut Self {
+    /// The thread's scratch if it was made for this form and shape, else a fresh one: another
+    /// form, padding or width would leave input values where this one must read zeros.
+    fn for_shape<'a>(
+        held: &'a mut Option<Self>,
+        form: Form,
+        g: &Geometry,
+        cols: usize,
+    ) -> &'a mut Self {
         if held
             .as_ref()
-            .is_none_or(|s| s.made_for != Self::key(g, cols))
+            .is_none_or(|s| s.made_for != Self::key(form, g, cols))
         {
-            *held = Some(Self::new(g, cols));
+            *held = Some(Self::new(form, g, cols));
         }
         held.as_mut().expect("made just above")
     }
 }
 
 /// Writes `V = Bᵀ d B` of the chunk's tiles for the input channels `block` into `v`
-/// (`[ξ][channel in block][tile in chunk]`), with `Bᵀ = [[1, 0, -1, 0], [0, 1, 1, 0],
-/// [0, -1, 1, 0], [0, 1, 0, -1]]`. `B` is applied down the rows first, on whole rows, then
-/// across, on each row split by column phase, so that every step reads contiguous memory.
+/// (`[ξ][channel in block][tile in chunk]`). `B` is applied down the rows first, on whole
+/// rows, then across, on each row split by column phase, so that every step reads contiguous
+/// memory.
 #[inline(always)]
-fn transform_input_portable(
+fn transform_input_portable<F: Transforms>(
     x: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -160,18 +341,19 @@ fn transform_input_portable(
     v: &mut [f32],
     scratch: &mut InputScratch,
 ) {
+    let (m, side) = (F::M, F::A);
     let cols = tiles.cols;
     let chunk_tiles = chunk.images * chunk.rows.len() * cols;
     let (ph, pw) = (g.padding[0], g.padding[1]);
     // The input columns a padded row holds (the last tile may reach past the input).
-    let copied = g.width.min(2 * cols + 2 - pw);
+    let copied = g.width.min(m * (cols + 1) - pw);
     for (cl, c) in block.clone().enumerate() {
         for (il, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
             let plane = &x[(image * g.channels + c) * g.height * g.width..][..g.height * g.width];
             for ty in chunk.rows.clone() {
                 let t0 = (il * chunk.rows.len() + ty - chunk.rows.start) * cols;
                 for (i, padded) in scratch.padded.iter_mut().enumerate() {
-                    match (2 * ty + i).checked_sub(ph).filter(|&ih| ih < g.height) {
+                    match (m * ty + i).checked_sub(ph).filter(|&ih| ih < g.height) {
                         Some(ih) => {
                             padded[pw..pw + copied]
                                 .copy_from_slice(&plane[ih * g.width..][..copied]);
@@ -179,26 +361,100 @@ fn transform_input_portable(
                         None => padded.fill(0.0),
                     }
                 }
-                let [d0, d1, d2, d3] = &scratch.padded;
-                let [u0, u1, u2, u3] = &mut scratch.down;
-                zip2(u0, d0, d2, |a, b| a - b);
-                zip2(u1, d1, d2, |a, b| a + b);
-                zip2(u2, d2, d1, |a, b| a - b);
-                zip2(u3, d1, d3, |a, b| a - b);
-                for (i, down) in scratch.down.iter().enumerate() {
-                    let (even, odd) = (&mut scratch.even, &mut scratch.odd);
-                    for (k, pair) in down.chunks_exact(2).enumerate() {
-                        even[k] = pair[0];
-                        odd[k] = pair[1];
-                    }
-                    // A tile's four columns are even[t], odd[t], even[t + 1], odd[t + 1].
-                    let (e0, e1, o0, o1) = (&even[..cols], &even[1..], &odd[..cols], &odd[1..]);
-                    let at = |j: usize| ((i * 4 + j) * block.len() + cl) * chunk_tiles + t0;
-                    zip2(&mut v[at(0)..at(0) + cols], e0, e1, |a, b| a - b);
-                    zip2(&mut v[at(1)..at(1) + cols], o0, e1, |a, b| a + b);
-                    zip2(&mut v[at(2)..at(2) + cols], e1, o0, |a, b| a - b);
-                    zip2(&mut v[at(3)..at(3) + cols], o0, o1, |a, b| a - b);
+                let rows = sides(&scratch.padded);
+                for (j, down) in scratch.down.iter_mut().enumerate() {
+                    F::input_row(j, &rows, down);
                 }
+                for (i, down) in scratch.down.iter().enumerate() {
+                    for (p, phase) in scratch.phases.iter_mut().enumerate() {
+                        for (dst, group) in phase.iter_mut().zip(down.chunks_exact(m)) {
+                            *dst = group[p];
+                        }
+                    }
+                    // Column k of tile t is padded column `m t + k`: phase `k mod m`, element
+                    // `t + k div m`.
+                    let mut columns = [&[][..]; MAX_SIDE];
+                    for (k, column) in columns.iter_mut().enumerate().take(side) {
+                        *column = &scratch.phases[k % m][k / m..][..cols];
+                    }
+                    for j in 0..side {
+                        let at = ((i * side + j) * block.len() + cl) * chunk_tiles + t0;
+                        F::input_row(j, &columns, &mut v[at..at + cols]);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Writes `Aᵀ m A` of the chunk's tiles into `y` (through `out`), applied down then across,
+/// then maps the chunk's outputs by `epilogue`.
+#[inline(always)]
+fn transform_output_portable<F: Transforms>(
+    products: &[f32],
+    g: &Geometry,
+    tiles: Tiles,
+    chunk: &Chunk,
+    out: Shared,
+    epilogue: Option<&Epilogue>,
+) {
+    let (m, side) = (F::M, F::A);
+    let (out_h, out_w) = (g.out_height(), g.out_width());
+    let positions = out_h * out_w;
+    let cols = tiles.cols;
+    let chunk_tiles = chunk.images * chunk.rows.len() * cols;
+    let o_count = g.out_channels;
+    // Over all of an image's tiles in the chunk at once, so that the vectors are long:
+    // `down[r * side + j]`: row `r` of Aᵀ m, column `j`; `y[r * m + b]`: output (r, b) of
+    // each tile.
+    let image_tiles = chunk.rows.len() * cols;
+    let mut down = vec![vec![0.0f32; image_tiles]; m * side];
+    let mut y = vec![vec![0.0f32; image_tiles]; m * m];
+    let first_row = m * chunk.rows.start;
+    let end_row = (m * chunk.rows.end).min(out_h);
+    for (il, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
+        for o in 0..o_count {
+            let t0 = il * image_tiles;
+            for j in 0..side {
+                let mut column = [&[][..]; MAX_SIDE];
+                for (i, rows) in column.iter_mut().enumerate().take(side) {
+                    *rows = &products[((i * side + j) * o_count + o) * chunk_tiles + t0..]
+                        [..image_tiles];
+                }
+                for r in 0..m {
+                    F::output_row(r, &column, &mut down[r * side + j]);
+                }
+            }
+            for r in 0..m {
+                let row = sides(&down[r * side..(r + 1) * side]);
+                for b in 0..m {
+                    F::output_row(b, &row, &mut y[r * m + b]);
+                }
+            }
+            let plane = (image * o_count + o) * positions;
+            // SAFETY: the chunk's output rows of plane `o` of image `image` belong to this chunk
+            // alone: the chunking covers each tile row once, and tile row `ty` owns output rows
+            // `m ty` to `m ty + m - 1` (`winograd_matches_the_definitions` checks every output).
+            let region =
+                unsafe { out.slice_mut(plane + first_row * out_w, (end_row - first_row) * out_w) };
+            for (rl, ty) in chunk.rows.clone().enumerate() {
+                for r in 0..m {
+                    let oh = m * ty + r;
+                    if oh >= out_h {
+                        break;
+                    }
+                    let row = &mut region[(oh - first_row) * out_w..][..out_w];
+                    // Output column `m t + b` is output (r, b) of tile t.
+                    let block_row = &y[r * m..(r + 1) * m];
+                    for (t, group) in row.chunks_mut(m).enumerate() {
+                        for (dst, values) in group.iter_mut().zip(block_row) {
+                            *dst = values[rl * cols + t];
+                        }
+                    }
+                }
+            }
+            if let Some(e) = epilogue {
+                e.apply(o, region, plane + first_row * out_w);
             }
         }
     }
@@ -223,7 +479,7 @@ thread_local! {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn transform_input_avx512(
+fn transform_input_avx512<F: Transforms>(
     x: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -232,23 +488,23 @@ fn transform_input_avx512(
     v: &mut [f32],
     scratch: &mut InputScratch,
 ) {
-    transform_input_portable(x, g, tiles, chunk, block, v, scratch)
+    transform_input_portable::<F>(x, g, tiles, chunk, block, v, scratch)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn transform_output_avx512(
-    m: &[f32],
+fn transform_output_avx512<F: Transforms>(
+    products: &[f32],
     g: &Geometry,
     tiles: Tiles,
     chunk: &Chunk,
     out: Shared,
     epilogue: Option<&Epilogue>,
 ) {
-    transform_output_portable(m, g, tiles, chunk, out, epilogue)
+    transform_output_portable::<F>(products, g, tiles, chunk, out, epilogue)
 }
 
-fn transform_input(
+fn transform_input<F: Transforms>(
     x: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -261,13 +517,13 @@ fn transform_input(
     if avx512() {
         // SAFETY: the CPU has AVX-512F, checked just above; the function is the portable one
         // compiled for it (`winograd_matches_the_definitions` runs it on such CPUs).
-        return unsafe { transform_input_avx512(x, g, tiles, chunk, block, v, scratch) };
+        return unsafe { transform_input_avx512::<F>(x, g, tiles, chunk, block, v, scratch) };
     }
-    transform_input_portable(x, g, tiles, chunk, block, v, scratch)
+    transform_input_portable::<F>(x, g, tiles, chunk, block, v, scratch)
 }
 
-fn transform_output(
-    m: &[f32],
+fn transform_output<F: Transforms>(
+    products: &[f32],
     g: &Geometry,
     tiles: Tiles,
     chunk: &Chunk,
@@ -277,9 +533,9 @@ fn transform_output(
     #[cfg(target_arch = "x86_64")]
     if avx512() {
         // SAFETY: as for `transform_input`.
-        return unsafe { transform_output_avx512(m, g, tiles, chunk, out, epilogue) };
+        return unsafe { transform_output_avx512::<F>(products, g, tiles, chunk, out, epilogue) };
     }
-    transform_output_portable(m, g, tiles, chunk, out, epilogue)
+    transform_output_portable::<F>(products, g, tiles, chunk, out, epilogue)
 }
 
 /// `y = conv(x, w)` for a 3×3 stride-1 geometry, then `epilogue`.
@@ -290,20 +546,30 @@ pub fn forward(
     epilogue: Option<Epilogue>,
     tiling: Tiling,
 ) -> Vec<f32> {
-    assert!(
-        eligible(g),
-        "Winograd F(2×2, 3×3) needs a 3×3 stride-1 convolution"
-    );
+    match tiling.form {
+        Form::F2x2 => forward_in::<F2x2>(x, w, g, epilogue, tiling),
+        Form::F4x4 => forward_in::<F4x4>(x, w, g, epilogue, tiling),
+    }
+}
+
+fn forward_in<F: Transforms>(
+    x: &[f32],
+    w: &[f32],
+    g: &Geometry,
+    epilogue: Option<Epilogue>,
+    tiling: Tiling,
+) -> Vec<f32> {
+    assert!(eligible(g), "Winograd needs a 3×3 stride-1 convolution");
     check_input(g, x);
     check_weight(g, w);
     check_epilogue(g, &epilogue);
-    let (out_h, out_w) = (g.out_height(), g.out_width());
-    let positions = out_h * out_w;
-    let tiles = Tiles::of(g);
-    let u = transform_weight(w, g.out_channels, g.channels);
+    let xi_count = F::A * F::A;
+    let positions = g.out_height() * g.out_width();
+    let tiles = Tiles::of(g, F::M);
+    let u = transform_weight::<F>(w, g.out_channels, g.channels);
     // SAFETY: every output is written before the function returns: the chunks cover each
-    // tile row once, and tile row `ty` writes output rows `2ty` and `2ty + 1` whole;
-    // `winograd_matches_the_definitions` sees a NaN wherever one is missed.
+    // tile row once, and tile row `ty` writes output rows `m ty` to `m ty + m - 1` whole (those
+    // inside the output); `winograd_matches_the_definitions` sees a NaN wherever one is missed.
     let mut y = unsafe { unwritten(g.batch * g.out_channels * positions) };
     let out = Shared::new(&mut y);
     let chunking = chunking(
@@ -319,13 +585,13 @@ pub fn forward(
     all_chunks(&chunking).into_par_iter().for_each(|chunk| {
         BUFFERS.with_borrow_mut(|Buffers { v, m, rows }| {
             let chunk_tiles = chunk.images * chunk.rows.len() * tiles.cols;
-            let rows = InputScratch::for_shape(rows, g, tiles.cols);
+            let rows = InputScratch::for_shape(rows, tiling.form, g, tiles.cols);
             // Grown, never shrunk: each element read below is written first.
-            grow(m, XI * o_count * chunk_tiles);
+            grow(m, xi_count * o_count * chunk_tiles);
             for block in &blocks {
-                let v = grow(v, XI * block.len() * chunk_tiles);
-                transform_input(x, g, tiles, chunk, block.clone(), v, rows);
-                for xi in 0..XI {
+                let v = grow(v, xi_count * block.len() * chunk_tiles);
+                transform_input::<F>(x, g, tiles, chunk, block.clone(), v, rows);
+                for xi in 0..xi_count {
                     let lhs = View::rows(&u[xi * o_count * g.channels + block.start..], g.channels);
                     let rhs = View::rows(&v[xi * block.len() * chunk_tiles..], chunk_tiles);
                     let dst = &mut m[xi * o_count * chunk_tiles..][..o_count * chunk_tiles];
@@ -333,91 +599,16 @@ pub fn forward(
                     matmul(dims, dst, chunk_tiles, block.start > 0, lhs, rhs);
                 }
             }
-            transform_output(m, g, tiles, chunk, out, epilogue.as_ref());
+            transform_output::<F>(m, g, tiles, chunk, out, epilogue.as_ref());
         })
     });
     y
 }
 
-/// Writes `Aᵀ m A` of the chunk's tiles into `y` (through `out`), with
-/// `Aᵀ = [[1, 1, 1, 0], [0, 1, -1, -1]]` applied down then across, then maps the chunk's
-/// outputs by `epilogue`.
-#[inline(always)]
-fn transform_output_portable(
-    m: &[f32],
-    g: &Geometry,
-    tiles: Tiles,
-    chunk: &Chunk,
-    out: Shared,
-    epilogue: Option<&Epilogue>,
-) {
-    let (out_h, out_w) = (g.out_height(), g.out_width());
-    let positions = out_h * out_w;
-    let cols = tiles.cols;
-    let chunk_tiles = chunk.images * chunk.rows.len() * cols;
-    let o_count = g.out_channels;
-    // Over all of an image's tiles in the chunk at once, so that the vectors are long:
-    // `down[a][j]`: row `a` of Aᵀ m, column `j`; `y[a][b]`: output (a, b) of each tile.
-    let image_tiles = chunk.rows.len() * cols;
-    let mut down: [[Vec<f32>; 4]; 2] =
-        std::array::from_fn(|_| std::array::from_fn(|_| vec![0.0; image_tiles]));
-    let mut y: [[Vec<f32>; 2]; 2] =
-        std::array::from_fn(|_| std::array::from_fn(|_| vec![0.0; image_tiles]));
-    let first_row = 2 * chunk.rows.start;
-    let end_row = (2 * chunk.rows.end).min(out_h);
-    for (il, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
-        for o in 0..o_count {
-            let t0 = il * image_tiles;
-            let m = |i: usize, j: usize| {
-                &m[((i * 4 + j) * o_count + o) * chunk_tiles + t0..][..image_tiles]
-            };
-            let [top, bottom] = &mut down;
-            for (j, (top, bottom)) in top.iter_mut().zip(bottom).enumerate() {
-                zip3(top, m(0, j), m(1, j), m(2, j), |a, b, c| a + b + c);
-                zip3(bottom, m(1, j), m(2, j), m(3, j), |a, b, c| a - b - c);
-            }
-            for (row, [left, right]) in down.iter().zip(&mut y) {
-                zip3(left, &row[0], &row[1], &row[2], |a, b, c| a + b + c);
-                zip3(right, &row[1], &row[2], &row[3], |a, b, c| a - b - c);
-            }
-            let plane = (image * o_count + o) * positions;
-            // SAFETY: the chunk's output rows of plane `o` of image `image` belong to this chunk
-            // alone: the chunking covers each tile row once, and tile row `ty` owns output rows
-            // `2ty` and `2ty + 1` (`winograd_matches_the_definitions` checks every output).
-            let region =
-                unsafe { out.slice_mut(plane + first_row * out_w, (end_row - first_row) * out_w) };
-            for (r, ty) in chunk.rows.clone().enumerate() {
-                for (a, [even, odd]) in y.iter().enumerate() {
-                    let oh = 2 * ty + a;
-                    if oh >= out_h {
-                        continue;
-                    }
-                    let (even, odd) = (&even[r * cols..][..cols], &odd[r * cols..][..cols]);
-                    let row = &mut region[(oh - first_row) * out_w..][..out_w];
-                    let (pairs, last) = row.split_at_mut(out_w / 2 * 2);
-                    for (pair, (&e, &d)) in pairs.chunks_exact_mut(2).zip(even.iter().zip(odd)) {
-                        pair[0] = e;
-                        pair[1] = d;
-                    }
-                    if let [last] = last {
-                        *last = even[cols - 1];
-                    }
-                }
-            }
-            if let Some(e) = epilogue {
-                e.apply(o, region, plane + first_row * out_w);
-            }
-        }
-    }
-}
-
 /// The gradient of the loss with respect to `x` of a 3×3 stride-1 convolution: the
 /// convolution of `dy` with the weight transposed and turned by 180°, padded by `2 - p`.
 pub fn input_grad(dy: &[f32], w: &[f32], g: &Geometry, tiling: Tiling) -> Vec<f32> {
-    assert!(
-        eligible(g),
-        "Winograd F(2×2, 3×3) needs a 3×3 stride-1 convolution"
-    );
+    assert!(eligible(g), "Winograd needs a 3×3 stride-1 convolution");
     check_output(g, dy);
     check_weight(g, w);
     let (o_count, c_count) = (g.out_channels, g.channels);
@@ -472,10 +663,15 @@ mod tests {
         ]
     }
 
-    /// One tile per chunk, a few, a band, and the whole batch at once.
-    const TILES: [usize; 4] = [1, 3, 17, 10_000];
-    /// One channel a block, two, and all of them.
-    const CHANNELS: [usize; 3] = [1, 2, usize::MAX];
+    /// Each form with one tile per chunk, a few, a band, and the whole batch at once, and
+    /// one channel a block, two, and all of them.
+    fn tilings() -> impl Iterator<Item = (Form, usize, usize)> {
+        Form::ALL.into_iter().flat_map(|form| {
+            [1, 3, 17, 10_000]
+                .into_iter()
+                .flat_map(move |tiles| [1, 2, usize::MAX].map(|channels| (form, tiles, channels)))
+        })
+    }
 
     #[test]
     fn winograd_matches_the_definitions() {
@@ -486,40 +682,57 @@ mod tests {
             let dy = values(g.batch * g.out_channels * g.positions(), 13);
             let [y, dx, _] = reference(&x, &w, &dy, &g);
             let maps = Maps::new(&g);
-            for tiles in TILES {
-                for channels in CHANNELS {
-                    let tiling = Tiling { tiles, channels };
-                    for (e, expected) in maps.cases(&g, &y) {
-                        let got = forward(&x, &w, &g, e, tiling);
-                        close(&got, &expected, &format!("y with {e:?}, {g:?}, {tiling:?}"));
-                    }
-                    let got = input_grad(&dy, &w, &g, tiling);
-                    close(&got, &dx, &format!("dx {g:?}, {tiling:?}"));
+            for (form, tiles, channels) in tilings() {
+                let tiling = Tiling {
+                    form,
+                    tiles,
+                    channels,
+                };
+                for (e, expected) in maps.cases(&g, &y) {
+                    let got = forward(&x, &w, &g, e, tiling);
+                    close(&got, &expected, &format!("y with {e:?}, {g:?}, {tiling:?}"));
                 }
+                let got = input_grad(&dy, &w, &g, tiling);
+                close(&got, &dx, &format!("dx {g:?}, {tiling:?}"));
             }
         }
     }
 
     #[test]
-    fn a_scratch_made_for_another_shape_is_made_anew() {
+    fn a_scratch_made_for_another_form_or_shape_is_made_anew() {
         let [a, b] = [(7, 1), (6, 2)].map(|(width, p)| Geometry {
             width,
             padding: [p, p],
             ..geometries()[0]
         });
-        let cols = Tiles::of(&a).cols;
+        let cols = Tiles::of(&a, 2).cols;
         assert_eq!(
             cols,
-            Tiles::of(&b).cols,
+            Tiles::of(&b, 2).cols,
             "the two shapes share the tile count"
         );
+        let dirty = |held: &mut Option<InputScratch>| {
+            let scratch = InputScratch::for_shape(held, Form::F2x2, &a, cols);
+            scratch.padded.iter_mut().for_each(|row| row.fill(1.0));
+        };
+        let zeros = |s: &InputScratch| s.padded.iter().all(|row| row.iter().all(|&v| v == 0.0));
         let mut held = None;
-        let dirty = InputScratch::for_shape(&mut held, &a, cols);
-        dirty.padded.iter_mut().for_each(|row| row.fill(1.0));
-        let again = InputScratch::for_shape(&mut held, &a, cols);
+        dirty(&mut held);
+        let again = InputScratch::for_shape(&mut held, Form::F2x2, &a, cols);
         assert!(again.padded.iter().all(|row| row.iter().all(|&v| v == 1.0)));
-        let fresh = InputScratch::for_shape(&mut held, &b, cols);
-        assert!(fresh.padded.iter().all(|row| row.iter().all(|&v| v == 0.0)));
+        assert!(zeros(InputScratch::for_shape(
+            &mut held,
+            Form::F2x2,
+            &b,
+            cols
+        )));
+        dirty(&mut held);
+        assert!(zeros(InputScratch::for_shape(
+            &mut held,
+            Form::F4x4,
+            &a,
+            cols
+        )));
     }
 
     #[test]

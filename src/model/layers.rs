@@ -200,15 +200,21 @@ pub(crate) mod tests {
     }
 
     /// The same with every 3×3 stride-1 convolution's forward and input gradient run as
-    /// Winograd F(2×2, 3×3), at the same bounds.
+    /// Winograd, in each form, at the same bounds.
     #[test]
     fn winograd_kernels_train_like_burns_operations() {
         use crate::kernels::tune::{self, Pass, Policy};
-        let before = [Pass::Forward, Pass::InputGrad].map(tune::winograd_runs);
-        tune::with_policy(Policy::Winograd, train_step_matches_on_one_draw);
-        let after = [Pass::Forward, Pass::InputGrad].map(tune::winograd_runs);
-        assert!(after[0] > before[0], "no forward ran as Winograd");
-        assert!(after[1] > before[1], "no input gradient ran as Winograd");
+        use crate::kernels::winograd::Form;
+        for form in Form::ALL {
+            let before = [Pass::Forward, Pass::InputGrad].map(tune::winograd_runs);
+            tune::with_policy(Policy::Winograd(form), train_step_matches_on_one_draw);
+            let after = [Pass::Forward, Pass::InputGrad].map(tune::winograd_runs);
+            assert!(after[0] > before[0], "no forward ran as Winograd {form}");
+            assert!(
+                after[1] > before[1],
+                "no input gradient ran as Winograd {form}"
+            );
+        }
     }
 
     fn train_step_matches_on_one_draw() {
