@@ -2,8 +2,8 @@
 //! single image), 224², in GFLOP/s of the definition's multiply-add count: flex's own
 //! `conv2d`, then for each pass of `kernels::conv` the default plan, the fastest of the tuner's
 //! candidates (and which it is), the fastest Winograd F(2×2, 3×3) and F(4×4, 3×3) where the
-//! layer is 3×3 stride 1, the fastest direct convolution (forward passes), and im2col's default cut where no
-//! im2col plan is a candidate.
+//! layer is 3×3 stride 1, the fastest direct convolution (forward passes), and im2col's default
+//! cut where no im2col plan is a candidate.
 //! Then the projection blocks' convolutions (k×k stride k, and 1×1 into D = 512), which run
 //! only forward through these kernels (in inference).
 //!
@@ -41,7 +41,8 @@ fn best_of(mut f: impl FnMut()) -> f64 {
 }
 
 /// The default plan's rate, the fastest candidate's rate and plan, the best rates of each
-/// Winograd form and of the direct convolution, and im2col's default where no im2col plan is a candidate.
+/// Winograd form and of the direct convolution, and im2col's default where no im2col plan is a
+/// candidate.
 struct Rates {
     default: f64,
     tuned: f64,

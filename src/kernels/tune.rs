@@ -1019,6 +1019,10 @@ mod tests {
             Ok(Policy::Winograd(Form::F4x4))
         );
         assert_eq!(
+            Policy::from_env(Some("winograd-4x4")),
+            Ok(Policy::Winograd(Form::F4x4))
+        );
+        assert_eq!(
             Policy::from_env(Some("winograd-2x2")),
             Ok(Policy::Winograd(Form::F2x2))
         );
