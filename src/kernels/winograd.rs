@@ -217,34 +217,42 @@ impl Transforms for F4x4 {
     }
 }
 
-/// The first [`MAX_SIDE`] of `rows` as an array (empty where there are fewer).
+/// `row(0)` to `row(n - 1)` as the array of rows the transforms take (empty past `n`).
 #[inline(always)]
-fn sides(rows: &[Vec<f32>]) -> [&[f32]; MAX_SIDE] {
-    let mut sides = [&[][..]; MAX_SIDE];
-    for (side, row) in sides.iter_mut().zip(rows) {
-        *side = row;
+fn first_rows<'a>(n: usize, row: impl Fn(usize) -> &'a [f32]) -> [&'a [f32]; MAX_SIDE] {
+    let mut rows = [&[][..]; MAX_SIDE];
+    for (k, slot) in rows.iter_mut().enumerate().take(n) {
+        *slot = row(k);
     }
-    sides
+    rows
 }
 
-/// Sixteen filters' values at one place, a vector over the filters.
-type Across = [f32; 16];
+/// The rows of `rows` as that array.
+#[inline(always)]
+fn sides(rows: &[Vec<f32>]) -> [&[f32]; MAX_SIDE] {
+    first_rows(rows.len(), |k| &rows[k])
+}
 
-/// `g · [a, b, c]` for each of the sixteen filters.
+/// Filters the weight transform takes at a time.
+const LANES: usize = 16;
+
+/// `LANES` filters' values at one place, a vector over the filters.
+type Across = [f32; LANES];
+
+/// `g · [a, b, c]` for each of the filters.
 #[inline(always)]
 fn combine(g: &[f32; 3], a: &Across, b: &Across, c: &Across) -> Across {
     std::array::from_fn(|f| g[0] * a[f] + g[1] * b[f] + g[2] * c[f])
 }
 
-/// `U[ξ][o][c] = (G g Gᵀ)[ξ]` for every filter `g = w[o][c]`, sixteen filters at a time so
+/// `U[ξ][o][c] = (G g Gᵀ)[ξ]` for every filter `g = w[o][c]`, `LANES` filters at a time so
 /// that each step is one vector over them.
 fn transform_weight<F: Transforms>(w: &[f32], out_channels: usize, channels: usize) -> Vec<f32> {
     let n = out_channels * channels;
     let side = F::A;
     let mut u = vec![0.0f32; side * side * n];
-    let lanes = Across::default().len();
-    for start in (0..n).step_by(lanes) {
-        let len = lanes.min(n - start);
+    for start in (0..n).step_by(LANES) {
+        let len = LANES.min(n - start);
         // taps[k][f]: tap k of filter `start + f`.
         let mut taps = [Across::default(); 9];
         for (f, filter) in w[start * 9..(start + len) * 9].chunks_exact(9).enumerate() {
@@ -373,10 +381,8 @@ fn transform_input_portable<F: Transforms>(
                     }
                     // Column k of tile t is padded column `m t + k`: phase `k mod m`, element
                     // `t + k div m`.
-                    let mut columns = [&[][..]; MAX_SIDE];
-                    for (k, column) in columns.iter_mut().enumerate().take(side) {
-                        *column = &scratch.phases[k % m][k / m..][..cols];
-                    }
+                    let phases = &scratch.phases;
+                    let columns = first_rows(side, |k| &phases[k % m][k / m..][..cols]);
                     for j in 0..side {
                         let at = ((i * side + j) * block.len() + cl) * chunk_tiles + t0;
                         F::input_row(j, &columns, &mut v[at..at + cols]);
@@ -416,11 +422,9 @@ fn transform_output_portable<F: Transforms>(
         for o in 0..o_count {
             let t0 = il * image_tiles;
             for j in 0..side {
-                let mut column = [&[][..]; MAX_SIDE];
-                for (i, rows) in column.iter_mut().enumerate().take(side) {
-                    *rows = &products[((i * side + j) * o_count + o) * chunk_tiles + t0..]
-                        [..image_tiles];
-                }
+                let column = first_rows(side, |i| {
+                    &products[((i * side + j) * o_count + o) * chunk_tiles + t0..][..image_tiles]
+                });
                 for r in 0..m {
                     F::output_row(r, &column, &mut down[r * side + j]);
                 }
