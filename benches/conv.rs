@@ -8,12 +8,14 @@
 //! only forward through these kernels (in inference).
 //!
 //! `RUNS=n` times each plan n times (default 3) and keeps the fastest; `LAYERS=a,b` times
-//! those layers alone.
+//! those layers alone; `STREAMS=2` times each plan beside a copy of itself, as the two streams
+//! of an inference pass run it (the rates count both).
 //!
 //! Each forward call reads a weight that the calls just before it did not, as the network
 //! does: timed on one weight again and again, a projection's (up to 51 MB) stays in L3 and
 //! the plans that stream it from memory look no better than those that pack it.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use burn::tensor::module::conv2d;
@@ -52,11 +54,16 @@ struct Rates {
     im2col: Option<f64>,
 }
 
-fn rates(pass: Pass, g: &Geometry, flops: f64, mut run: impl FnMut(Plan)) -> Rates {
+fn rates(pass: Pass, g: &Geometry, flops: f64, streams: usize, run: impl Fn(Plan) + Sync) -> Rates {
     let machine = Machine::current();
-    let timed: Vec<(Plan, f64)> = tune::candidates(pass, g, machine, rayon::current_num_threads())
+    let threads = (rayon::current_num_threads() / streams).max(1);
+    let rate = |plan: Plan| {
+        let seconds = best_of(|| tune::run_as_streams(streams, &|| run(plan)));
+        streams as f64 * flops / seconds / 1e9
+    };
+    let timed: Vec<(Plan, f64)> = tune::candidates(pass, g, machine, threads)
         .into_iter()
-        .map(|plan| (plan, flops / best_of(|| run(plan)) / 1e9))
+        .map(|plan| (plan, rate(plan)))
         .collect();
     let (plan, tuned) = timed
         .iter()
@@ -73,10 +80,8 @@ fn rates(pass: Pass, g: &Geometry, flops: f64, mut run: impl FnMut(Plan)) -> Rat
     let winograd =
         Form::ALL.map(|form| best(&|p| matches!(p, Plan::Winograd(t) if t.form == form)));
     let direct = best(&|p| matches!(p, Plan::Direct(_)));
-    let im2col = (!timed.iter().any(|(p, _)| matches!(p, Plan::Im2col(_)))).then(|| {
-        let plan = Plan::Im2col(Im2col::default_for(pass, g, machine));
-        flops / best_of(|| run(plan)) / 1e9
-    });
+    let im2col = (!timed.iter().any(|(p, _)| matches!(p, Plan::Im2col(_))))
+        .then(|| rate(Plan::Im2col(Im2col::default_for(pass, g, machine))));
     Rates {
         default: timed[0].1,
         tuned,
@@ -97,6 +102,11 @@ fn main() {
         .ok()
         .and_then(|b| b.parse().ok())
         .unwrap_or(32);
+    let streams = std::env::var("STREAMS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1usize)
+        .max(1);
     let layers: [Layer; 18] = [
         ("conv1", 3, 224, 64, 7, 2, 3, true),
         ("layer1", 64, 56, 64, 3, 1, 1, true),
@@ -119,7 +129,8 @@ fn main() {
     ];
     let machine = Machine::current();
     println!(
-        "{} ({} threads, L2 {} KiB), batch {batch}; GFLOP/s; default / tuned / Winograd F(2×2) / F(4×4) / direct",
+        "{} ({} threads, L2 {} KiB), batch {batch}, {streams} stream(s) at once; GFLOP/s; \
+         default / tuned / Winograd F(2×2) / F(4×4) / direct",
         machine.cpu,
         rayon::current_num_threads(),
         machine.l2_bytes >> 10
@@ -150,11 +161,8 @@ fn main() {
         // Copies enough to be read cold in turn (over 256 MB in all), up to 64 of them.
         let copies = ((256 << 20) / (4 * ws.len())).clamp(2, 64);
         let weights: Vec<Vec<f32>> = (0..copies).map(|_| ws.clone()).collect();
-        let mut turn = 0;
-        let mut next_weight = || {
-            turn += 1;
-            &weights[turn % copies]
-        };
+        let turn = AtomicUsize::new(0);
+        let next_weight = || &weights[turn.fetch_add(1, Ordering::Relaxed) % copies];
         let dy = conv::forward_by(
             Plan::default_for(Pass::Forward, &g, machine),
             &xs,
@@ -165,20 +173,20 @@ fn main() {
         println!("{name:<9} flex conv2d {flex:.1}");
         let mut passes = vec![(
             Pass::Forward,
-            rates(Pass::Forward, &g, flops, |plan| {
+            rates(Pass::Forward, &g, flops, streams, |plan| {
                 drop(conv::forward_by(plan, &xs, next_weight(), &g, None))
             }),
         )];
         if backward {
             passes.push((
                 Pass::InputGrad,
-                rates(Pass::InputGrad, &g, flops, |plan| {
+                rates(Pass::InputGrad, &g, flops, streams, |plan| {
                     drop(conv::input_grad_by(plan, &dy, &ws, &g))
                 }),
             ));
             passes.push((
                 Pass::WeightGrad,
-                rates(Pass::WeightGrad, &g, flops, |plan| {
+                rates(Pass::WeightGrad, &g, flops, streams, |plan| {
                     drop(conv::weight_grad_by(plan, &xs, &dy, &g))
                 }),
             ));

@@ -33,7 +33,7 @@ fn stderr(out: &Output) -> String {
 fn entries(cache: &Path) -> Vec<serde_json::Value> {
     let text = std::fs::read(cache.join("conv-plans.json")).unwrap();
     let file: serde_json::Value = serde_json::from_slice(&text).unwrap();
-    assert_eq!(file["format"], 4);
+    assert_eq!(file["format"], 5);
     file["entries"].as_array().unwrap().clone()
 }
 
@@ -58,9 +58,16 @@ fn bench_tune_fills_the_cache_and_later_runs_reuse_it() {
     for pass in ["forward", "input-grad", "weight-grad"] {
         assert!(passes.contains(&pass), "{pass} not tuned: {passes:?}");
     }
-    // Every shape of the stem and the four stages, at the benchmarked batch.
+    // Every shape of the stem and the four stages, at the benchmarked batch: the training
+    // step's alone on the pool, then the inference pass's forwards, timed as its two streams
+    // run them, side by side.
     assert!(tuned.iter().all(|e| e["shape"]["batch"] == 2), "{report}");
-    assert!(tuned.len() >= 3 * 8, "{} tuned", tuned.len());
+    let alone = tuned.iter().filter(|e| e["streams"] == 1).count();
+    assert!(alone >= 3 * 8, "{alone} tuned alone");
+    let beside: Vec<_> = tuned.iter().filter(|e| e["streams"] == 2).collect();
+    assert!(beside.len() >= 8, "{} tuned beside", beside.len());
+    assert!(beside.iter().all(|e| e["pass"] == "forward"), "{report}");
+    assert_eq!(alone + beside.len(), tuned.len(), "{report}");
     let err = stderr(&out);
     assert!(err.contains("tuning convolution plans for"), "{err}");
 
@@ -101,6 +108,7 @@ fn the_first_run_tunes_within_its_budget() {
     let first = entries(cache.path());
     assert!(!first.is_empty());
     assert!(first.iter().all(|e| e["pass"] == "forward"), "{first:?}");
+    assert!(first.iter().all(|e| e["streams"] == 2), "{first:?}");
 
     // With no budget nothing is timed: the defaults run, and the user is told.
     let empty = tempfile::tempdir().unwrap();
@@ -135,9 +143,9 @@ fn tuning_off_runs_the_defaults_and_writes_nothing() {
 #[test]
 fn corrupt_stale_and_foreign_caches_fall_back_with_a_warning() {
     let foreign = serde_json::json!({
-        "format": 4,
+        "format": 5,
         "entries": [{
-            "cpu": "Some Other CPU", "threads": 64, "pass": "forward",
+            "cpu": "Some Other CPU", "threads": 64, "pass": "forward", "streams": 1,
             "shape": {"batch": 2, "channels": 64, "height": 16, "width": 16, "out_channels": 64,
                       "kernel": [3, 3], "stride": [1, 1], "padding": [1, 1]},
             "plan": {"algorithm": "winograd", "form": "4x4", "tiles": 64, "channels": 64},

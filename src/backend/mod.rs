@@ -183,7 +183,8 @@ pub fn on_worker_thread<R: Send>(work: impl FnOnce() -> R + Send) -> R {
 /// Runs `a` and `b` side by side on rayon's threads, each thread that finishes its own part
 /// helping with the other's loops: for the two ResNet streams of an inference pass, which
 /// share nothing until the fusion. Each convolution then mostly runs on one thread, with no
-/// hand-over between the threads for each of its parallel loops.
+/// hand-over between the threads for each of its parallel loops, and on the plans timed that
+/// way ([`tune::beside`]).
 ///
 /// Only for passes that update no state, as for [`on_worker_thread`]; both carry the
 /// caller's [`tune::with_policy`] to the threads they run on.
@@ -191,7 +192,7 @@ pub fn side_by_side<A: Send, B: Send>(
     a: impl FnOnce() -> A + Send,
     b: impl FnOnce() -> B + Send,
 ) -> (A, B) {
-    rayon::join(tune::carried(a), tune::carried(b))
+    rayon::join(tune::beside(a), tune::beside(b))
 }
 
 /// Checks a `devices` list against the `backend`: the first device keeps the model, so it

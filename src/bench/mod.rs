@@ -113,8 +113,11 @@ impl std::fmt::Display for Report {
         for e in &self.tuned {
             writeln!(
                 f,
-                "{:<11} {:<36} {:<42} {:>8.1} ms  ({:.2}× the default, {:.1} ms)",
-                format!("{:?}", e.pass),
+                "{:<21} {:<36} {:<42} {:>8.1} ms  ({:.2}× the default, {:.1} ms)",
+                match e.streams {
+                    1 => format!("{:?}", e.pass),
+                    n => format!("{:?} ({n} streams)", e.pass),
+                },
                 tune::describe(&e.shape),
                 e.plan.to_string(),
                 e.micros as f64 / 1e3,

@@ -1,6 +1,13 @@
 //! Which plan runs each convolution: timed on this machine the first time a shape is seen, and
-//! kept in a per-user cache file keyed by CPU, thread count, pass and shape (as burn's
-//! autotune and oneDNN's dispatch keep theirs), so that later runs start with the winners.
+//! kept in a per-user cache file keyed by CPU, thread count, pass, shape and the number of
+//! streams it runs among (as burn's autotune and oneDNN's dispatch keep theirs), so that later
+//! runs start with the winners.
+//!
+//! A convolution of one of the two streams of an inference pass ([`beside`]) shares the pool
+//! with the other stream's, and is timed that way: each candidate runs beside a copy of itself.
+//! The plans rank differently there: on a 2-core Xeon at batch 32, F(4×4) wins layer 3 beside
+//! the other stream where F(2×2) wins alone (docs/performance.md, "Plans timed as the streams
+//! run").
 //!
 //! Set by the environment, read once by [`configure_from_env`]:
 //! - `RCFUSION_TUNE`: `on` (time what the cache lacks, within a budget), `off` (the default
@@ -240,15 +247,18 @@ pub struct Entry {
     pub threads: usize,
     pub pass: Pass,
     pub shape: Geometry,
+    /// How many convolutions ran side by side on the pool: 1 alone, 2 for a stream of an
+    /// inference pass ([`beside`]).
+    pub streams: usize,
     pub plan: Plan,
-    /// Its time, and the default plan's, in microseconds.
+    /// Its time, and the default plan's, in microseconds (of all `streams` runs at once).
     pub micros: u64,
     pub default_micros: u64,
 }
 
 impl Entry {
     fn key(&self) -> Key {
-        (self.pass, self.shape)
+        (self.pass, self.shape, self.streams)
     }
 
     /// How many times faster than the default.
@@ -266,11 +276,12 @@ struct CacheFile {
 
 /// Bumped whenever a plan's meaning or the set of candidates changes, so an older file is
 /// not read as this one and its shapes are timed again against the new candidates
-/// (format 2: dot products; 3: direct convolutions; 4: Winograd F(4×4, 3×3)).
-const FORMAT: u32 = 4;
+/// (format 2: dot products; 3: direct convolutions; 4: Winograd F(4×4, 3×3); 5: streams).
+const FORMAT: u32 = 5;
 const FILE_NAME: &str = "conv-plans.json";
 
-type Key = (Pass, Geometry);
+/// Pass, shape and [`Entry::streams`].
+type Key = (Pass, Geometry, usize);
 
 /// The plans a cache file holds for `cpu` with `threads` threads, and what to warn of.
 pub fn load(path: &Path, cpu: &str, threads: usize) -> (HashMap<Key, Plan>, Vec<String>) {
@@ -392,9 +403,34 @@ static TUNER: OnceLock<Mutex<Tuner>> = OnceLock::new();
 /// Winograd runs of the forward and of the input gradient.
 static WINOGRAD_RUNS: [AtomicUsize; 2] = [AtomicUsize::new(0), AtomicUsize::new(0)];
 
+/// What the convolutions called from a thread run under.
+#[derive(Debug, Clone, Copy)]
+struct Context {
+    /// A policy over the process's.
+    policy: Option<Policy>,
+    /// See [`Entry::streams`].
+    streams: usize,
+}
+
 thread_local! {
-    /// A policy for the convolutions called from this thread, over the process's.
-    static OVERRIDE: Cell<Option<Policy>> = const { Cell::new(None) };
+    static CONTEXT: Cell<Context> = const {
+        Cell::new(Context {
+            policy: None,
+            streams: 1,
+        })
+    };
+}
+
+/// Runs `f` under `context`, the thread's own restored after it, returned or unwound.
+fn within<T>(context: Context, f: impl FnOnce() -> T) -> T {
+    struct Restore(Context);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            CONTEXT.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(CONTEXT.with(|c| c.replace(context)));
+    f()
 }
 
 fn tuner() -> &'static Mutex<Tuner> {
@@ -506,20 +542,38 @@ pub fn set_policy(policy: Policy) {
 
 /// Runs `f` with the convolutions called from this thread under `policy`.
 pub fn with_policy<T>(policy: Policy, f: impl FnOnce() -> T) -> T {
-    let before = OVERRIDE.with(|o| o.replace(Some(policy)));
-    let result = f();
-    OVERRIDE.with(|o| o.set(before));
-    result
+    let context = CONTEXT.with(Cell::get);
+    within(
+        Context {
+            policy: Some(policy),
+            ..context
+        },
+        f,
+    )
 }
 
-/// `f`, to be run on another thread under the policy that [`with_policy`] set for this one
+/// `f`, to be run on another thread under this one's policy ([`with_policy`]) and streams
 /// (the work a forward pass hands to rayon's threads).
 pub fn carried<T>(f: impl FnOnce() -> T + Send) -> impl FnOnce() -> T + Send {
-    let policy = OVERRIDE.with(Cell::get);
-    move || match policy {
-        Some(policy) => with_policy(policy, f),
-        None => f(),
+    let context = CONTEXT.with(Cell::get);
+    move || within(context, f)
+}
+
+/// [`carried`], for work that runs beside one other of its kind (one of the two streams of an
+/// inference pass): its convolutions use the plans timed among twice this thread's streams.
+pub fn beside<T>(f: impl FnOnce() -> T + Send) -> impl FnOnce() -> T + Send {
+    let context = CONTEXT.with(Cell::get);
+    let streams = 2 * context.streams;
+    move || within(Context { streams, ..context }, f)
+}
+
+/// `f` run `streams` times at once on the pool, as side-by-side streams run one convolution
+/// each; the first run's result. On fewer threads than runs, some run one after another.
+pub fn run_as_streams<T: Send>(streams: usize, f: &(impl Fn() -> T + Sync)) -> T {
+    if streams <= 1 {
+        return f();
     }
+    rayon::join(f, || run_as_streams(streams - 1, f)).0
 }
 
 /// Ends timing in this process: shapes the cache lacks run on the default plans from now on.
@@ -548,7 +602,7 @@ fn threads() -> usize {
 
 /// Runs one convolution `pass` on `g` by the plan this process holds for it (`run` computes
 /// the result by a given plan), timing the candidates first where the policy asks.
-pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f32> {
+pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -> Vec<f32> {
     let run = |plan: Plan| {
         if matches!(plan, Plan::Winograd(_)) {
             let counter = &WINOGRAD_RUNS[usize::from(pass != Pass::Forward)];
@@ -558,7 +612,8 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
     };
     let machine = Machine::current();
     let default = Plan::default_for(pass, g, machine);
-    let policy = OVERRIDE.with(Cell::get).unwrap_or_else(|| lock().policy);
+    let context = CONTEXT.with(Cell::get);
+    let policy = context.policy.unwrap_or_else(|| lock().policy);
     match policy {
         Policy::Off => return run(default),
         Policy::Winograd(form) => {
@@ -569,7 +624,7 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
         }
         Policy::On | Policy::Retune => {}
     }
-    let key = (pass, *g);
+    let key = (pass, *g, context.streams);
     // Decided under the lock, run after it is released: a thread waiting inside a
     // convolution's parallel loop may take up another convolution (the other stream's, or
     // another request's) and would block on the lock it holds itself. One thread times at
@@ -600,7 +655,7 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32>) -> Vec<f
     }
     let started = Instant::now();
     let timing = Timing;
-    let (entry, output) = time_candidates(pass, g, machine, run);
+    let (entry, output) = time_candidates(pass, g, machine, context.streams, run);
     drop(timing);
     let mut t = lock();
     t.spent += started.elapsed();
@@ -649,16 +704,19 @@ const RETIMES: usize = 2;
 /// each, and returns the winner's entry and the result of a run of it. One timing is not
 /// enough where calls vary from run to run: on a 2-core Xeon the mean of a batch-1 layer is
 /// 15–40 % above its fastest run, more than the gaps between the best plans.
+/// Among `streams`, each candidate runs beside copies of itself ([`run_as_streams`]) and is
+/// offered as for the pool's share of one stream.
 fn time_candidates(
     pass: Pass,
     g: &Geometry,
     machine: &Machine,
-    run: impl Fn(Plan) -> Vec<f32>,
+    streams: usize,
+    run: impl Fn(Plan) -> Vec<f32> + Sync,
 ) -> (Entry, Vec<f32>) {
-    let plans = candidates(pass, g, machine, threads());
+    let plans = candidates(pass, g, machine, (threads() / streams).max(1));
     let timed = |plan: Plan| {
         let start = Instant::now();
-        let out = run(plan);
+        let out = run_as_streams(streams, &|| run(plan));
         (start.elapsed(), out)
     };
     let mut times: Vec<Duration> = plans.iter().map(|&plan| timed(plan).0).collect();
@@ -700,6 +758,7 @@ fn time_candidates(
         threads: threads(),
         pass,
         shape: *g,
+        streams,
         plan: plans[winner],
         micros: micros(times[winner]),
         default_micros: micros(times[0]),
@@ -740,6 +799,7 @@ mod tests {
             threads,
             pass,
             shape: g,
+            streams: 1,
             plan,
             micros: 10,
             default_micros: 20,
@@ -774,11 +834,18 @@ mod tests {
         // A second store for the same key replaces the first.
         store(&path, &entry("A", 2, Pass::Forward, g, cuts)).unwrap();
         store(&path, &entry("A", 2, Pass::InputGrad, g, WINOGRAD)).unwrap();
+        // The same shape timed beside another stream is a plan of its own.
+        let beside = Entry {
+            streams: 2,
+            ..entry("A", 2, Pass::Forward, g, WINOGRAD)
+        };
+        store(&path, &beside).unwrap();
         let (plans, warnings) = load(&path, "A", 2);
         assert!(warnings.is_empty(), "{warnings:?}");
-        assert_eq!(plans.len(), 2);
-        assert_eq!(plans[&(Pass::Forward, g)], cuts);
-        assert_eq!(plans[&(Pass::InputGrad, g)], WINOGRAD);
+        assert_eq!(plans.len(), 3);
+        assert_eq!(plans[&(Pass::Forward, g, 1)], cuts);
+        assert_eq!(plans[&(Pass::InputGrad, g, 1)], WINOGRAD);
+        assert_eq!(plans[&(Pass::Forward, g, 2)], WINOGRAD);
         assert_eq!(load(&path, "B", 2).0.len(), 1);
     }
 
@@ -979,11 +1046,11 @@ mod tests {
         let g = Geometry::square(1, 16, 28, 16, [3, 1, 1]);
         let plans = candidates(Pass::Forward, &g, &machine, threads());
         assert!(plans.len() >= 3, "{plans:?}");
-        let runs = std::cell::RefCell::new(vec![0usize; plans.len()]);
+        let runs = Mutex::new(vec![0usize; plans.len()]);
         let run = |plan: Plan| {
             let i = plans.iter().position(|&p| p == plan).expect("a candidate");
             let n = {
-                let mut runs = runs.borrow_mut();
+                let mut runs = runs.lock().unwrap();
                 runs[i] += 1;
                 runs[i]
             };
@@ -999,13 +1066,13 @@ mod tests {
             std::thread::sleep(Duration::from_millis(ms));
             vec![i as f32]
         };
-        let (entry, output) = time_candidates(Pass::Forward, &g, &machine, run);
+        let (entry, output) = time_candidates(Pass::Forward, &g, &machine, 1, run);
         assert_eq!(entry.plan, plans[1]);
         assert_eq!(output, [1.0], "the output is the winner's");
         assert!(entry.micros < 40_000, "{}", entry.micros);
         assert!(entry.default_micros >= 100_000, "{}", entry.default_micros);
         // The distant candidates ran once; the two close ones and the default three times.
-        let runs = runs.into_inner();
+        let runs = runs.into_inner().unwrap();
         assert_eq!(&runs[..3], [3, 3, 3]);
         assert!(runs[3..].iter().all(|&n| n == 1), "{runs:?}");
     }
@@ -1033,37 +1100,88 @@ mod tests {
         );
     }
 
+    /// Held by the tests that time: the process's policy stays off, so the flag that one
+    /// thread is timing is theirs alone, one at a time.
+    static TIMING_TESTS: Mutex<()> = Mutex::new(());
+
+    fn timing_test() -> std::sync::MutexGuard<'static, ()> {
+        TIMING_TESTS
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
     #[test]
     fn a_candidate_that_panics_leaves_later_shapes_to_be_timed() {
-        // No other test of this binary times (the process's policy stays off), so the flag
-        // that one thread is timing is this test's alone.
+        let _alone = timing_test();
         with_policy(Policy::Retune, || {
             let failed = Geometry::square(1, 5, 9, 7, [3, 1, 1]);
             let panicked = std::panic::catch_unwind(|| {
                 choose(Pass::Forward, &failed, |_| panic!("a candidate failed"))
             });
             assert!(panicked.is_err());
-            let runs = std::cell::Cell::new(0);
+            let runs = AtomicUsize::new(0);
             choose(Pass::Forward, &shape(3), |_| {
-                runs.set(runs.get() + 1);
+                runs.fetch_add(1, Ordering::Relaxed);
                 Vec::new()
             });
-            assert!(runs.get() > 1, "the next shape ran once, untimed");
+            assert!(runs.into_inner() > 1, "the next shape ran once, untimed");
         });
+    }
+
+    #[test]
+    fn a_shape_met_beside_another_stream_is_timed_beside_a_copy_of_itself() {
+        let _alone = timing_test();
+        let g = Geometry::square(1, 6, 10, 6, [3, 1, 1]);
+        // The most runs of a candidate at once while `g` is met beside another stream or
+        // alone (each run long enough for the pool's other thread to take up a copy).
+        let most_at_once = |is_beside: bool| {
+            let (running, most) = (AtomicUsize::new(0), AtomicUsize::new(0));
+            let meet = || {
+                choose(Pass::Forward, &g, |_| {
+                    let now = running.fetch_add(1, Ordering::SeqCst) + 1;
+                    most.fetch_max(now, Ordering::SeqCst);
+                    std::thread::sleep(Duration::from_millis(4));
+                    running.fetch_sub(1, Ordering::SeqCst);
+                    Vec::new()
+                })
+            };
+            if is_beside {
+                beside(meet)()
+            } else {
+                meet()
+            };
+            most.into_inner()
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            with_policy(Policy::Retune, || {
+                assert_eq!(most_at_once(false), 1);
+                assert_eq!(most_at_once(true), 2);
+            })
+        });
+        let timed: Vec<usize> = tuned()
+            .iter()
+            .filter(|e| e.shape == g)
+            .map(|e| e.streams)
+            .collect();
+        assert_eq!(timed, [1, 2]);
     }
 
     #[test]
     fn a_thread_override_picks_winograd_where_it_applies() {
         let g = shape(2);
         let seen = |policy| {
-            let picked = std::cell::RefCell::new(Vec::new());
+            let picked = Mutex::new(Vec::new());
             with_policy(policy, || {
                 choose(Pass::Forward, &g, |plan| {
-                    picked.borrow_mut().push(plan);
+                    picked.lock().unwrap().push(plan);
                     Vec::new()
                 })
             });
-            picked.into_inner()
+            picked.into_inner().unwrap()
         };
         for form in Form::ALL {
             let winograd = seen(Policy::Winograd(form));
