@@ -56,15 +56,15 @@ struct Rates {
 
 fn rates(pass: Pass, g: &Geometry, flops: f64, streams: usize, run: impl Fn(Plan) + Sync) -> Rates {
     let machine = Machine::current();
-    let threads = (rayon::current_num_threads() / streams).max(1);
     let rate = |plan: Plan| {
         let seconds = best_of(|| tune::run_as_streams(streams, &|| run(plan)));
         streams as f64 * flops / seconds / 1e9
     };
-    let timed: Vec<(Plan, f64)> = tune::candidates(pass, g, machine, threads)
-        .into_iter()
-        .map(|plan| (plan, rate(plan)))
-        .collect();
+    let timed: Vec<(Plan, f64)> =
+        tune::candidates(pass, g, machine, tune::threads_per_stream(streams))
+            .into_iter()
+            .map(|plan| (plan, rate(plan)))
+            .collect();
     let (plan, tuned) = timed
         .iter()
         .copied()

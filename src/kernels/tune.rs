@@ -567,6 +567,12 @@ pub fn beside<T>(f: impl FnOnce() -> T + Send) -> impl FnOnce() -> T + Send {
     move || within(Context { streams, ..context }, f)
 }
 
+/// The pool's threads a convolution gets among `streams` run side by side: what its
+/// candidates are offered for.
+pub fn threads_per_stream(streams: usize) -> usize {
+    (threads() / streams.max(1)).max(1)
+}
+
 /// `f` run `streams` times at once on the pool, as side-by-side streams run one convolution
 /// each; the first run's result. On fewer threads than runs, some run one after another.
 pub fn run_as_streams<T: Send>(streams: usize, f: &(impl Fn() -> T + Sync)) -> T {
@@ -713,7 +719,7 @@ fn time_candidates(
     streams: usize,
     run: impl Fn(Plan) -> Vec<f32> + Sync,
 ) -> (Entry, Vec<f32>) {
-    let plans = candidates(pass, g, machine, (threads() / streams).max(1));
+    let plans = candidates(pass, g, machine, threads_per_stream(streams));
     let timed = |plan: Plan| {
         let start = Instant::now();
         let out = run_as_streams(streams, &|| run(plan));
