@@ -263,7 +263,17 @@ pub fn run(
             // fused form); then inference is timed on what was tuned.
             tune::set_policy(Policy::Retune);
             time_steps(config, batch, 1, classes, false)?;
-            infer(config, batch, 1, classes)?;
+            // A shape that one stream meets while the other's thread is timing runs untimed
+            // (`tune::choose`), so inference passes go on until one times nothing new.
+            let mut known = tune::tuned().len();
+            for _ in 0..4 {
+                infer(config, batch, 1, classes)?;
+                let now = tune::tuned().len();
+                if now == known {
+                    break;
+                }
+                known = now;
+            }
             tune::set_policy(Policy::On);
             tuned = tune::tuned();
             infer(config, batch, steps, classes)?

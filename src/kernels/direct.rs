@@ -24,8 +24,8 @@ use super::conv::{
     even_split, grow, unwritten, valid_range, write_mapped,
 };
 #[cfg(target_arch = "x86_64")]
-use super::lanes::Avx512;
-use super::lanes::{LANES, Lanes, Portable};
+use super::lanes::{Avx2, Avx512};
+use super::lanes::{Isa, LANES, Lanes, Portable};
 use super::machine::Machine;
 
 /// How the work is cut: register tiles of `rows` output channels × `vectors` vectors of
@@ -37,9 +37,22 @@ pub struct Direct {
     pub channels: usize,
 }
 
-/// The register tiles (rows × vectors), each 24 accumulators; the fewer the vectors, the
-/// less a small map's last tile computes past its end.
-pub const TILES: [(usize, usize); 3] = [(12, 2), (8, 3), (6, 4)];
+/// The register tiles (rows × vectors) of AVX-512 (and the baseline), each 24 accumulators;
+/// the fewer the vectors, the less a small map's last tile computes past its end.
+const WIDE_TILES: [(usize, usize); 3] = [(12, 2), (8, 3), (6, 4)];
+
+/// AVX2's: 6 accumulators (12 of its 16 registers), with a vector of inputs and a broadcast
+/// weight beside them. 3 × 2 and 2 × 3 need one and three registers more, and their spilled
+/// sums made them the slower in every shape the tuner timed on a Zen 3 (docs/performance.md).
+const NARROW_TILES: [(usize, usize); 1] = [(6, 1)];
+
+/// The register tiles that suit this CPU's registers, for the tuner to offer.
+pub fn tiles() -> &'static [(usize, usize)] {
+    match Isa::best().accumulators() {
+        24 => &WIDE_TILES,
+        _ => &NARROW_TILES,
+    }
+}
 
 impl Direct {
     /// 8 × 3 tiles over all the input channels at once, which won most of the tuner's
@@ -52,8 +65,11 @@ impl Direct {
         }
     }
 
+    /// Whether it is one of the tiles, of any CPU's: each runs on every CPU, the slower where
+    /// its sums do not fit the registers.
     pub fn fits(&self) -> bool {
-        TILES.contains(&(self.rows, self.vectors)) && self.channels >= 1
+        let tile = (self.rows, self.vectors);
+        (WIDE_TILES.contains(&tile) || NARROW_TILES.contains(&tile)) && self.channels >= 1
     }
 }
 
@@ -63,7 +79,7 @@ impl Direct {
 /// default 1.2–4× on conv1 and the 1×1 and 3×3 stride-2 layers at batch 1 and 32; elsewhere
 /// the tuner decides.
 pub fn by_default(g: &Geometry) -> bool {
-    g.stride.iter().any(|&s| s > 1) && g.kernel != g.stride && super::lanes::avx512()
+    g.stride.iter().any(|&s| s > 1) && g.kernel != g.stride && Isa::best() == Isa::Avx512
 }
 
 /// Input channels a block, in near-equal blocks, such that what a tile of `vectors` vectors
@@ -279,19 +295,34 @@ struct Task<'a> {
 impl Task<'_> {
     /// Writes the task's outputs into `y`, which no other task writes those elements of.
     fn run(&self, y: Shared, scratch: &mut Scratch) {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F, checked just above; the function is the portable
-            // driver over the AVX-512 kernels (`the_portable_kernels_match_the_cpus_own`).
-            return unsafe { self.run_avx512(y, scratch) };
+        self.run_on(Isa::best(), y, scratch)
+    }
+
+    /// [`Task::run`] on `isa`'s kernels, which the CPU has.
+    fn run_on(&self, isa: Isa, y: Shared, scratch: &mut Scratch) {
+        match isa {
+            // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the
+            // function is the portable driver over that ISA's kernels
+            // (`the_portable_kernels_match_the_cpus_own` runs each).
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { self.run_avx512(y, scratch) },
+            // SAFETY: as for AVX-512.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { self.run_avx2(y, scratch) },
+            _ => self.run_by::<Portable>(y, scratch),
         }
-        self.run_by::<Portable>(y, scratch)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     fn run_avx512(&self, y: Shared, scratch: &mut Scratch) {
         self.run_by::<Avx512>(y, scratch)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn run_avx2(&self, y: Shared, scratch: &mut Scratch) {
+        self.run_by::<Avx2>(y, scratch)
     }
 
     /// Block by block of input channels and group by group of weight rows (sized to stay in
@@ -353,12 +384,16 @@ impl Task<'_> {
                     (12, 2) => self.tile::<L, 12, 2>(at, pass, y, scratch),
                     (8, 3) => self.tile::<L, 8, 3>(at, pass, y, scratch),
                     (6, 4) => self.tile::<L, 6, 4>(at, pass, y, scratch),
+                    (6, 1) => self.tile::<L, 6, 1>(at, pass, y, scratch),
+                    (4, 1) => self.tile::<L, 4, 1>(at, pass, y, scratch),
                     (4, 2) => self.tile::<L, 4, 2>(at, pass, y, scratch),
                     (4, 3) => self.tile::<L, 4, 3>(at, pass, y, scratch),
                     (4, _) => self.tile::<L, 4, 4>(at, pass, y, scratch),
+                    (2, 1) => self.tile::<L, 2, 1>(at, pass, y, scratch),
                     (2, 2) => self.tile::<L, 2, 2>(at, pass, y, scratch),
                     (2, 3) => self.tile::<L, 2, 3>(at, pass, y, scratch),
                     (2, _) => self.tile::<L, 2, 4>(at, pass, y, scratch),
+                    (_, 1) => self.tile::<L, 1, 1>(at, pass, y, scratch),
                     (_, 2) => self.tile::<L, 1, 2>(at, pass, y, scratch),
                     (_, 3) => self.tile::<L, 1, 3>(at, pass, y, scratch),
                     (_, _) => self.tile::<L, 1, 4>(at, pass, y, scratch),
@@ -488,6 +523,11 @@ mod tests {
         ]
     }
 
+    /// Every CPU's tiles: each must give the right sums on this one.
+    fn every_tile() -> impl Iterator<Item = (usize, usize)> {
+        WIDE_TILES.into_iter().chain(NARROW_TILES)
+    }
+
     #[test]
     fn direct_convolutions_match_the_definition() {
         // The images, output channels and tiles are cut into tasks by the thread count: one
@@ -506,7 +546,7 @@ mod tests {
         for g in geometries() {
             // One block of input channels, two or more, and one channel a block.
             let blocks = [g.channels.max(1), g.channels.div_ceil(2).max(1), 1];
-            let cuts = TILES.into_iter().flat_map(|(rows, vectors)| {
+            let cuts = every_tile().flat_map(|(rows, vectors)| {
                 blocks.map(|channels| Direct {
                     rows,
                     vectors,
@@ -522,7 +562,7 @@ mod tests {
         // The planes buffer is reused without zeroing: what an earlier call left in it (NaNs
         // here) may reach only the outputs that are computed and dropped.
         for g in geometries() {
-            let cuts = TILES.map(|(rows, vectors)| Direct {
+            let cuts = every_tile().map(|(rows, vectors)| Direct {
                 rows,
                 vectors,
                 channels: g.channels.div_ceil(2).max(1),
@@ -540,7 +580,7 @@ mod tests {
         let x = values(g.input_len(), 33);
         let w = values(g.out_channels * g.patch_len(), 34);
         let layout = Layout::new(&g);
-        for (rows, vectors) in TILES {
+        for (rows, vectors) in every_tile() {
             let cut = Direct {
                 rows,
                 vectors,
@@ -561,11 +601,13 @@ mod tests {
                 epilogue: None,
                 l2_floats: 64,
             };
-            let mut fast = vec![0.0; g.out_channels * g.positions()];
-            task.run(Shared::new(&mut fast), &mut Scratch::default());
-            let mut portable = vec![0.0; fast.len()];
+            let mut portable = vec![0.0; g.out_channels * g.positions()];
             task.run_by::<Portable>(Shared::new(&mut portable), &mut Scratch::default());
-            close(&portable, &fast, &format!("{cut:?}"));
+            for isa in Isa::available() {
+                let mut fast = vec![0.0; portable.len()];
+                task.run_on(isa, Shared::new(&mut fast), &mut Scratch::default());
+                close(&portable, &fast, &format!("{isa:?} {cut:?}"));
+            }
         }
     }
 }

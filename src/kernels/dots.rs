@@ -18,8 +18,8 @@ use super::conv::{
     im2col, write_mapped,
 };
 #[cfg(target_arch = "x86_64")]
-use super::lanes::Avx512;
-use super::lanes::{LANES, Lanes, Portable};
+use super::lanes::{Avx2, Avx512};
+use super::lanes::{Isa, LANES, Lanes, Portable};
 use super::machine::Machine;
 
 /// How the work is cut: `rows` output channels per task.
@@ -186,19 +186,34 @@ impl Patches {
 
     /// `out[r][n] = Σ_e w[r][e] · patch_n[e]` for a band of weight rows (`[rows, k]`).
     fn multiply(&self, w: &[f32], k: usize, out: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F, checked just above; the function is the portable
-            // driver over the AVX-512 kernels (`the_portable_kernels_match_the_cpus_own`).
-            return unsafe { self.multiply_avx512(w, k, out) };
+        self.multiply_on(Isa::best(), w, k, out)
+    }
+
+    /// [`Patches::multiply`] on `isa`'s kernels, which the CPU has.
+    fn multiply_on(&self, isa: Isa, w: &[f32], k: usize, out: &mut [f32]) {
+        match isa {
+            // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the
+            // function is the portable driver over that ISA's kernels
+            // (`the_portable_kernels_match_the_cpus_own` runs each).
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { self.multiply_avx512(w, k, out) },
+            // SAFETY: as for AVX-512.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { self.multiply_avx2(w, k, out) },
+            _ => self.multiply_by::<Portable>(w, k, out),
         }
-        self.multiply_by::<Portable>(w, k, out)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     fn multiply_avx512(&self, w: &[f32], k: usize, out: &mut [f32]) {
         self.multiply_by::<Avx512>(w, k, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn multiply_avx2(&self, w: &[f32], k: usize, out: &mut [f32]) {
+        self.multiply_by::<Avx2>(w, k, out)
     }
 
     #[inline(always)]
@@ -214,17 +229,25 @@ impl Patches {
     }
 }
 
-/// Rows of a register tile along the patches, and its columns at most: 16 accumulators.
-const TILE_ROWS: usize = 4;
-const TILE_COLUMNS: usize = 4;
+/// A register tile along the patches, weight rows × patches: 16 accumulators where 24 fit;
+/// where 6 do, four rows of one patch or two of two (one row of four patches, whose operands
+/// spill, ran the 256@14² projection at 5–7 GFLOP/s against 45 on a Zen 3).
+fn patch_tile(isa: Isa, columns: usize) -> (usize, usize) {
+    match (isa.accumulators(), columns) {
+        (24, _) => (4, 4),
+        (_, 1) => (4, 1),
+        _ => (2, 2),
+    }
+}
 
-/// [`Patches::multiply`] over patch rows, in register tiles of up to 4 weight rows × 4 patches
-/// (each weight row read once from memory and from cache for the other patches).
+/// [`Patches::multiply`] over patch rows, in register tiles of up to [`patch_tile`] (each weight
+/// row read once from memory and from cache for the other patches).
 #[inline(always)]
 fn along_patches<L: Lanes>(w: &[f32], patches: &[f32], k: usize, columns: usize, out: &mut [f32]) {
     let rows = out.len() / columns;
-    for r in (0..rows).step_by(TILE_ROWS) {
-        for n in (0..columns).step_by(TILE_COLUMNS) {
+    let (tile_rows, tile_columns) = patch_tile(L::ISA, columns);
+    for r in (0..rows).step_by(tile_rows) {
+        for n in (0..columns).step_by(tile_columns) {
             let tile = Tile {
                 w,
                 patches,
@@ -232,11 +255,13 @@ fn along_patches<L: Lanes>(w: &[f32], patches: &[f32], k: usize, columns: usize,
                 row: r,
                 column: n,
             };
-            match (TILE_ROWS.min(rows - r), TILE_COLUMNS.min(columns - n)) {
+            match (tile_rows.min(rows - r), tile_columns.min(columns - n)) {
                 (4, 4) => tile.write::<L, 4, 4>(out, columns),
                 (4, 3) => tile.write::<L, 4, 3>(out, columns),
                 (4, 2) => tile.write::<L, 4, 2>(out, columns),
                 (4, 1) => tile.write::<L, 4, 1>(out, columns),
+                (2, 2) => tile.write::<L, 2, 2>(out, columns),
+                (2, 1) => tile.write::<L, 2, 1>(out, columns),
                 (tile_rows, 4) => tile.rows_one_by_one::<L, 4>(tile_rows, out, columns),
                 (tile_rows, 3) => tile.rows_one_by_one::<L, 3>(tile_rows, out, columns),
                 (tile_rows, 2) => tile.rows_one_by_one::<L, 2>(tile_rows, out, columns),
@@ -294,7 +319,7 @@ impl Tile<'_> {
 }
 
 /// [`Patches::multiply`] over columns, `width / 16` vectors of them, in tiles of as many
-/// weight rows as keep 24 accumulators busy; each weight row is read once.
+/// weight rows as keep the ISA's accumulators busy; each weight row is read once.
 #[inline(always)]
 fn along_columns<L: Lanes>(
     w: &[f32],
@@ -306,26 +331,29 @@ fn along_columns<L: Lanes>(
 ) {
     let rows = out.len() / columns;
     let vectors: &[[f32; LANES]] = patches.as_chunks::<LANES>().0;
+    let wide = L::ISA.accumulators() >= 24;
     let mut r = 0;
     while r < rows {
         let left = rows - r;
-        // The widest tile that the rows left fill: 24 accumulators, then fewer.
+        // The widest tile that the rows left fill: all the accumulators, then fewer.
         r += match (width / LANES, left) {
-            (1, 16..) => broadcast::<L, 16, 1>(w, vectors, k, r, columns, out),
-            (2, 12..) => broadcast::<L, 12, 2>(w, vectors, k, r, columns, out),
-            (3, 8..) => broadcast::<L, 8, 3>(w, vectors, k, r, columns, out),
-            (4, 6..) => broadcast::<L, 6, 4>(w, vectors, k, r, columns, out),
-            (1 | 2, 8..) => match width / LANES {
+            (1, 16..) if wide => broadcast::<L, 16, 1>(w, vectors, k, r, columns, out),
+            (2, 12..) if wide => broadcast::<L, 12, 2>(w, vectors, k, r, columns, out),
+            (3, 8..) if wide => broadcast::<L, 8, 3>(w, vectors, k, r, columns, out),
+            (4, 6..) if wide => broadcast::<L, 6, 4>(w, vectors, k, r, columns, out),
+            (1 | 2, 8..) if wide => match width / LANES {
                 1 => broadcast::<L, 8, 1>(w, vectors, k, r, columns, out),
                 _ => broadcast::<L, 8, 2>(w, vectors, k, r, columns, out),
             },
-            (v, 4..) => match v {
+            (1, 6..) if !wide => broadcast::<L, 6, 1>(w, vectors, k, r, columns, out),
+            (2, 3..) if !wide => broadcast::<L, 3, 2>(w, vectors, k, r, columns, out),
+            (v, 4..) if wide || v == 1 => match v {
                 1 => broadcast::<L, 4, 1>(w, vectors, k, r, columns, out),
                 2 => broadcast::<L, 4, 2>(w, vectors, k, r, columns, out),
                 3 => broadcast::<L, 4, 3>(w, vectors, k, r, columns, out),
                 _ => broadcast::<L, 4, 4>(w, vectors, k, r, columns, out),
             },
-            (v, 2..) => match v {
+            (v, 2..) if wide || v <= 3 => match v {
                 1 => broadcast::<L, 2, 1>(w, vectors, k, r, columns, out),
                 2 => broadcast::<L, 2, 2>(w, vectors, k, r, columns, out),
                 3 => broadcast::<L, 2, 3>(w, vectors, k, r, columns, out),
@@ -415,11 +443,13 @@ mod tests {
             let w = values(g.out_channels * g.patch_len(), 24);
             let patches = Patches::new(&x, &g);
             let outputs = g.out_channels * g.batch * g.positions();
-            let mut fast = vec![0.0; outputs];
-            patches.multiply(&w, g.patch_len(), &mut fast);
             let mut portable = vec![0.0; outputs];
             patches.multiply_by::<Portable>(&w, g.patch_len(), &mut portable);
-            close(&portable, &fast, &format!("{g:?}"));
+            for isa in Isa::available() {
+                let mut fast = vec![0.0; outputs];
+                patches.multiply_on(isa, &w, g.patch_len(), &mut fast);
+                close(&portable, &fast, &format!("{isa:?} {g:?}"));
+            }
         }
     }
 }

@@ -1,22 +1,71 @@
 //! The inner loops of the convolutions that run on vector registers, written once over a
 //! vector of [`LANES`] floats and its few operations: [`Portable`] arrays that the compiler
-//! vectorises for the CPU the binary was built for, and [`Avx512`] registers behind a
-//! run-time check.
+//! vectorises for the CPU the binary was built for, and [`Avx2`] and [`Avx512`] registers
+//! behind a run-time check ([`Isa::best`]).
 
-/// Lanes of a vector: one AVX-512 register.
+/// Lanes of a vector: one AVX-512 register, two AVX2 ones.
 pub(super) const LANES: usize = 16;
 
-/// Whether this CPU runs the [`Avx512`] kernels.
-pub(super) fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx512f");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
+/// The instructions a kernel's inner loops run on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Isa {
+    /// 32 registers of 16 floats and fused multiply-adds.
+    Avx512,
+    /// 16 registers of 8 floats and fused multiply-adds (AVX2 with FMA).
+    Avx2,
+    /// Whatever the binary was built for (the x86-64 baseline: 16 registers of 4 floats).
+    Portable,
+}
+
+impl Isa {
+    /// The widest this CPU runs.
+    pub(super) fn best() -> Self {
+        [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .find(|isa| isa.runs())
+            .unwrap_or(Isa::Portable)
+    }
+
+    /// Every one this CPU runs, for the tests that check each against [`Isa::Portable`].
+    #[cfg(test)]
+    pub(super) fn available() -> Vec<Self> {
+        [Isa::Portable, Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|isa| isa.runs())
+            .collect()
+    }
+
+    /// Whether this CPU has the instructions, checked at run time.
+    fn runs(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return match self {
+            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            Isa::Portable => true,
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        return self == Isa::Portable;
+    }
+
+    /// Vectors of [`LANES`] floats that a register tile's sums may take, leaving registers for
+    /// the operands: 24 of AVX-512's 32, 6 (12 registers) of AVX2's 16. The baseline's 16
+    /// registers hold four such vectors, no tile either way, and it keeps AVX-512's tiles.
+    pub(super) fn accumulators(self) -> usize {
+        match self {
+            Isa::Avx2 => 6,
+            Isa::Avx512 | Isa::Portable => 24,
+        }
+    }
 }
 
 /// A vector of [`LANES`] floats, its operations, and the kernels over them.
 pub(super) trait Lanes {
     type Vector: Copy;
+    /// Which [`Isa`] this is, for the tile sizes it can hold.
+    const ISA: Isa;
 
     fn zero() -> Self::Vector;
     fn load(v: &[f32; LANES]) -> Self::Vector;
@@ -105,6 +154,7 @@ pub(super) struct Portable;
 
 impl Lanes for Portable {
     type Vector = [f32; LANES];
+    const ISA: Isa = Isa::Portable;
 
     #[inline(always)]
     fn zero() -> Self::Vector {
@@ -142,15 +192,16 @@ impl Lanes for Portable {
 ///
 /// The module is private to the kernels, whose only uses of it are drivers compiled with
 /// `#[target_feature(enable = "avx512f")]` (`dots::Patches::multiply_avx512`,
-/// `direct::Task::run_avx512`) and called only where the CPU has AVX-512F, checked at run
-/// time; `dot_products_match_the_definition` and `direct_convolutions_match_the_definition`
-/// run their kernels on it.
+/// `direct::Task::run_avx512`) and called only where `Isa::best` (or, in tests,
+/// `Isa::available`) names it, checked at run time; each kernel's
+/// `the_portable_kernels_match_the_cpus_own` runs it against [`Portable`].
 #[cfg(target_arch = "x86_64")]
 pub(super) struct Avx512;
 
 #[cfg(target_arch = "x86_64")]
 impl Lanes for Avx512 {
     type Vector = std::arch::x86_64::__m512;
+    const ISA: Isa = Isa::Avx512;
 
     #[inline(always)]
     fn zero() -> Self::Vector {
@@ -189,6 +240,80 @@ impl Lanes for Avx512 {
         // SAFETY: AVX-512F is there; the pointer is to sixteen writable floats, and the
         // store needs no alignment.
         unsafe { std::arch::x86_64::_mm512_storeu_ps(lanes.as_mut_ptr(), v) };
+        lanes
+    }
+}
+
+/// AVX2 registers and fused multiply-adds, two registers a vector: the portable tiles compiled
+/// for the baseline run 128-bit vectors with a separate multiply and add.
+///
+/// As for [`Avx512`]: used only by drivers compiled with
+/// `#[target_feature(enable = "avx2,fma")]` (`dots::Patches::multiply_avx2`,
+/// `direct::Task::run_avx2`), called only where the CPU has both, checked at run time.
+#[cfg(target_arch = "x86_64")]
+pub(super) struct Avx2;
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes for Avx2 {
+    type Vector = [std::arch::x86_64::__m256; 2];
+    const ISA: Isa = Isa::Avx2;
+
+    #[inline(always)]
+    fn zero() -> Self::Vector {
+        // SAFETY: AVX2 is there (see `Avx2`); no memory is touched.
+        [unsafe { std::arch::x86_64::_mm256_setzero_ps() }; 2]
+    }
+
+    #[inline(always)]
+    fn load(v: &[f32; LANES]) -> Self::Vector {
+        let (low, high) = v.split_at(LANES / 2);
+        // SAFETY: AVX2 is there; each pointer is to eight valid floats, and the loads need no
+        // alignment.
+        unsafe {
+            [
+                std::arch::x86_64::_mm256_loadu_ps(low.as_ptr()),
+                std::arch::x86_64::_mm256_loadu_ps(high.as_ptr()),
+            ]
+        }
+    }
+
+    #[inline(always)]
+    fn splat(x: f32) -> Self::Vector {
+        // SAFETY: AVX2 is there; no memory is touched.
+        [unsafe { std::arch::x86_64::_mm256_set1_ps(x) }; 2]
+    }
+
+    #[inline(always)]
+    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
+        // SAFETY: AVX2 and FMA are there; no memory is touched.
+        std::array::from_fn(|h| unsafe { std::arch::x86_64::_mm256_fmadd_ps(a[h], b[h], c[h]) })
+    }
+
+    #[inline(always)]
+    fn sum(v: Self::Vector) -> f32 {
+        use std::arch::x86_64::*;
+        // SAFETY: AVX2 is there; no memory is touched.
+        unsafe {
+            let eight = _mm256_add_ps(v[0], v[1]);
+            let four = _mm_add_ps(
+                _mm256_castps256_ps128(eight),
+                _mm256_extractf128_ps(eight, 1),
+            );
+            let two = _mm_add_ps(four, _mm_movehl_ps(four, four));
+            _mm_cvtss_f32(_mm_add_ss(two, _mm_shuffle_ps(two, two, 1)))
+        }
+    }
+
+    #[inline(always)]
+    fn lanes(v: Self::Vector) -> [f32; LANES] {
+        let mut lanes = [0.0f32; LANES];
+        let (low, high) = lanes.split_at_mut(LANES / 2);
+        // SAFETY: AVX2 is there; each pointer is to eight writable floats, and the stores need
+        // no alignment.
+        unsafe {
+            std::arch::x86_64::_mm256_storeu_ps(low.as_mut_ptr(), v[0]);
+            std::arch::x86_64::_mm256_storeu_ps(high.as_mut_ptr(), v[1]);
+        }
         lanes
     }
 }

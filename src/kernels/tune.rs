@@ -170,7 +170,7 @@ pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -
     if pass == Pass::Forward {
         // Each register tile, with blocks of input channels whose reads for a tile fill half
         // of L1, and with them all in one block.
-        for (rows, vectors) in direct::TILES {
+        for &(rows, vectors) in direct::tiles() {
             let l1 = direct::block_channels(g, vectors, machine.l1d_bytes / 2);
             for channels in [l1, g.channels] {
                 plans.push(Plan::Direct(Direct {
@@ -1023,7 +1023,7 @@ mod tests {
                 })
                 .collect();
             assert!(
-                direct::TILES.iter().all(|t| tiles.contains(t)),
+                direct::tiles().iter().all(|t| tiles.contains(t)),
                 "{g:?}: {forward:?}"
             );
             for pass in [Pass::InputGrad, Pass::WeightGrad] {
@@ -1036,7 +1036,8 @@ mod tests {
         // runs the AVX-512 kernels; im2col's elsewhere.
         for g in [stem, shortcut] {
             let default = Plan::default_for(Pass::Forward, &g, &machine);
-            assert_eq!(is_direct(&default), super::super::lanes::avx512(), "{g:?}");
+            let avx512 = super::super::lanes::Isa::best() == super::super::lanes::Isa::Avx512;
+            assert_eq!(is_direct(&default), avx512, "{g:?}");
         }
         for g in [same, patchify] {
             let default = Plan::default_for(Pass::Forward, &g, &machine);

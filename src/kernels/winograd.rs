@@ -21,7 +21,7 @@ use super::conv::{
     Chunk, Epilogue, Geometry, Shared, View, all_chunks, check_epilogue, check_input, check_output,
     check_weight, chunking, even_split, grow, matmul, unwritten,
 };
-use super::lanes::avx512;
+use super::lanes::Isa;
 
 /// Which Winograd form: the side of the block of outputs a tile gives.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -479,36 +479,36 @@ thread_local! {
 }
 
 // The transforms' loops are element-wise; compiled for the baseline's 128-bit vectors they
-// took a third of layer 1's time, so where the CPU has AVX-512 they run compiled for it.
+// took a third of layer 1's time, so where the CPU has AVX-512, or AVX2 and FMA, they run
+// compiled for it.
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn transform_input_avx512<F: Transforms>(
-    x: &[f32],
-    g: &Geometry,
-    tiles: Tiles,
-    chunk: &Chunk,
-    block: Range<usize>,
-    v: &mut [f32],
-    scratch: &mut InputScratch,
-) {
-    transform_input_portable::<F>(x, g, tiles, chunk, block, v, scratch)
+/// Copies of `$portable`, each compiled with its `$features` enabled: the same loops on wider
+/// vectors.
+macro_rules! compiled_for {
+    ($portable:ident $args:tt as $($name:ident $features:literal),+) => {
+        $(compiled_for!(@one $name $features $portable $args);)+
+    };
+    (@one $name:ident $features:literal $portable:ident ($($arg:ident: $ty:ty),*)) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        fn $name<F: Transforms>($($arg: $ty),*) {
+            $portable::<F>($($arg),*)
+        }
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn transform_output_avx512<F: Transforms>(
-    products: &[f32],
-    g: &Geometry,
-    tiles: Tiles,
-    chunk: &Chunk,
-    out: Shared,
-    epilogue: Option<&Epilogue>,
-) {
-    transform_output_portable::<F>(products, g, tiles, chunk, out, epilogue)
-}
+compiled_for!(transform_input_portable(
+    x: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, block: Range<usize>, v: &mut [f32],
+    scratch: &mut InputScratch
+) as transform_input_avx512 "avx512f", transform_input_avx2 "avx2,fma");
+compiled_for!(transform_output_portable(
+    products: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, out: Shared,
+    epilogue: Option<&Epilogue>
+) as transform_output_avx512 "avx512f", transform_output_avx2 "avx2,fma");
 
+#[allow(clippy::too_many_arguments)]
 fn transform_input<F: Transforms>(
+    isa: Isa,
     x: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -517,16 +517,22 @@ fn transform_input<F: Transforms>(
     v: &mut [f32],
     scratch: &mut InputScratch,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if avx512() {
-        // SAFETY: the CPU has AVX-512F, checked just above; the function is the portable one
-        // compiled for it (`winograd_matches_the_definitions` runs it on such CPUs).
-        return unsafe { transform_input_avx512::<F>(x, g, tiles, chunk, block, v, scratch) };
+    match isa {
+        // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the function is
+        // the portable one compiled for it (`the_transforms_match_on_every_isa`).
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe {
+            transform_input_avx512::<F>(x, g, tiles, chunk, block, v, scratch)
+        },
+        // SAFETY: as for AVX-512.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { transform_input_avx2::<F>(x, g, tiles, chunk, block, v, scratch) },
+        _ => transform_input_portable::<F>(x, g, tiles, chunk, block, v, scratch),
     }
-    transform_input_portable::<F>(x, g, tiles, chunk, block, v, scratch)
 }
 
 fn transform_output<F: Transforms>(
+    isa: Isa,
     products: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -534,12 +540,19 @@ fn transform_output<F: Transforms>(
     out: Shared,
     epilogue: Option<&Epilogue>,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if avx512() {
+    match isa {
         // SAFETY: as for `transform_input`.
-        return unsafe { transform_output_avx512::<F>(products, g, tiles, chunk, out, epilogue) };
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe {
+            transform_output_avx512::<F>(products, g, tiles, chunk, out, epilogue)
+        },
+        // SAFETY: as for `transform_input`.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe {
+            transform_output_avx2::<F>(products, g, tiles, chunk, out, epilogue)
+        },
+        _ => transform_output_portable::<F>(products, g, tiles, chunk, out, epilogue),
     }
-    transform_output_portable::<F>(products, g, tiles, chunk, out, epilogue)
 }
 
 /// `y = conv(x, w)` for a 3×3 stride-1 geometry, then `epilogue`.
@@ -550,13 +563,16 @@ pub fn forward(
     epilogue: Option<Epilogue>,
     tiling: Tiling,
 ) -> Vec<f32> {
+    let isa = Isa::best();
     match tiling.form {
-        Form::F2x2 => forward_in::<F2x2>(x, w, g, epilogue, tiling),
-        Form::F4x4 => forward_in::<F4x4>(x, w, g, epilogue, tiling),
+        Form::F2x2 => forward_in::<F2x2>(isa, x, w, g, epilogue, tiling),
+        Form::F4x4 => forward_in::<F4x4>(isa, x, w, g, epilogue, tiling),
     }
 }
 
+/// [`forward`] in the form `F`, with the transforms compiled for `isa`, which the CPU has.
 fn forward_in<F: Transforms>(
+    isa: Isa,
     x: &[f32],
     w: &[f32],
     g: &Geometry,
@@ -594,7 +610,7 @@ fn forward_in<F: Transforms>(
             grow(m, xi_count * o_count * chunk_tiles);
             for block in &blocks {
                 let v = grow(v, xi_count * block.len() * chunk_tiles);
-                transform_input::<F>(x, g, tiles, chunk, block.clone(), v, rows);
+                transform_input::<F>(isa, x, g, tiles, chunk, block.clone(), v, rows);
                 for xi in 0..xi_count {
                     let lhs = View::rows(&u[xi * o_count * g.channels + block.start..], g.channels);
                     let rhs = View::rows(&v[xi * block.len() * chunk_tiles..], chunk_tiles);
@@ -603,7 +619,7 @@ fn forward_in<F: Transforms>(
                     matmul(dims, dst, chunk_tiles, block.start > 0, lhs, rhs);
                 }
             }
-            transform_output::<F>(m, g, tiles, chunk, out, epilogue.as_ref());
+            transform_output::<F>(isa, m, g, tiles, chunk, out, epilogue.as_ref());
         })
     });
     y
@@ -698,6 +714,30 @@ mod tests {
                 }
                 let got = input_grad(&dy, &w, &g, tiling);
                 close(&got, &dx, &format!("dx {g:?}, {tiling:?}"));
+            }
+        }
+    }
+
+    #[test]
+    fn the_transforms_match_on_every_isa() {
+        for g in geometries().into_iter().take(3) {
+            let x = values(g.batch * g.input_len(), 14);
+            let w = values(g.out_channels * g.patch_len(), 15);
+            for (form, tiles, channels) in tilings() {
+                let tiling = Tiling {
+                    form,
+                    tiles,
+                    channels,
+                };
+                let on = |isa| match form {
+                    Form::F2x2 => forward_in::<F2x2>(isa, &x, &w, &g, None, tiling),
+                    Form::F4x4 => forward_in::<F4x4>(isa, &x, &w, &g, None, tiling),
+                };
+                let portable = on(Isa::Portable);
+                for isa in Isa::available() {
+                    let got = on(isa);
+                    close(&got, &portable, &format!("{isa:?} {g:?}, {tiling:?}"));
+                }
             }
         }
     }
