@@ -48,9 +48,10 @@ const NARROW_TILES: [(usize, usize); 1] = [(6, 1)];
 
 /// The register tiles that suit this CPU's registers, for the tuner to offer.
 pub fn tiles() -> &'static [(usize, usize)] {
-    match Isa::best().accumulators() {
-        24 => &WIDE_TILES,
-        _ => &NARROW_TILES,
+    if Isa::best().holds_wide_tiles() {
+        &WIDE_TILES
+    } else {
+        &NARROW_TILES
     }
 }
 

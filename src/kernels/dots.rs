@@ -233,10 +233,10 @@ impl Patches {
 /// where 6 do, four rows of one patch or two of two (one row of four patches, whose operands
 /// spill, ran the 256@14² projection at 5–7 GFLOP/s against 45 on a Zen 3).
 fn patch_tile(isa: Isa, columns: usize) -> (usize, usize) {
-    match (isa.accumulators(), columns) {
-        (24, _) => (4, 4),
-        (_, 1) => (4, 1),
-        _ => (2, 2),
+    match (isa.holds_wide_tiles(), columns) {
+        (true, _) => (4, 4),
+        (false, 1) => (4, 1),
+        (false, _) => (2, 2),
     }
 }
 
@@ -318,8 +318,27 @@ impl Tile<'_> {
     }
 }
 
-/// [`Patches::multiply`] over columns, `width / 16` vectors of them, in tiles of as many
-/// weight rows as keep the ISA's accumulators busy; each weight row is read once.
+/// Weight rows of a tile along `vectors` vectors of columns with `left` rows to go: as many as
+/// keep the ISA's accumulators busy, else the most of 8, 4, 2 and 1 that the rows left fill.
+fn column_tile_rows(isa: Isa, vectors: usize, left: usize) -> usize {
+    let most = match (isa.holds_wide_tiles(), vectors) {
+        (true, 1) => 16,
+        (true, 2) => 12,
+        (true, 3) => 8,
+        (true, _) => 6,
+        (false, 1) => 6,
+        (false, 2) => 3,
+        (false, 3) => 2,
+        (false, _) => 1,
+    };
+    [most, 8, 4, 2]
+        .into_iter()
+        .find(|&rows| rows <= most && rows <= left)
+        .unwrap_or(1)
+}
+
+/// [`Patches::multiply`] over columns, `width / 16` vectors of them, in tiles of
+/// [`column_tile_rows`] weight rows; each weight row is read once.
 #[inline(always)]
 fn along_columns<L: Lanes>(
     w: &[f32],
@@ -331,40 +350,31 @@ fn along_columns<L: Lanes>(
 ) {
     let rows = out.len() / columns;
     let vectors: &[[f32; LANES]] = patches.as_chunks::<LANES>().0;
-    let wide = L::ISA.accumulators() >= 24;
+    let v = width / LANES;
     let mut r = 0;
     while r < rows {
-        let left = rows - r;
-        // The widest tile that the rows left fill: all the accumulators, then fewer.
-        r += match (width / LANES, left) {
-            (1, 16..) if wide => broadcast::<L, 16, 1>(w, vectors, k, r, columns, out),
-            (2, 12..) if wide => broadcast::<L, 12, 2>(w, vectors, k, r, columns, out),
-            (3, 8..) if wide => broadcast::<L, 8, 3>(w, vectors, k, r, columns, out),
-            (4, 6..) if wide => broadcast::<L, 6, 4>(w, vectors, k, r, columns, out),
-            (1 | 2, 8..) if wide => match width / LANES {
-                1 => broadcast::<L, 8, 1>(w, vectors, k, r, columns, out),
-                _ => broadcast::<L, 8, 2>(w, vectors, k, r, columns, out),
-            },
-            (1, 6..) if !wide => broadcast::<L, 6, 1>(w, vectors, k, r, columns, out),
-            (2, 3..) if !wide => broadcast::<L, 3, 2>(w, vectors, k, r, columns, out),
-            (v, 4..) if wide || v == 1 => match v {
-                1 => broadcast::<L, 4, 1>(w, vectors, k, r, columns, out),
-                2 => broadcast::<L, 4, 2>(w, vectors, k, r, columns, out),
-                3 => broadcast::<L, 4, 3>(w, vectors, k, r, columns, out),
-                _ => broadcast::<L, 4, 4>(w, vectors, k, r, columns, out),
-            },
-            (v, 2..) if wide || v <= 3 => match v {
-                1 => broadcast::<L, 2, 1>(w, vectors, k, r, columns, out),
-                2 => broadcast::<L, 2, 2>(w, vectors, k, r, columns, out),
-                3 => broadcast::<L, 2, 3>(w, vectors, k, r, columns, out),
-                _ => broadcast::<L, 2, 4>(w, vectors, k, r, columns, out),
-            },
-            (v, _) => match v {
-                1 => broadcast::<L, 1, 1>(w, vectors, k, r, columns, out),
-                2 => broadcast::<L, 1, 2>(w, vectors, k, r, columns, out),
-                3 => broadcast::<L, 1, 3>(w, vectors, k, r, columns, out),
-                _ => broadcast::<L, 1, 4>(w, vectors, k, r, columns, out),
-            },
+        let tile = (column_tile_rows(L::ISA, v, rows - r), v);
+        r += match tile {
+            (16, 1) => broadcast::<L, 16, 1>(w, vectors, k, r, columns, out),
+            (8, 1) => broadcast::<L, 8, 1>(w, vectors, k, r, columns, out),
+            (6, 1) => broadcast::<L, 6, 1>(w, vectors, k, r, columns, out),
+            (4, 1) => broadcast::<L, 4, 1>(w, vectors, k, r, columns, out),
+            (2, 1) => broadcast::<L, 2, 1>(w, vectors, k, r, columns, out),
+            (_, 1) => broadcast::<L, 1, 1>(w, vectors, k, r, columns, out),
+            (12, 2) => broadcast::<L, 12, 2>(w, vectors, k, r, columns, out),
+            (8, 2) => broadcast::<L, 8, 2>(w, vectors, k, r, columns, out),
+            (4, 2) => broadcast::<L, 4, 2>(w, vectors, k, r, columns, out),
+            (3, 2) => broadcast::<L, 3, 2>(w, vectors, k, r, columns, out),
+            (2, 2) => broadcast::<L, 2, 2>(w, vectors, k, r, columns, out),
+            (_, 2) => broadcast::<L, 1, 2>(w, vectors, k, r, columns, out),
+            (8, 3) => broadcast::<L, 8, 3>(w, vectors, k, r, columns, out),
+            (4, 3) => broadcast::<L, 4, 3>(w, vectors, k, r, columns, out),
+            (2, 3) => broadcast::<L, 2, 3>(w, vectors, k, r, columns, out),
+            (_, 3) => broadcast::<L, 1, 3>(w, vectors, k, r, columns, out),
+            (6, _) => broadcast::<L, 6, 4>(w, vectors, k, r, columns, out),
+            (4, _) => broadcast::<L, 4, 4>(w, vectors, k, r, columns, out),
+            (2, _) => broadcast::<L, 2, 4>(w, vectors, k, r, columns, out),
+            (_, _) => broadcast::<L, 1, 4>(w, vectors, k, r, columns, out),
         };
     }
 }
@@ -434,6 +444,28 @@ mod tests {
             let bands = [1, 3, 4, 5, 17, g.out_channels].map(|rows| Dots { rows });
             forward_matches_the_definition(&g, 21, bands, |x, w, e, cut| forward(x, w, &g, e, cut));
         }
+    }
+
+    #[test]
+    fn column_tiles_fill_the_accumulators_then_shrink() {
+        let tiles = |isa, vectors, mut left| {
+            let mut rows = Vec::new();
+            while left > 0 {
+                rows.push(column_tile_rows(isa, vectors, left));
+                left -= rows[rows.len() - 1];
+            }
+            rows
+        };
+        // 24 vectors of sums: 16 × 1, 12 × 2, 8 × 3, 6 × 4, then 8 (up to two vectors), 4, 2, 1.
+        assert_eq!(tiles(Isa::Avx512, 1, 47), [16, 16, 8, 4, 2, 1]);
+        assert_eq!(tiles(Isa::Avx512, 2, 23), [12, 8, 2, 1]);
+        assert_eq!(tiles(Isa::Avx512, 3, 15), [8, 4, 2, 1]);
+        assert_eq!(tiles(Isa::Avx512, 4, 11), [6, 4, 1]);
+        // 6 vectors of sums: 6 × 1, 3 × 2, 2 × 3, 1 × 4, then 4, 2, 1.
+        assert_eq!(tiles(Isa::Avx2, 1, 17), [6, 6, 4, 1]);
+        assert_eq!(tiles(Isa::Avx2, 2, 8), [3, 3, 2]);
+        assert_eq!(tiles(Isa::Avx2, 3, 5), [2, 2, 1]);
+        assert_eq!(tiles(Isa::Avx2, 4, 3), [1, 1, 1]);
     }
 
     #[test]

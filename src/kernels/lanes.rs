@@ -50,14 +50,12 @@ impl Isa {
         return self == Isa::Portable;
     }
 
-    /// Vectors of [`LANES`] floats that a register tile's sums may take, leaving registers for
-    /// the operands: 24 of AVX-512's 32, 6 (12 registers) of AVX2's 16. The baseline's 16
-    /// registers hold four such vectors, no tile either way, and it keeps AVX-512's tiles.
-    pub(super) fn accumulators(self) -> usize {
-        match self {
-            Isa::Avx2 => 6,
-            Isa::Avx512 | Isa::Portable => 24,
-        }
+    /// Whether a register tile's sums may take 24 vectors of [`LANES`] floats, as 24 of
+    /// AVX-512's 32 registers do, leaving the rest for the operands; AVX2's 16 hold 6 (12
+    /// registers). The baseline's 16 registers hold four such vectors, no tile either way,
+    /// and it keeps AVX-512's tiles.
+    pub(super) fn holds_wide_tiles(self) -> bool {
+        self != Isa::Avx2
     }
 }
 
