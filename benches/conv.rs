@@ -9,7 +9,8 @@
 //!
 //! `RUNS=n` times each plan n times (default 3) and keeps the fastest; `LAYERS=a,b` times
 //! those layers alone; `STREAMS=2` times each plan beside a copy of itself, as the two streams
-//! of an inference pass run it (the rates count both).
+//! of an inference pass run it (the rates count both); `EVERY_PLAN=1` lists every candidate's
+//! rate before a pass's summary line.
 //!
 //! Each forward call reads a weight that the calls just before it did not, as the network
 //! does: timed on one weight again and again, a projection's (up to 51 MB) stays in L3 and
@@ -65,6 +66,11 @@ fn rates(pass: Pass, g: &Geometry, flops: f64, streams: usize, run: impl Fn(Plan
             .into_iter()
             .map(|plan| (plan, rate(plan)))
             .collect();
+    if std::env::var_os("EVERY_PLAN").is_some() {
+        for (plan, rate) in &timed {
+            println!("    {rate:7.1}  {plan}");
+        }
+    }
     let (plan, tuned) = timed
         .iter()
         .copied()

@@ -320,6 +320,9 @@ impl Tile<'_> {
 
 /// Weight rows of a tile along `vectors` vectors of columns with `left` rows to go: as many as
 /// keep the ISA's accumulators busy, else the most of 8, 4, 2 and 1 that the rows left fill.
+/// AVX2's tiles of two and three vectors keep 4 and 3 vectors of sums: 3 × 2 and 2 × 3 (17 and
+/// 19 registers with their operands) spilled, and ran the 512@7² projection at batch 32 at
+/// 58–60 GFLOP/s against 67–77 (docs/performance.md).
 fn column_tile_rows(isa: Isa, vectors: usize, left: usize) -> usize {
     let most = match (isa.holds_wide_tiles(), vectors) {
         (true, 1) => 16,
@@ -327,8 +330,8 @@ fn column_tile_rows(isa: Isa, vectors: usize, left: usize) -> usize {
         (true, 3) => 8,
         (true, _) => 6,
         (false, 1) => 6,
-        (false, 2) => 3,
-        (false, 3) => 2,
+        (false, 2) => 2,
+        (false, 3) => 1,
         (false, _) => 1,
     };
     [most, 8, 4, 2]
@@ -364,7 +367,6 @@ fn along_columns<L: Lanes>(
             (12, 2) => broadcast::<L, 12, 2>(w, vectors, k, r, columns, out),
             (8, 2) => broadcast::<L, 8, 2>(w, vectors, k, r, columns, out),
             (4, 2) => broadcast::<L, 4, 2>(w, vectors, k, r, columns, out),
-            (3, 2) => broadcast::<L, 3, 2>(w, vectors, k, r, columns, out),
             (2, 2) => broadcast::<L, 2, 2>(w, vectors, k, r, columns, out),
             (_, 2) => broadcast::<L, 1, 2>(w, vectors, k, r, columns, out),
             (8, 3) => broadcast::<L, 8, 3>(w, vectors, k, r, columns, out),
@@ -461,10 +463,10 @@ mod tests {
         assert_eq!(tiles(Isa::Avx512, 2, 23), [12, 8, 2, 1]);
         assert_eq!(tiles(Isa::Avx512, 3, 15), [8, 4, 2, 1]);
         assert_eq!(tiles(Isa::Avx512, 4, 11), [6, 4, 1]);
-        // 6 vectors of sums: 6 × 1, 3 × 2, 2 × 3, 1 × 4, then 4, 2, 1.
+        // At most 6 vectors of sums: 6 × 1, 2 × 2, 1 × 3, 1 × 4, then 4, 2, 1.
         assert_eq!(tiles(Isa::Avx2, 1, 17), [6, 6, 4, 1]);
-        assert_eq!(tiles(Isa::Avx2, 2, 8), [3, 3, 2]);
-        assert_eq!(tiles(Isa::Avx2, 3, 5), [2, 2, 1]);
+        assert_eq!(tiles(Isa::Avx2, 2, 5), [2, 2, 1]);
+        assert_eq!(tiles(Isa::Avx2, 3, 3), [1, 1, 1]);
         assert_eq!(tiles(Isa::Avx2, 4, 3), [1, 1, 1]);
     }
 
