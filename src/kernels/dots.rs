@@ -331,7 +331,6 @@ fn column_tile_rows(isa: Isa, vectors: usize, left: usize) -> usize {
         (true, _) => 6,
         (false, 1) => 6,
         (false, 2) => 2,
-        (false, 3) => 1,
         (false, _) => 1,
     };
     [most, 8, 4, 2]
@@ -472,7 +471,14 @@ mod tests {
 
     #[test]
     fn the_portable_kernels_match_the_cpus_own() {
-        for g in [g(1, 43, 5, 7, 5, 5, 0), g(2, 4, 5, 29, 1, 1, 0)] {
+        // One column (along the patch), and two, three and four vectors of columns.
+        let shapes = [
+            g(1, 43, 5, 7, 5, 5, 0),
+            g(1, 2, 5, 25, 1, 1, 0),
+            g(1, 5, 6, 19, 1, 1, 0),
+            g(2, 4, 5, 29, 1, 1, 0),
+        ];
+        for g in shapes {
             let x = values(g.batch * g.input_len(), 23);
             let w = values(g.out_channels * g.patch_len(), 24);
             let patches = Patches::new(&x, &g);
