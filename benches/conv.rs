@@ -14,15 +14,20 @@
 //!
 //! Each forward call reads a weight that the calls just before it did not, as the network
 //! does: timed on one weight again and again, a projection's (up to 51 MB) stays in L3 and
-//! the plans that stream it from memory look no better than those that pack it.
+//! the plans that stream it from memory look no better than those that pack it. Each copy
+//! keeps its packs, as an inference pass keeps its weights', and a plan that reads its weight
+//! packed runs over every copy before it is timed, so that its rate is the network's after
+//! its first pass.
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Distribution, Tensor};
-use rcfusion::kernels::conv::{self, Geometry, Im2col};
+use rcfusion::kernels::conv::{self, Geometry, Im2col, Weight};
+use rcfusion::kernels::direct::{Along, Packs};
 use rcfusion::kernels::machine::Machine;
 use rcfusion::kernels::tune::{self, Pass, Plan};
 use rcfusion::kernels::winograd::Form;
@@ -55,9 +60,19 @@ struct Rates {
     im2col: Option<f64>,
 }
 
-fn rates(pass: Pass, g: &Geometry, flops: f64, streams: usize, run: impl Fn(Plan) + Sync) -> Rates {
+/// `warm` untimed runs of each plan that reads its weight packed come before its timed ones.
+fn rates(
+    pass: Pass,
+    g: &Geometry,
+    flops: f64,
+    (streams, warm): (usize, usize),
+    run: impl Fn(Plan) + Sync,
+) -> Rates {
     let machine = Machine::current();
     let rate = |plan: Plan| {
+        if matches!(plan, Plan::Direct(d) if d.along == Along::Channels) {
+            (0..warm).for_each(|_| tune::run_as_streams(streams, &|| run(plan)));
+        }
         let seconds = best_of(|| tune::run_as_streams(streams, &|| run(plan)));
         streams as f64 * flops / seconds / 1e9
     };
@@ -167,32 +182,44 @@ fn main() {
         // Copies enough to be read cold in turn (over 256 MB in all), up to 64 of them.
         let copies = ((256 << 20) / (4 * ws.len())).clamp(2, 64);
         let weights: Vec<Vec<f32>> = (0..copies).map(|_| ws.clone()).collect();
+        let packs: Vec<Arc<Packs>> = (0..copies).map(|_| Arc::default()).collect();
         let turn = AtomicUsize::new(0);
-        let next_weight = || &weights[turn.fetch_add(1, Ordering::Relaxed) % copies];
         let dy = conv::forward_by(
             Plan::default_for(Pass::Forward, &g, machine),
             &xs,
-            &ws,
+            Weight::of(&ws),
             &g,
             None,
         );
         println!("{name:<9} flex conv2d {flex:.1}");
         let mut passes = vec![(
             Pass::Forward,
-            rates(Pass::Forward, &g, flops, streams, |plan| {
-                drop(conv::forward_by(plan, &xs, next_weight(), &g, None))
-            }),
+            rates(
+                Pass::Forward,
+                &g,
+                flops,
+                (streams, copies.div_ceil(streams)),
+                |plan| {
+                    let copy = turn.fetch_add(1, Ordering::Relaxed) % copies;
+                    let kept = || packs[copy].clone();
+                    let weight = Weight {
+                        values: &weights[copy],
+                        kept: Some(&kept),
+                    };
+                    drop(conv::forward_by(plan, &xs, weight, &g, None))
+                },
+            ),
         )];
         if backward {
             passes.push((
                 Pass::InputGrad,
-                rates(Pass::InputGrad, &g, flops, streams, |plan| {
+                rates(Pass::InputGrad, &g, flops, (streams, 0), |plan| {
                     drop(conv::input_grad_by(plan, &dy, &ws, &g))
                 }),
             ));
             passes.push((
                 Pass::WeightGrad,
-                rates(Pass::WeightGrad, &g, flops, streams, |plan| {
+                rates(Pass::WeightGrad, &g, flops, (streams, 0), |plan| {
                     drop(conv::weight_grad_by(plan, &xs, &dy, &g))
                 }),
             ));

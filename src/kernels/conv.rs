@@ -10,6 +10,7 @@
 //! every product is wide; the weight gradient is one product over all chunks.
 
 use std::ops::Range;
+use std::sync::Arc;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -72,6 +73,12 @@ impl Geometry {
 
     pub(super) fn input_len(&self) -> usize {
         self.channels * self.height * self.width
+    }
+
+    /// Whether it is a k×k stride-k projection (k > 1), whose kernel windows tile the input
+    /// without overlapping.
+    pub fn is_patchify(&self) -> bool {
+        self.kernel == self.stride && self.kernel != [1, 1]
     }
 
     pub fn output_shape(&self) -> [usize; 4] {
@@ -715,22 +722,40 @@ pub(super) fn write_mapped(
 
 /// `y = conv(x, w)`, then `epilogue`: `[batch, out_channels, out_h, out_w]`, by the plan the
 /// tuner holds for this shape on this machine ([`tune::choose`]).
-pub fn forward(x: &[f32], w: &[f32], g: &Geometry, epilogue: Option<Epilogue>) -> Vec<f32> {
+pub fn forward(x: &[f32], w: Weight, g: &Geometry, epilogue: Option<Epilogue>) -> Vec<f32> {
     tune::choose(Pass::Forward, g, |plan| forward_by(plan, x, w, g, epilogue))
+}
+
+/// A convolution's weight, `[out_channels, channels, kernel[0], kernel[1]]`, and where the
+/// caller keeps the forms a plan packs it into from call to call.
+#[derive(Clone, Copy)]
+pub struct Weight<'a> {
+    pub values: &'a [f32],
+    /// The weight's packs, kept by the caller for as long as `values` stay as they are (an
+    /// inference weight's, read unchanged call after call); asked for only by a plan that
+    /// reads the weight packed. Without them such a plan packs it for the call.
+    pub kept: Option<&'a (dyn Fn() -> Arc<direct::Packs> + Sync)>,
+}
+
+impl<'a> Weight<'a> {
+    /// A weight whose packs are not kept: each call packs what its plan reads packed.
+    pub fn of(values: &'a [f32]) -> Self {
+        Self { values, kept: None }
+    }
 }
 
 /// [`forward`] by a given plan (one that [`Plan::fits`] the pass and shape).
 pub fn forward_by(
     plan: Plan,
     x: &[f32],
-    w: &[f32],
+    w: Weight,
     g: &Geometry,
     epilogue: Option<Epilogue>,
 ) -> Vec<f32> {
     match plan {
-        Plan::Im2col(cuts) => forward_with(x, w, g, epilogue, cuts),
-        Plan::Winograd(tiling) => winograd::forward(x, w, g, epilogue, tiling),
-        Plan::Dots(cuts) => dots::forward(x, w, g, epilogue, cuts),
+        Plan::Im2col(cuts) => forward_with(x, w.values, g, epilogue, cuts),
+        Plan::Winograd(tiling) => winograd::forward(x, w.values, g, epilogue, tiling),
+        Plan::Dots(cuts) => dots::forward(x, w.values, g, epilogue, cuts),
         Plan::Direct(cut) => direct::forward(x, w, g, epilogue, cut),
     }
 }

@@ -13,14 +13,23 @@
 //! A register tile is `rows` output channels × `vectors` vectors of 16 positions; each weight
 //! element is broadcast to the vectors. Through im2col, a 3×3 layer of one 56² image writes
 //! and packs a 7 MB matrix, three times L2; the planes here are the size of the input.
+//!
+//! Or the vectors run along output channels ([`Along::Channels`], as MLAS's and oneDNN's
+//! NCHWc kernels do): a tile is `rows` positions × `vectors` vectors of 16 output channels,
+//! each position's input broadcast to the vectors, from the same planes. Only the outputs that
+//! exist are computed, which suits the small deep maps. The weight is read packed 16 output
+//! channels to a vector ([`Packed`]), which a caller that keeps a weight's [`Packs`] from call
+//! to call (inference's, whose weights do not change) packs once, as ONNX Runtime reorders its
+//! weights once, when a session is made.
 
 use std::ops::Range;
+use std::sync::{Arc, Mutex, PoisonError};
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::conv::{
-    Epilogue, Geometry, Shared, check_epilogue, check_input, check_weight, empty_product,
+    Epilogue, Geometry, Shared, Weight, check_epilogue, check_input, check_weight, empty_product,
     even_split, grow, unwritten, valid_range, write_mapped,
 };
 #[cfg(target_arch = "x86_64")]
@@ -29,12 +38,27 @@ use super::lanes::{Isa, LANES, Lanes, Portable};
 use super::machine::Machine;
 
 /// How the work is cut: register tiles of `rows` output channels × `vectors` vectors of
-/// positions, and `channels` input channels multiplied per pass over an image's outputs.
+/// positions (or, along output channels, `rows` positions × `vectors` vectors of output
+/// channels), and `channels` input channels multiplied per pass over an image's outputs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct Direct {
     pub rows: usize,
     pub vectors: usize,
     pub channels: usize,
+    /// What a vector's 16 lanes hold (plans cached before there was a choice hold positions).
+    #[serde(default)]
+    pub along: Along,
+}
+
+/// What the lanes of a tile's vectors run along.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Along {
+    /// 16 neighbouring positions, each weight element broadcast to them.
+    #[default]
+    Positions,
+    /// 16 output channels, each input element broadcast to them.
+    Channels,
 }
 
 /// The register tiles (rows × vectors) of AVX-512 (and the baseline), each 24 accumulators;
@@ -63,6 +87,7 @@ impl Direct {
             rows: 8,
             vectors: 3,
             channels: g.channels.max(1),
+            along: Along::Positions,
         }
     }
 
@@ -80,7 +105,7 @@ impl Direct {
 /// default 1.2–4× on conv1 and the 1×1 and 3×3 stride-2 layers at batch 1 and 32; elsewhere
 /// the tuner decides.
 pub fn by_default(g: &Geometry) -> bool {
-    g.stride.iter().any(|&s| s > 1) && g.kernel != g.stride && Isa::best() == Isa::Avx512
+    g.stride.iter().any(|&s| s > 1) && !g.is_patchify() && Isa::best() == Isa::Avx512
 }
 
 /// Input channels a block, in near-equal blocks, such that what a tile of `vectors` vectors
@@ -89,9 +114,23 @@ pub fn by_default(g: &Geometry) -> bool {
 pub fn block_channels(g: &Geometry, vectors: usize, bytes: usize) -> usize {
     let [kh, kw] = g.kernel;
     let sw = g.stride[1];
-    let per_channel = 4 * kh * sw.min(kw) * (LANES * vectors + (kw - 1) / sw);
-    let most = (bytes / per_channel.max(1)).clamp(1, g.channels.max(1));
-    g.channels.div_ceil(g.channels.div_ceil(most)).max(1)
+    near_equal_blocks(
+        g.channels,
+        bytes / (4 * kh * sw.min(kw) * (LANES * vectors + (kw - 1) / sw)).max(1),
+    )
+}
+
+/// Input channels a block, in near-equal blocks, such that the packed weight of a tile along
+/// `vectors` vectors of output channels fits in `bytes`: `16 · vectors` floats a tap.
+pub fn packed_block_channels(g: &Geometry, vectors: usize, bytes: usize) -> usize {
+    let taps = g.kernel[0] * g.kernel[1];
+    near_equal_blocks(g.channels, bytes / (4 * taps * LANES * vectors).max(1))
+}
+
+/// `channels` in near-equal blocks of at most `most` (at least one).
+fn near_equal_blocks(channels: usize, most: usize) -> usize {
+    let most = most.clamp(1, channels.max(1));
+    channels.div_ceil(channels.div_ceil(most)).max(1)
 }
 
 /// Where the phase planes put each output and each kernel tap.
@@ -198,11 +237,12 @@ impl Layout {
 /// `y = conv(x, w)`, then `epilogue`, from phase planes: `[batch, out_channels, out_h, out_w]`.
 pub fn forward(
     x: &[f32],
-    w: &[f32],
+    weight: Weight,
     g: &Geometry,
     epilogue: Option<Epilogue>,
     cut: Direct,
 ) -> Vec<f32> {
+    let w = weight.values;
     check_input(g, x);
     check_weight(g, w);
     check_epilogue(g, &epilogue);
@@ -212,9 +252,6 @@ pub fn forward(
     }
     let layout = Layout::new(g);
     let image_len = layout.image_len(g);
-    let step = LANES * cut.vectors;
-    let tiles = layout.wide.div_ceil(step);
-    let slack = tiles * step - layout.wide + layout.reach;
     let threads = rayon::current_num_threads();
     let l2_floats = Machine::current().l2_bytes / 8;
     // Images whose planes are built together, then shared by the tasks that multiply them:
@@ -222,12 +259,35 @@ pub fn forward(
     let per_fill = (4 * threads)
         .min((64 << 20) / (4 * image_len).max(1))
         .clamp(1, g.batch);
-    // Tasks an image: ranges of its tiles of positions where it has enough of them (each
-    // range then multiplies every weight row), else bands of output channels too.
     let parts = (4 * threads).div_ceil(per_fill);
-    let spans = parts.min(tiles);
-    let bands = parts.div_ceil(spans).min(g.out_channels);
-    let band_rows = g.out_channels.div_ceil(bands);
+    let (tiles, spans, band_rows, slack) = match cut.along {
+        // Tasks an image: ranges of its tiles of positions where it has enough of them (each
+        // range then multiplies every weight row), else bands of output channels too. The
+        // last tiles read past the planes' end.
+        Along::Positions => {
+            let step = LANES * cut.vectors;
+            let tiles = layout.wide.div_ceil(step);
+            let spans = parts.min(tiles);
+            let bands = parts.div_ceil(spans).min(g.out_channels);
+            let slack = tiles * step - layout.wide + layout.reach;
+            (tiles, spans, g.out_channels.div_ceil(bands), slack)
+        }
+        // Bands of output channels, whole blocks of them, each over all of an image's
+        // positions: each task then reads its band's packed weight once an image.
+        Along::Channels => {
+            let block = LANES * cut.vectors;
+            let bands = parts.min(g.out_channels.div_ceil(block));
+            let band_rows = g.out_channels.div_ceil(bands).next_multiple_of(block);
+            (g.positions().div_ceil(cut.rows), 1, band_rows, 0)
+        }
+    };
+    // The weight packed, where the tiles run along output channels: kept with the weight
+    // where the caller keeps it, else packed for this call.
+    let packed = (cut.along == Along::Channels).then(|| match weight.kept {
+        Some(packs) => packs().along_channels(w, g, cut.vectors),
+        None => Arc::new(Packed::new(w, g, cut.vectors)),
+    });
+    let packed = packed.as_deref();
     // Taken, not borrowed: a thread waiting on the tasks below may run another call's.
     let mut planes = PLANES.take();
     grow(&mut planes, per_fill * image_len + slack);
@@ -249,6 +309,7 @@ pub fn forward(
                     even_split(tiles, spans).map(move |tiles| Task {
                         planes: &planes[(image - first) * image_len..],
                         w,
+                        packed,
                         g,
                         layout,
                         cut,
@@ -276,17 +337,21 @@ thread_local! {
     static PLANES: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
-/// One image's outputs for a band of output channels and a range of its tiles of positions.
+/// One image's outputs for a band of output channels and a range of its tiles of positions
+/// (along output channels, all of them).
 struct Task<'a> {
     /// The image's planes, and the rest of the buffer after them.
     planes: &'a [f32],
     w: &'a [f32],
+    /// The weight packed for tiles along output channels (and only for them).
+    packed: Option<&'a Packed>,
     g: &'a Geometry,
     layout: &'a Layout,
     cut: Direct,
     image: usize,
     outputs: Range<usize>,
-    /// Tile `t` holds the positions `t · 16 · vectors` on, numbered over the planes' width.
+    /// Tile `t` holds the positions `t · 16 · vectors` on, numbered over the planes' width
+    /// (along output channels, all of the image's).
     tiles: Range<usize>,
     epilogue: Option<&'a Epilogue<'a>>,
     /// Half of L2, in floats.
@@ -328,13 +393,16 @@ impl Task<'_> {
 
     /// Block by block of input channels and group by group of weight rows (sized to stay in
     /// L2), tile by tile of positions: each tile's inputs (in L1) multiplied by every row tile
-    /// of the group in turn.
+    /// of the group in turn; along output channels, each block of the group's packed weight
+    /// multiplied by every tile of positions in turn.
     #[inline(always)]
     fn run_by<L: Lanes>(&self, y: Shared, scratch: &mut Scratch) {
         let taps = self.g.kernel[0] * self.g.kernel[1];
-        let step = LANES * self.cut.vectors;
         let blocks = self.g.channels.div_ceil(self.cut.channels);
-        let span = self.tiles.len() * step;
+        let (span, group_rows) = match self.cut.along {
+            Along::Positions => (self.tiles.len() * LANES * self.cut.vectors, self.cut.rows),
+            Along::Channels => (self.g.positions(), LANES * self.cut.vectors),
+        };
         if blocks > 1 {
             scratch.clear();
             scratch.resize(self.outputs.len() * span, 0.0);
@@ -350,11 +418,14 @@ impl Task<'_> {
             };
             // Weight rows whose block stays in L2 while the tiles go past them.
             let per_group = (self.l2_floats / pass.k.len().max(1))
-                .max(self.cut.rows)
-                .next_multiple_of(self.cut.rows);
+                .max(group_rows)
+                .next_multiple_of(group_rows);
             for group in self.outputs.clone().step_by(per_group) {
                 let group = group..(group + per_group).min(self.outputs.end);
-                self.group::<L>(group, &pass, y, scratch);
+                match self.cut.along {
+                    Along::Positions => self.group::<L>(group, &pass, y, scratch),
+                    Along::Channels => self.group_along_channels::<L>(group, &pass, y, scratch),
+                }
             }
         }
     }
@@ -373,39 +444,83 @@ impl Task<'_> {
             );
             let mut o = group.start;
             while o < group.end {
-                let left = group.end - o;
-                let rows = match left {
-                    _ if left >= self.cut.rows => self.cut.rows,
-                    4.. => 4,
-                    2.. => 2,
-                    _ => 1,
+                let rows = tile_rows(self.cut.rows, group.end - o);
+                let at = Tile {
+                    o,
+                    q,
+                    planes,
+                    packed: &[],
                 };
-                let at = Tile { o, q, planes };
-                match (rows, self.cut.vectors) {
-                    (12, 2) => self.tile::<L, 12, 2>(at, pass, y, scratch),
-                    (8, 3) => self.tile::<L, 8, 3>(at, pass, y, scratch),
-                    (6, 4) => self.tile::<L, 6, 4>(at, pass, y, scratch),
-                    (6, 1) => self.tile::<L, 6, 1>(at, pass, y, scratch),
-                    (4, 1) => self.tile::<L, 4, 1>(at, pass, y, scratch),
-                    (4, 2) => self.tile::<L, 4, 2>(at, pass, y, scratch),
-                    (4, 3) => self.tile::<L, 4, 3>(at, pass, y, scratch),
-                    (4, _) => self.tile::<L, 4, 4>(at, pass, y, scratch),
-                    (2, 1) => self.tile::<L, 2, 1>(at, pass, y, scratch),
-                    (2, 2) => self.tile::<L, 2, 2>(at, pass, y, scratch),
-                    (2, 3) => self.tile::<L, 2, 3>(at, pass, y, scratch),
-                    (2, _) => self.tile::<L, 2, 4>(at, pass, y, scratch),
-                    (_, 1) => self.tile::<L, 1, 1>(at, pass, y, scratch),
-                    (_, 2) => self.tile::<L, 1, 2>(at, pass, y, scratch),
-                    (_, 3) => self.tile::<L, 1, 3>(at, pass, y, scratch),
-                    (_, _) => self.tile::<L, 1, 4>(at, pass, y, scratch),
-                }
+                self.dispatch::<L>(rows, at, pass, y, scratch);
                 o += rows;
             }
         }
     }
 
-    /// The `R × V` tile of output channels from `at.o` and positions from `at.q`, over the
-    /// block's input channels.
+    /// Along output channels: block by block of `16 · vectors` output channels of `group`,
+    /// its packed weight multiplied by each tile of the image's positions.
+    #[inline(always)]
+    fn group_along_channels<L: Lanes>(
+        &self,
+        group: Range<usize>,
+        pass: &Block,
+        y: Shared,
+        scratch: &mut Scratch,
+    ) {
+        let positions = self.g.positions();
+        let last = (positions - 1) / self.g.out_width() * self.layout.width
+            + (positions - 1) % self.g.out_width();
+        assert!(
+            self.layout.farthest + last < self.planes.len(),
+            "the planes end before a tile's reads"
+        );
+        let packed = self
+            .packed
+            .expect("tiles along output channels read a packed weight");
+        for o in group.clone().step_by(LANES * self.cut.vectors) {
+            let w = packed.rows(o, pass.k.clone());
+            let mut p = 0;
+            while p < positions {
+                let rows = tile_rows(self.cut.rows, positions - p);
+                let at = Tile {
+                    o,
+                    q: p,
+                    planes: self.planes,
+                    packed: w,
+                };
+                self.dispatch::<L>(rows, at, pass, y, scratch);
+                p += rows;
+            }
+        }
+    }
+
+    /// The tile of `rows` (at most the cut's) and the cut's vectors at `at`.
+    #[inline(always)]
+    fn dispatch<L: Lanes>(&self, rows: usize, at: Tile, pass: &Block, y: Shared, s: &mut [f32]) {
+        match (rows, self.cut.vectors) {
+            (12, 2) => self.tile::<L, 12, 2>(at, pass, y, s),
+            (8, 3) => self.tile::<L, 8, 3>(at, pass, y, s),
+            (6, 4) => self.tile::<L, 6, 4>(at, pass, y, s),
+            (6, 1) => self.tile::<L, 6, 1>(at, pass, y, s),
+            (4, 1) => self.tile::<L, 4, 1>(at, pass, y, s),
+            (4, 2) => self.tile::<L, 4, 2>(at, pass, y, s),
+            (4, 3) => self.tile::<L, 4, 3>(at, pass, y, s),
+            (4, _) => self.tile::<L, 4, 4>(at, pass, y, s),
+            (2, 1) => self.tile::<L, 2, 1>(at, pass, y, s),
+            (2, 2) => self.tile::<L, 2, 2>(at, pass, y, s),
+            (2, 3) => self.tile::<L, 2, 3>(at, pass, y, s),
+            (2, _) => self.tile::<L, 2, 4>(at, pass, y, s),
+            (_, 1) => self.tile::<L, 1, 1>(at, pass, y, s),
+            (_, 2) => self.tile::<L, 1, 2>(at, pass, y, s),
+            (_, 3) => self.tile::<L, 1, 3>(at, pass, y, s),
+            (_, _) => self.tile::<L, 1, 4>(at, pass, y, s),
+        }
+    }
+
+    /// The `R × V` tile at `at`, over the block's input channels: `R` output channels from
+    /// `at.o` × `V` vectors of positions from `at.q` (numbered over the planes' width), or
+    /// along output channels `R` positions from `at.q` × `V` vectors of output channels from
+    /// `at.o` (their packed weight `at.packed`).
     #[inline(always)]
     fn tile<L: Lanes, const R: usize, const V: usize>(
         &self,
@@ -414,14 +529,36 @@ impl Task<'_> {
         y: Shared,
         sums: &mut [f32],
     ) {
-        let patch = self.g.patch_len();
-        let w: [&[f32]; R] = std::array::from_fn(|r| &self.w[(at.o + r) * patch..][pass.k.clone()]);
         let rows = &self.layout.rows[pass.k.clone()];
-        // SAFETY: every row offset is at most `farthest`, and `run_by` checked that the
-        // planes hold `farthest + 16 · V` floats from `at.q` on.
-        let mut values = unsafe { L::gathers::<R, V>(w, at.planes, rows) };
-        for (r, values) in values.iter_mut().enumerate() {
-            self.emit(at.o + r, at.q, values.as_flattened_mut(), pass, y, sums);
+        match self.cut.along {
+            Along::Positions => {
+                let patch = self.g.patch_len();
+                let w: [&[f32]; R] =
+                    std::array::from_fn(|r| &self.w[(at.o + r) * patch..][pass.k.clone()]);
+                // SAFETY: every row offset is at most `farthest`, and `group` checked that the
+                // planes hold `farthest + 16 · V` floats from `at.q` on.
+                let mut values = unsafe { L::gathers::<R, V>(w, at.planes, rows) };
+                for (r, values) in values.iter_mut().enumerate() {
+                    self.emit(at.o + r, at.q, values.as_flattened_mut(), pass, y, sums);
+                }
+            }
+            Along::Channels => {
+                let (out_width, width) = (self.g.out_width(), self.layout.width);
+                let q = std::array::from_fn(|r| {
+                    let p = at.q + r;
+                    p / out_width * width + p % out_width
+                });
+                // SAFETY: every row offset is at most `farthest`, every position's number at
+                // most the last output's, and `group_along_channels` checked that the planes
+                // hold their sum.
+                let values = unsafe { L::broadcast_inputs::<R, V>(at.packed, at.planes, rows, q) };
+                let outputs = (LANES * V).min(self.outputs.end - at.o);
+                for c in 0..outputs {
+                    let mut run: [f32; R] =
+                        std::array::from_fn(|r| values[r][c / LANES][c % LANES]);
+                    self.emit_run(at.o + c, at.q, &mut run, pass, y, sums);
+                }
+            }
         }
     }
 
@@ -439,14 +576,9 @@ impl Task<'_> {
         sums: &mut [f32],
     ) {
         let step = values.len();
-        if pass.blocks > 1 {
-            let at = (o - self.outputs.start) * pass.span + q - self.tiles.start * step;
-            let earlier = &mut sums[at..][..step];
-            if !pass.last {
-                earlier.iter_mut().zip(&*values).for_each(|(s, v)| *s += v);
-                return;
-            }
-            values.iter_mut().zip(&*earlier).for_each(|(v, s)| *v += s);
+        let at = (o - self.outputs.start) * pass.span + q - self.tiles.start * step;
+        if !pass.accumulate(values, sums, at) {
+            return;
         }
         let (width, out_width) = (self.layout.width, self.g.out_width());
         let plane = (self.image * self.g.out_channels + o) * self.g.positions();
@@ -465,14 +597,153 @@ impl Task<'_> {
             write_mapped(self.epilogue, o, &values[from - q..to - q], dst, at);
         }
     }
+
+    /// As [`Task::emit`], along output channels: output channel `o`'s sums at the positions
+    /// `p..` (numbered over the output's width), a run of them.
+    #[inline(always)]
+    fn emit_run(
+        &self,
+        o: usize,
+        p: usize,
+        values: &mut [f32],
+        pass: &Block,
+        y: Shared,
+        sums: &mut [f32],
+    ) {
+        let positions = self.g.positions();
+        if !pass.accumulate(values, sums, (o - self.outputs.start) * positions + p) {
+            return;
+        }
+        let at = (self.image * self.g.out_channels + o) * positions + p;
+        // SAFETY: output channel `o` of this image belongs to this task alone: the tasks
+        // split the images and the output channels (`direct_convolutions_match_the_definition`
+        // runs several of each).
+        let dst = unsafe { y.slice_mut(at, values.len()) };
+        write_mapped(self.epilogue, o, values, dst, at);
+    }
 }
 
-/// A tile's first output channel and first position, and the planes from its inputs on.
+/// The rows of the next tile: the cut's where `left` has them, else the most of 4, 2 and 1.
+fn tile_rows(rows: usize, left: usize) -> usize {
+    match left {
+        _ if left >= rows => rows,
+        4.. => 4,
+        2.. => 2,
+        _ => 1,
+    }
+}
+
+/// A weight packed for the tiles along `vectors` vectors of output channels: block by block
+/// of `16 · vectors` output channels, for each im2col row, the block's weights of it, zeros
+/// past the last output channel.
+pub struct Packed {
+    vectors: usize,
+    patch: usize,
+    out_channels: usize,
+    values: Vec<[f32; LANES]>,
+}
+
+impl Packed {
+    /// `w` (`[out_channels, patch]`, as `g` has it) packed for tiles of `vectors` vectors.
+    pub fn new(w: &[f32], g: &Geometry, vectors: usize) -> Self {
+        check_weight(g, w);
+        let patch = g.patch_len();
+        let block = LANES * vectors;
+        let mut values = vec![[0.0; LANES]; g.out_channels.div_ceil(block) * patch * vectors];
+        values
+            .par_chunks_mut((patch * vectors).max(1))
+            .enumerate()
+            .for_each(|(b, packed)| {
+                for v in 0..vectors {
+                    let first = b * block + v * LANES;
+                    // A vector's rows side by side, read element by element into its lanes.
+                    let rows: [&[f32]; LANES] = std::array::from_fn(|lane| {
+                        let o = first + lane;
+                        if o < g.out_channels {
+                            &w[o * patch..][..patch]
+                        } else {
+                            &[]
+                        }
+                    });
+                    let dst = packed[v..].iter_mut().step_by(vectors);
+                    if rows.iter().all(|row| row.len() == patch) {
+                        dst.enumerate()
+                            .for_each(|(e, d)| *d = std::array::from_fn(|lane| rows[lane][e]));
+                    } else {
+                        dst.enumerate().for_each(|(e, d)| {
+                            *d = std::array::from_fn(|lane| {
+                                rows[lane].get(e).copied().unwrap_or(0.0)
+                            })
+                        });
+                    }
+                }
+            });
+        Self {
+            vectors,
+            patch,
+            out_channels: g.out_channels,
+            values,
+        }
+    }
+
+    /// Whether it is `g`'s weight packed for tiles of `vectors` vectors.
+    fn fits(&self, g: &Geometry, vectors: usize) -> bool {
+        (self.vectors, self.patch, self.out_channels) == (vectors, g.patch_len(), g.out_channels)
+    }
+
+    /// The im2col rows `k` of the block of output channels from `o` on (a multiple of the
+    /// block): `vectors` vectors a row.
+    fn rows(&self, o: usize, k: Range<usize>) -> &[[f32; LANES]] {
+        let block = o / (LANES * self.vectors);
+        let at = (block * self.patch + k.start) * self.vectors;
+        &self.values[at..][..k.len() * self.vectors]
+    }
+}
+
+/// The packed forms of one weight made so far, for a caller that keeps them from call to call
+/// while the weight does not change.
+#[derive(Default)]
+pub struct Packs(Mutex<Vec<Arc<Packed>>>);
+
+impl Packs {
+    /// `w` (`g`'s weight, the one these packs are kept for) packed for tiles of `vectors`
+    /// vectors along output channels: packed at the first call, kept for the later ones.
+    pub fn along_channels(&self, w: &[f32], g: &Geometry, vectors: usize) -> Arc<Packed> {
+        let find = |held: &[Arc<Packed>]| held.iter().find(|p| p.fits(g, vectors)).cloned();
+        if let Some(packed) = find(&self.held()) {
+            return packed;
+        }
+        // Packed with the lock released: the packing's parallel loop may take up another
+        // convolution that asks for these packs (two streams' copies of one weight, as the
+        // tuner runs them). Two that pack at once keep the first.
+        let packed = Arc::new(Packed::new(w, g, vectors));
+        let mut held = self.held();
+        find(&held).unwrap_or_else(|| {
+            held.push(packed.clone());
+            packed
+        })
+    }
+
+    /// How many packed forms are kept.
+    #[cfg(test)]
+    fn len(&self) -> usize {
+        self.held().len()
+    }
+
+    fn held(&self) -> std::sync::MutexGuard<'_, Vec<Arc<Packed>>> {
+        self.0.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+}
+
+/// A tile's first output channel and first position, and the planes from its inputs on
+/// (along output channels, from the image's start, and the packed weight of its block of
+/// output channels and input channels).
 #[derive(Clone, Copy)]
 struct Tile<'a> {
     o: usize,
     q: usize,
     planes: &'a [f32],
+    packed: &'a [[f32; LANES]],
 }
 
 /// A task's partial sums of all but the last block of input channels.
@@ -485,6 +756,24 @@ struct Block {
     last: bool,
     blocks: usize,
     span: usize,
+}
+
+impl Block {
+    /// Adds `values` (the block's sums of one output channel) to the earlier blocks' kept at
+    /// `at` in `sums`, and says whether they are now whole: in the last block `values` takes
+    /// the earlier sums, before that `sums` takes `values`.
+    #[inline(always)]
+    fn accumulate(&self, values: &mut [f32], sums: &mut [f32], at: usize) -> bool {
+        if self.blocks > 1 {
+            let earlier = &mut sums[at..][..values.len()];
+            if !self.last {
+                earlier.iter_mut().zip(&*values).for_each(|(s, v)| *s += v);
+                return false;
+            }
+            values.iter_mut().zip(&*earlier).for_each(|(v, s)| *v += s);
+        }
+        true
+    }
 }
 
 #[cfg(test)]
@@ -524,9 +813,13 @@ mod tests {
         ]
     }
 
-    /// Every CPU's tiles: each must give the right sums on this one.
-    fn every_tile() -> impl Iterator<Item = (usize, usize)> {
-        WIDE_TILES.into_iter().chain(NARROW_TILES)
+    /// Every CPU's tiles, along positions and along output channels: each must give the
+    /// right sums on this one.
+    fn every_tile() -> impl Iterator<Item = (usize, usize, Along)> {
+        let tiles = WIDE_TILES.into_iter().chain(NARROW_TILES);
+        tiles.flat_map(|(rows, vectors)| {
+            [Along::Positions, Along::Channels].map(|along| (rows, vectors, along))
+        })
     }
 
     #[test]
@@ -547,14 +840,56 @@ mod tests {
         for g in geometries() {
             // One block of input channels, two or more, and one channel a block.
             let blocks = [g.channels.max(1), g.channels.div_ceil(2).max(1), 1];
-            let cuts = every_tile().flat_map(|(rows, vectors)| {
+            let cuts = every_tile().flat_map(|(rows, vectors, along)| {
                 blocks.map(|channels| Direct {
                     rows,
                     vectors,
                     channels,
+                    along,
                 })
             });
-            forward_matches_the_definition(&g, 31, cuts, |x, w, e, cut| forward(x, w, &g, e, cut));
+            forward_matches_the_definition(&g, 31, cuts, |x, w, e, cut| {
+                forward(x, Weight::of(w), &g, e, cut)
+            });
+        }
+    }
+
+    #[test]
+    fn kept_packs_are_packed_once_and_read_again() {
+        for g in geometries() {
+            let packs = Arc::new(Packs::default());
+            let kept = || packs.clone();
+            // Each tile twice: the second call of each reads what the first packed.
+            let cuts = every_tile().flat_map(|(rows, vectors, along)| {
+                let cut = Direct {
+                    rows,
+                    vectors,
+                    channels: g.channels.div_ceil(2).max(1),
+                    along,
+                };
+                [cut, cut]
+            });
+            forward_matches_the_definition(&g, 41, cuts, |x, w, e, cut| {
+                let weight = Weight {
+                    values: w,
+                    kept: Some(&kept),
+                };
+                forward(x, weight, &g, e, cut)
+            });
+            // One pack for each count of vectors a tile along output channels has, and none
+            // for the tiles along positions.
+            let mut vectors: Vec<usize> = every_tile()
+                .filter(|t| t.2 == Along::Channels)
+                .map(|t| t.1)
+                .collect();
+            vectors.sort();
+            vectors.dedup();
+            let expected = if empty_product(&g, &None).is_some() {
+                0
+            } else {
+                vectors.len()
+            };
+            assert_eq!(packs.len(), expected, "{g:?}");
         }
     }
 
@@ -563,14 +898,15 @@ mod tests {
         // The planes buffer is reused without zeroing: what an earlier call left in it (NaNs
         // here) may reach only the outputs that are computed and dropped.
         for g in geometries() {
-            let cuts = every_tile().map(|(rows, vectors)| Direct {
+            let cuts = every_tile().map(|(rows, vectors, along)| Direct {
                 rows,
                 vectors,
                 channels: g.channels.div_ceil(2).max(1),
+                along,
             });
             forward_matches_the_definition(&g, 37, cuts, |x, w, e, cut| {
                 PLANES.set(vec![f32::NAN; 1 << 20]);
-                forward(x, w, &g, e, cut)
+                forward(x, Weight::of(w), &g, e, cut)
             });
         }
     }
@@ -581,18 +917,21 @@ mod tests {
         let x = values(g.input_len(), 33);
         let w = values(g.out_channels * g.patch_len(), 34);
         let layout = Layout::new(&g);
-        for (rows, vectors) in every_tile() {
+        for (rows, vectors, along) in every_tile() {
             let cut = Direct {
                 rows,
                 vectors,
                 channels: 2,
+                along,
             };
             let slack = layout.wide.next_multiple_of(LANES * vectors) + layout.reach;
             let mut planes = vec![0.0; layout.image_len(&g) + slack];
             layout.fill(&x, &g, 0..1, &mut planes);
+            let packed = Packed::new(&w, &g, vectors);
             let task = Task {
                 planes: &planes,
                 w: &w,
+                packed: Some(&packed),
                 g: &g,
                 layout: &layout,
                 cut,

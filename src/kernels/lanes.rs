@@ -144,6 +144,36 @@ pub(super) trait Lanes {
         }
         acc.map(|row| row.map(Self::lanes))
     }
+
+    /// `[p][v] = Σ_e b[at[p] + rows[e]] · w[e · V + v]`: vectors of output channels, the
+    /// weight packed `V` vectors an im2col row, each position's input broadcast to them.
+    ///
+    /// # Safety
+    /// `at[p] + rows[e] < b.len()` for every `p` and `e`.
+    #[inline(always)]
+    unsafe fn broadcast_inputs<const P: usize, const V: usize>(
+        w: &[[f32; LANES]],
+        b: &[f32],
+        rows: &[usize],
+        at: [usize; P],
+    ) -> [[[f32; LANES]; V]; P] {
+        let mut acc = [[Self::zero(); V]; P];
+        // SAFETY: each `at[p]` is inside `b` by the function's contract (a row offset of 0).
+        let b = at.map(|at| unsafe { b.as_ptr().add(at) });
+        for (wv, &row) in w.as_chunks::<V>().0.iter().zip(rows) {
+            let wv: [_; V] = std::array::from_fn(|v| Self::load(&wv[v]));
+            for p in 0..P {
+                // SAFETY: `at[p] + row < b.len()` by the function's contract
+                // (`direct_convolutions_match_the_definition` runs every tile to the planes'
+                // last read).
+                let s = Self::splat(unsafe { *b[p].add(row) });
+                for v in 0..V {
+                    acc[p][v] = Self::mul_add(s, wv[v], acc[p][v]);
+                }
+            }
+        }
+        acc.map(|p| p.map(Self::lanes))
+    }
 }
 
 /// Arrays that the compiler vectorises for the CPU the binary was built for (a separate

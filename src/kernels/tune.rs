@@ -33,7 +33,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::conv::{Geometry, Im2col};
-use super::direct::{self, Direct};
+use super::direct::{self, Along, Direct};
 use super::dots::{self, Dots};
 use super::machine::Machine;
 use super::winograd::{self, Form, Tiling};
@@ -98,13 +98,22 @@ impl std::fmt::Display for Plan {
                 t.form, t.tiles, t.channels
             ),
             Plan::Dots(d) => write!(f, "dot products, {} output channels a task", d.rows),
-            Plan::Direct(d) => write!(
-                f,
-                "direct {}×{} tiles × {} channels",
-                d.rows,
-                d.vectors * 16,
-                d.channels
-            ),
+            Plan::Direct(d) => match d.along {
+                Along::Positions => write!(
+                    f,
+                    "direct {}×{} tiles × {} channels",
+                    d.rows,
+                    d.vectors * 16,
+                    d.channels
+                ),
+                Along::Channels => write!(
+                    f,
+                    "direct {}×{} tiles along output channels × {} channels",
+                    d.vectors * 16,
+                    d.rows,
+                    d.channels
+                ),
+            },
         }
     }
 }
@@ -169,15 +178,29 @@ pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -
     }
     if pass == Pass::Forward {
         // Each register tile, with blocks of input channels whose reads for a tile fill half
-        // of L1, and with them all in one block.
+        // of L1, and with them all in one block; along output channels, with blocks whose
+        // packed weight fills a quarter of L2, and all in one, except for a k×k stride-k
+        // projection: its packed weight (up to 51 MB) comes from memory at each call in the
+        // network, but stays in L3 while the tuner times it, which made the 256@14² one look
+        // faster than the dot products that ran it faster in the network (batch 1 on a Zen 3:
+        // 3.3 against 2.5 ms a call).
+        let along_channels = !g.is_patchify();
         for &(rows, vectors) in direct::tiles() {
             let l1 = direct::block_channels(g, vectors, machine.l1d_bytes / 2);
-            for channels in [l1, g.channels] {
-                plans.push(Plan::Direct(Direct {
-                    rows,
-                    vectors,
-                    channels,
-                }));
+            let l2 = direct::packed_block_channels(g, vectors, machine.l2_bytes / 4);
+            let cuts = [(Along::Positions, l1), (Along::Channels, l2)];
+            let cuts = cuts
+                .into_iter()
+                .filter(|c| along_channels || c.0 != Along::Channels);
+            for (along, block) in cuts {
+                for channels in [block, g.channels] {
+                    plans.push(Plan::Direct(Direct {
+                        rows,
+                        vectors,
+                        channels,
+                        along,
+                    }));
+                }
             }
         }
     }
@@ -1015,17 +1038,27 @@ mod tests {
         let patchify = Geometry::square(2, 8, 14, 16, [7, 7, 0]);
         for g in [stem, shortcut, same, patchify] {
             let forward = candidates(Pass::Forward, &g, &machine, 2);
-            let tiles: Vec<(usize, usize)> = forward
+            let tiles: Vec<(usize, usize, Along)> = forward
                 .iter()
                 .filter_map(|p| match p {
-                    Plan::Direct(d) => Some((d.rows, d.vectors)),
+                    Plan::Direct(d) => Some((d.rows, d.vectors, d.along)),
                     _ => None,
                 })
                 .collect();
-            assert!(
-                direct::tiles().iter().all(|t| tiles.contains(t)),
-                "{g:?}: {forward:?}"
-            );
+            // Every tile along positions, and along output channels except for a projection.
+            let offered = |along| {
+                direct::tiles()
+                    .iter()
+                    .filter(|&&(rows, vectors)| tiles.contains(&(rows, vectors, along)))
+                    .count()
+            };
+            assert_eq!(offered(Along::Positions), direct::tiles().len(), "{g:?}");
+            let along_channels = if g == patchify {
+                0
+            } else {
+                direct::tiles().len()
+            };
+            assert_eq!(offered(Along::Channels), along_channels, "{g:?}");
             for pass in [Pass::InputGrad, Pass::WeightGrad] {
                 let plans = candidates(pass, &g, &machine, 2);
                 assert!(!plans.iter().any(is_direct), "{pass:?} {plans:?}");

@@ -2,13 +2,16 @@
 //! kernel does not apply (another dtype, groups, dilation, asymmetric padding), flex's own
 //! operation runs instead.
 
+use std::sync::{Arc, Mutex, PoisonError};
+
 use burn::backend::flex::FlexTensor;
 use burn::backend::ops::{ConvOptions, ModuleOps};
 use burn::backend::{Flex, TensorMetadata};
-use burn::tensor::{DType, TensorData};
+use burn::tensor::{DType, Shape, TensorData};
 
 use super::{KernelOps, Residual, conv2d_batch_norm_in_steps, max_pool2d_grad_by_indices};
-use crate::kernels::conv::{self, Geometry};
+use crate::kernels::conv::{self, Geometry, Weight};
+use crate::kernels::direct::Packs;
 use crate::kernels::{norm, pool};
 
 /// The convolution kernel's geometry, where they apply: f32, one group, no dilation, the same
@@ -56,6 +59,49 @@ fn flex_tensor<const D: usize>(values: Vec<f32>, shape: [usize; D]) -> FlexTenso
     FlexTensor::from_data(TensorData::new(values, shape))
 }
 
+/// The packs of the convolution weights that a plan has read packed, by the storage they lie
+/// in, each beside a clone of a tensor over that storage. While the clone lives, the storage is
+/// neither freed nor written in place (flex copies shared storage before it writes), so a
+/// weight that starts where a kept one does, with its shape, holds the values its packs were
+/// made from.
+static KEPT_PACKS: Mutex<Vec<Kept>> = Mutex::new(Vec::new());
+
+struct Kept {
+    storage: FlexTensor,
+    /// Each weight's first element (its address), shape and packs.
+    weights: Vec<(usize, Shape, Arc<Packs>)>,
+}
+
+/// The packs kept for `weight` (contiguous f32), made empty at its first call. The storage
+/// that only this list still holds is dropped from it first, with its packs: nothing can read
+/// it again (a training step replaces its weights, and a dropped model its own).
+fn kept_packs(weight: &FlexTensor) -> Arc<Packs> {
+    let mut kept = KEPT_PACKS.lock().unwrap_or_else(PoisonError::into_inner);
+    kept.retain(|k| !k.storage.is_unique());
+    let storage = weight.bytes().as_ptr();
+    let at = match kept
+        .iter()
+        .position(|k| k.storage.bytes().as_ptr() == storage)
+    {
+        Some(at) => at,
+        None => {
+            kept.push(Kept {
+                storage: weight.clone(),
+                weights: Vec::new(),
+            });
+            kept.len() - 1
+        }
+    };
+    let weights = &mut kept[at].weights;
+    let (first, shape) = (slice(weight).as_ptr() as usize, weight.shape());
+    if let Some((.., packs)) = weights.iter().find(|(f, s, _)| *f == first && *s == shape) {
+        return packs.clone();
+    }
+    let packs = Arc::new(Packs::default());
+    weights.push((first, shape, packs.clone()));
+    packs
+}
+
 /// `[batch, channels, …]` as the norm kernels see it, where they apply (f32 throughout).
 fn norm_layout(x: &FlexTensor, params: &[&FlexTensor]) -> Option<norm::Layout> {
     let shape = x.shape();
@@ -94,10 +140,12 @@ impl KernelOps for Flex {
             return Self::conv2d(x, weight, None, options);
         };
         let (x, weight) = (contiguous(x), contiguous(weight));
-        flex_tensor(
-            conv::forward(slice(&x), slice(&weight), &g, None),
-            g.output_shape(),
-        )
+        let kept = || kept_packs(&weight);
+        let weight = Weight {
+            values: slice(&weight),
+            kept: Some(&kept),
+        };
+        flex_tensor(conv::forward(slice(&x), weight, &g, None), g.output_shape())
     }
 
     fn conv2d_unbiased_x_grad(
@@ -173,7 +221,12 @@ impl KernelOps for Flex {
             residual: residual.as_ref().map(slice),
             relu,
         };
-        let y = conv::forward(slice(&x), slice(&weight), &g, Some(epilogue));
+        let kept = || kept_packs(&weight);
+        let weight = Weight {
+            values: slice(&weight),
+            kept: Some(&kept),
+        };
+        let y = conv::forward(slice(&x), weight, &g, Some(epilogue));
         flex_tensor(y, g.output_shape())
     }
 
@@ -283,5 +336,52 @@ impl KernelOps for Flex {
             flex_tensor(dgamma, [l.channels]),
             flex_tensor(dbeta, [l.channels]),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn weight(first: f32) -> FlexTensor {
+        let values = (0..3 * 5 * 2 * 2).map(|i| first + i as f32).collect();
+        flex_tensor(values, [3, 5, 2, 2])
+    }
+
+    fn is_kept(first: *const f32) -> bool {
+        let kept = KEPT_PACKS.lock().unwrap_or_else(PoisonError::into_inner);
+        kept.iter()
+            .any(|k| k.weights.iter().any(|w| w.0 == first as usize))
+    }
+
+    #[test]
+    fn a_weight_keeps_its_packs_only_while_it_lives_unchanged() {
+        let w = weight(0.0);
+        let packs = kept_packs(&w);
+        // The same storage, as the next call's clone of the parameter holds it.
+        assert!(Arc::ptr_eq(&packs, &kept_packs(&w.clone())));
+        // The same storage seen with another shape is another weight.
+        let reshaped = FlexTensor::from_arc(
+            w.data_arc(),
+            burn::backend::flex::Layout::contiguous([15, 2, 2, 1].into()),
+            w.dtype(),
+        );
+        assert!(!Arc::ptr_eq(&packs, &kept_packs(&reshaped)));
+        drop(reshaped);
+        // A write copies the shared storage first, so the written weight has packs of its own
+        // and the kept ones still hold what they were made from.
+        let mut written = w.clone();
+        written.storage_mut::<f32>()[0] = 7.0;
+        assert_ne!(slice(&written).as_ptr(), slice(&w).as_ptr());
+        assert_eq!(slice(&w)[0], 0.0);
+        assert!(!Arc::ptr_eq(&packs, &kept_packs(&written)));
+        // Once the weights are dropped, the next call lets their packs go.
+        let (at, written_at) = (slice(&w).as_ptr(), slice(&written).as_ptr());
+        drop((w, written));
+        assert!(is_kept(at) && is_kept(written_at));
+        let other = weight(1.0);
+        kept_packs(&other);
+        assert!(!is_kept(at) && !is_kept(written_at));
+        assert!(is_kept(slice(&other).as_ptr()));
     }
 }
