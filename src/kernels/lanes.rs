@@ -158,14 +158,15 @@ pub(super) trait Lanes {
         at: [usize; P],
     ) -> [[[f32; LANES]; V]; P] {
         let mut acc = [[Self::zero(); V]; P];
-        // SAFETY: each `at[p]` is inside `b` by the function's contract (a row offset of 0).
-        let b = at.map(|at| unsafe { b.as_ptr().add(at) });
+        // Where each position's reads start; read only at the offsets `rows` gives.
+        let b = at.map(|at| b.as_ptr().wrapping_add(at));
         for (wv, &row) in w.as_chunks::<V>().0.iter().zip(rows) {
             let wv: [_; V] = std::array::from_fn(|v| Self::load(&wv[v]));
             for p in 0..P {
                 // SAFETY: `at[p] + row < b.len()` by the function's contract
                 // (`direct_convolutions_match_the_definition` runs every tile to the planes'
-                // last read).
+                // last read). Checked, layers 3, 4.0 and 4 at batch 1 ran 8–17 % slower in
+                // three alternating runs (docs/performance.md).
                 let s = Self::splat(unsafe { *b[p].add(row) });
                 for v in 0..V {
                     acc[p][v] = Self::mul_add(s, wv[v], acc[p][v]);
