@@ -27,7 +27,7 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Distribution, Tensor};
 use rcfusion::kernels::conv::{self, Geometry, Im2col, Weight};
-use rcfusion::kernels::direct::{Along, Packs};
+use rcfusion::kernels::direct::Packs;
 use rcfusion::kernels::machine::Machine;
 use rcfusion::kernels::tune::{self, Pass, Plan};
 use rcfusion::kernels::winograd::Form;
@@ -70,7 +70,7 @@ fn rates(
 ) -> Rates {
     let machine = Machine::current();
     let rate = |plan: Plan| {
-        if matches!(plan, Plan::Direct(d) if d.along == Along::Channels) {
+        if plan.reads_packed_weight() {
             (0..warm).for_each(|_| tune::run_as_streams(streams, &|| run(plan)));
         }
         let seconds = best_of(|| tune::run_as_streams(streams, &|| run(plan)));

@@ -91,6 +91,12 @@ impl Direct {
         }
     }
 
+    /// Whether it reads the weight packed (its tiles run along output channels), which a
+    /// caller that keeps the weight's packs then packs once.
+    pub fn reads_packed_weight(&self) -> bool {
+        self.along == Along::Channels
+    }
+
     /// Whether it is one of the tiles, of any CPU's: each runs on every CPU, the slower where
     /// its sums do not fit the registers.
     pub fn fits(&self) -> bool {
@@ -283,7 +289,7 @@ pub fn forward(
     };
     // The weight packed, where the tiles run along output channels: kept with the weight
     // where the caller keeps it, else packed for this call.
-    let packed = (cut.along == Along::Channels).then(|| match weight.kept {
+    let packed = cut.reads_packed_weight().then(|| match weight.kept {
         Some(packs) => packs().along_channels(w, g, cut.vectors),
         None => Arc::new(Packed::new(w, g, cut.vectors)),
     });
@@ -666,16 +672,9 @@ impl Packed {
                         }
                     });
                     let dst = packed[v..].iter_mut().step_by(vectors);
-                    if rows.iter().all(|row| row.len() == patch) {
-                        dst.enumerate()
-                            .for_each(|(e, d)| *d = std::array::from_fn(|lane| rows[lane][e]));
-                    } else {
-                        dst.enumerate().for_each(|(e, d)| {
-                            *d = std::array::from_fn(|lane| {
-                                rows[lane].get(e).copied().unwrap_or(0.0)
-                            })
-                        });
-                    }
+                    dst.enumerate().for_each(|(e, d)| {
+                        *d = std::array::from_fn(|lane| rows[lane].get(e).copied().unwrap_or(0.0))
+                    });
                 }
             });
         Self {

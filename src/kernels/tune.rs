@@ -58,6 +58,12 @@ pub enum Plan {
 }
 
 impl Plan {
+    /// Whether it reads the weight packed, so that a caller keeping the weight's packs has
+    /// them made at its first call.
+    pub fn reads_packed_weight(&self) -> bool {
+        matches!(self, Plan::Direct(d) if d.reads_packed_weight())
+    }
+
     /// The plan used where nothing was tuned: dot products for a forward pass with few
     /// output columns and a weight that streams from memory, a direct convolution for the
     /// other strided forward passes on AVX-512, else im2col.
