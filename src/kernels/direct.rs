@@ -70,6 +70,10 @@ const WIDE_TILES: [(usize, usize); 3] = [(12, 2), (8, 3), (6, 4)];
 /// sums made them the slower in every shape the tuner timed on a Zen 3 (docs/performance.md).
 const NARROW_TILES: [(usize, usize); 1] = [(6, 1)];
 
+/// Tiles one row shorter than a cut's, for the positions along output channels to be spread
+/// evenly over tiles that each keep the adders busy.
+const SHORTER_TILES: [(usize, usize); 1] = [(5, 1)];
+
 /// The register tiles that suit this CPU's registers, for the tuner to offer.
 pub fn tiles() -> &'static [(usize, usize)] {
     if Isa::best().holds_wide_tiles() {
@@ -146,6 +150,10 @@ struct Layout {
     /// Plane rows and columns.
     height: usize,
     width: usize,
+    /// The output's columns and positions, worked out once (each a division by the stride,
+    /// which per tile and channel took 3 % of conv1's time).
+    out_width: usize,
+    positions: usize,
     /// For each im2col row (input channel, kernel row, kernel column): where its tap reads
     /// within an image's planes, for output 0.
     rows: Vec<usize>,
@@ -183,6 +191,8 @@ impl Layout {
         Self {
             height,
             width,
+            out_width: g.out_width(),
+            positions: g.positions(),
             farthest: rows.iter().copied().max().unwrap_or(0),
             rows,
             wide: g.out_height() * width,
@@ -407,7 +417,7 @@ impl Task<'_> {
         let blocks = self.g.channels.div_ceil(self.cut.channels);
         let (span, group_rows) = match self.cut.along {
             Along::Positions => (self.tiles.len() * LANES * self.cut.vectors, self.cut.rows),
-            Along::Channels => (self.g.positions(), LANES * self.cut.vectors),
+            Along::Channels => (self.layout.positions, LANES * self.cut.vectors),
         };
         if blocks > 1 {
             scratch.clear();
@@ -473,9 +483,8 @@ impl Task<'_> {
         y: Shared,
         scratch: &mut Scratch,
     ) {
-        let positions = self.g.positions();
-        let last = (positions - 1) / self.g.out_width() * self.layout.width
-            + (positions - 1) % self.g.out_width();
+        let (positions, out_width) = (self.layout.positions, self.layout.out_width);
+        let last = (positions - 1) / out_width * self.layout.width + (positions - 1) % out_width;
         assert!(
             self.layout.farthest + last < self.planes.len(),
             "the planes end before a tile's reads"
@@ -483,11 +492,22 @@ impl Task<'_> {
         let packed = self
             .packed
             .expect("tiles along output channels read a packed weight");
-        for o in group.clone().step_by(LANES * self.cut.vectors) {
+        // The positions spread evenly over tiles of the cut's rows and one fewer, where that
+        // tile exists: 49 positions as 4 tiles of 6 and 5 of 5, not 8 of 6 and one of 1,
+        // whose sums, two vectors, each wait on the last multiply-add.
+        let (cut_rows, vectors) = (self.cut.rows, self.cut.vectors);
+        let tiles = positions.div_ceil(cut_rows);
+        let short = tiles * cut_rows - positions;
+        let even = SHORTER_TILES.contains(&(cut_rows - 1, vectors)) && short < tiles;
+        for o in group.clone().step_by(LANES * vectors) {
             let w = packed.rows(o, pass.k.clone());
-            let mut p = 0;
+            let (mut p, mut tile) = (0, 0);
             while p < positions {
-                let rows = tile_rows(self.cut.rows, positions - p);
+                let rows = match even {
+                    true if tile >= tiles - short => cut_rows - 1,
+                    true => cut_rows,
+                    false => tile_rows(cut_rows, positions - p),
+                };
                 let at = Tile {
                     o,
                     q: p,
@@ -495,7 +515,7 @@ impl Task<'_> {
                     packed: w,
                 };
                 self.dispatch::<L>(rows, at, pass, y, scratch);
-                p += rows;
+                (p, tile) = (p + rows, tile + 1);
             }
         }
     }
@@ -508,6 +528,7 @@ impl Task<'_> {
             (8, 3) => self.tile::<L, 8, 3>(at, pass, y, s),
             (6, 4) => self.tile::<L, 6, 4>(at, pass, y, s),
             (6, 1) => self.tile::<L, 6, 1>(at, pass, y, s),
+            (5, 1) => self.tile::<L, 5, 1>(at, pass, y, s),
             (4, 1) => self.tile::<L, 4, 1>(at, pass, y, s),
             (4, 2) => self.tile::<L, 4, 2>(at, pass, y, s),
             (4, 3) => self.tile::<L, 4, 3>(at, pass, y, s),
@@ -549,11 +570,17 @@ impl Task<'_> {
                 }
             }
             Along::Channels => {
-                let (out_width, width) = (self.g.out_width(), self.layout.width);
-                let q = std::array::from_fn(|r| {
-                    let p = at.q + r;
-                    p / out_width * width + p % out_width
-                });
+                let (out_width, width) = (self.layout.out_width, self.layout.width);
+                // Each position's number over the planes' width (one division a tile).
+                let mut q = [0; R];
+                let (mut row, mut column) = (at.q / out_width, at.q % out_width);
+                for q in &mut q {
+                    *q = row * width + column;
+                    column += 1;
+                    if column == out_width {
+                        (row, column) = (row + 1, 0);
+                    }
+                }
                 // SAFETY: every row offset is at most `farthest`, every position's number at
                 // most the last output's, and `group_along_channels` checked that the planes
                 // hold their sum.
@@ -586,8 +613,8 @@ impl Task<'_> {
         if !pass.accumulate(values, sums, at) {
             return;
         }
-        let (width, out_width) = (self.layout.width, self.g.out_width());
-        let plane = (self.image * self.g.out_channels + o) * self.g.positions();
+        let (width, out_width) = (self.layout.width, self.layout.out_width);
+        let plane = (self.image * self.g.out_channels + o) * self.layout.positions;
         let end = (q + step).min(self.layout.wide);
         for row in q / width..end.div_ceil(width) {
             let from = q.max(row * width);
@@ -616,7 +643,7 @@ impl Task<'_> {
         y: Shared,
         sums: &mut [f32],
     ) {
-        let positions = self.g.positions();
+        let positions = self.layout.positions;
         if !pass.accumulate(values, sums, (o - self.outputs.start) * positions + p) {
             return;
         }

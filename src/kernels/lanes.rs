@@ -73,6 +73,22 @@ pub(super) trait Lanes {
     fn sum(v: Self::Vector) -> f32;
     fn lanes(v: Self::Vector) -> [f32; LANES];
 
+    /// A tile's sums, out of the registers. By loops, not `array::map`: a tile's `map` was
+    /// compiled apart, without the CPU's features, and called a store function for each
+    /// vector, which took a quarter of conv1's time along output channels.
+    #[inline(always)]
+    fn unload<const R: usize, const V: usize>(
+        acc: [[Self::Vector; V]; R],
+    ) -> [[[f32; LANES]; V]; R] {
+        let mut out = [[[0.0; LANES]; V]; R];
+        for r in 0..R {
+            for v in 0..V {
+                out[r][v] = Self::lanes(acc[r][v]);
+            }
+        }
+        out
+    }
+
     /// `[r][q] = Σ_i w[r][i] · p[q][i]`, each lane summing a sixteenth of the products.
     #[inline(always)]
     fn dots<const R: usize, const Q: usize>(
@@ -89,7 +105,13 @@ pub(super) trait Lanes {
                 }
             }
         }
-        acc.map(|row| row.map(Self::sum))
+        let mut sums = [[0.0; Q]; R];
+        for r in 0..R {
+            for q in 0..Q {
+                sums[r][q] = Self::sum(acc[r][q]);
+            }
+        }
+        sums
     }
 
     /// `[r][v] = Σ_e w[r][e] · p[e · V + v]`: a vector of columns per weight element.
@@ -108,7 +130,7 @@ pub(super) trait Lanes {
                 }
             }
         }
-        acc.map(|row| row.map(Self::lanes))
+        Self::unload(acc)
     }
 
     /// `[r][v] = Σ_e w[e][r] · b[rows[e] + 16 v ..][..16]`: as [`Lanes::broadcasts`], with
@@ -142,7 +164,7 @@ pub(super) trait Lanes {
                 }
             }
         }
-        acc.map(|row| row.map(Self::lanes))
+        Self::unload(acc)
     }
 
     /// `[p][v] = Σ_e b[at[p] + rows[e]] · w[e · V + v]`: vectors of output channels, the
@@ -173,7 +195,7 @@ pub(super) trait Lanes {
                 }
             }
         }
-        acc.map(|p| p.map(Self::lanes))
+        Self::unload(acc)
     }
 }
 
