@@ -192,6 +192,15 @@ pub fn side_by_side<A: Send, B: Send>(
     a: impl FnOnce() -> A + Send,
     b: impl FnOnce() -> B + Send,
 ) -> (A, B) {
+    // Tuned afresh, the two run one after the other, each still timed as beside the other:
+    // side by side, one stream went on through its own layers on the same cores while the
+    // other's thread timed a shape, and the candidates were timed against whatever it ran
+    // meanwhile (layer 1's F(4×4) at 3.6–3.8 ms for two calls at once, against 2.0 in
+    // `cargo bench --bench conv`, so that im2col was kept; docs/performance.md).
+    if tune::retuning() {
+        let a = tune::beside(a)();
+        return (a, tune::beside(b)());
+    }
     rayon::join(tune::beside(a), tune::beside(b))
 }
 
@@ -258,5 +267,18 @@ mod tests {
             )
         });
         assert_eq!(outer, inner);
+    }
+
+    #[test]
+    fn streams_tuned_afresh_run_one_after_the_other() {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let first_done = AtomicBool::new(false);
+        let first = || {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            first_done.store(true, Ordering::SeqCst);
+        };
+        let second = || first_done.load(Ordering::SeqCst);
+        let ((), after) = tune::with_policy(tune::Policy::Retune, || side_by_side(first, second));
+        assert!(after, "the second stream started before the first ended");
     }
 }

@@ -569,6 +569,12 @@ pub fn set_policy(policy: Policy) {
     lock().policy = policy;
 }
 
+/// Whether the convolutions called from this thread are tuned afresh ([`Policy::Retune`]).
+pub fn retuning() -> bool {
+    let policy = CONTEXT.with(Cell::get).policy;
+    policy.unwrap_or_else(|| lock().policy) == Policy::Retune
+}
+
 /// Runs `f` with the convolutions called from this thread under `policy`.
 pub fn with_policy<T>(policy: Policy, f: impl FnOnce() -> T) -> T {
     let context = CONTEXT.with(Cell::get);
