@@ -569,10 +569,16 @@ pub fn set_policy(policy: Policy) {
     lock().policy = policy;
 }
 
+/// The policy of the convolutions called from this thread: its own ([`with_policy`]), else
+/// the process's ([`set_policy`]).
+fn policy() -> Policy {
+    let own = CONTEXT.with(Cell::get).policy;
+    own.unwrap_or_else(|| lock().policy)
+}
+
 /// Whether the convolutions called from this thread are tuned afresh ([`Policy::Retune`]).
 pub fn retuning() -> bool {
-    let policy = CONTEXT.with(Cell::get).policy;
-    policy.unwrap_or_else(|| lock().policy) == Policy::Retune
+    policy() == Policy::Retune
 }
 
 /// Runs `f` with the convolutions called from this thread under `policy`.
@@ -654,7 +660,7 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
     let machine = Machine::current();
     let default = Plan::default_for(pass, g, machine);
     let context = CONTEXT.with(Cell::get);
-    let policy = context.policy.unwrap_or_else(|| lock().policy);
+    let policy = policy();
     match policy {
         Policy::Off => return run(default),
         Policy::Winograd(form) => {
