@@ -263,10 +263,10 @@ pub fn run(
             // fused form); then inference is timed on what was tuned.
             tune::set_policy(Policy::Retune);
             time_steps(config, batch, 1, classes, false)?;
-            // A shape met while another thread is timing runs untimed (`tune::choose`);
-            // tuned afresh the two streams run one after the other (`backend::side_by_side`),
-            // so one pass times them all, and inference passes go on until one times nothing
-            // new.
+            // Tuned afresh the two streams run one after the other (`backend::side_by_side`),
+            // so one pass times them all; a shape met inside another convolution while it is
+            // timed runs untimed (`tune::choose`), so inference passes go on until one times
+            // nothing new.
             let mut known = tune::tuned().len();
             for _ in 0..4 {
                 infer(config, batch, 1, classes)?;

@@ -424,7 +424,8 @@ struct Tuner {
     store_failed: bool,
     /// No more timing: see [`close`].
     closed: bool,
-    /// A thread is timing a shape's candidates.
+    /// A thread is timing a shape's candidates; other threads that meet a shape wait for it
+    /// to end ([`choose`]).
     timing: bool,
 }
 
@@ -672,16 +673,16 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
         Policy::On | Policy::Retune => {}
     }
     let key = (pass, *g, context.streams);
+    let (_inside, nested) = Convolution::enter();
     // Decided under the lock, run after it is released: a thread waiting inside a
     // convolution's parallel loop may take up another convolution (the other stream's, or
     // another request's) and would block on the lock it holds itself. One thread times at
-    // a time; a shape met while another is timing runs on what is held for it, and is timed
-    // at a later call.
-    let decided = {
+    // a time.
+    let decided = loop {
         let mut t = lock();
         let tuned_here = t.tuned.iter().any(|e| e.key() == key);
         let cached = t.plans.get(&key).copied();
-        match (policy, cached) {
+        break match (policy, cached) {
             (Policy::On, Some(plan)) => Some(plan),
             (Policy::Retune, Some(plan)) if tuned_here => Some(plan),
             _ if t.closed => Some(default),
@@ -689,13 +690,24 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
                 t.tell_budget_spent();
                 Some(default)
             }
+            // A shape met while another thread is timing waits for that timing to end,
+            // helping with its runs: run beside it, it would be timed as part of the
+            // candidates' times (the other stream's layers ran beside each of them). Where
+            // this thread is already inside a convolution (the timing's own, or one whose
+            // parallel loop it waits on), waiting could block the timing itself, and the
+            // shape runs on what is held for it, to be timed at a later call.
+            _ if t.timing && !nested => {
+                drop(t);
+                help_until_timed();
+                continue;
+            }
             _ if t.timing => Some(cached.unwrap_or(default)),
             _ => {
                 t.announce(policy, machine);
                 t.timing = true;
                 None
             }
-        }
+        };
     };
     if let Some(plan) = decided {
         return run(plan);
@@ -728,6 +740,38 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
         t.progress_shown = true;
     }
     output
+}
+
+/// Runs the pool's waiting work (the timing's runs among them) until no thread is timing.
+fn help_until_timed() {
+    while lock().timing {
+        if rayon::yield_now() != Some(rayon::Yield::Executed) {
+            std::thread::yield_now();
+        }
+    }
+}
+
+thread_local! {
+    /// How many convolutions this thread is inside ([`choose`]), counting those it took up
+    /// while waiting within one.
+    static CONVOLUTIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+/// This thread's place inside a convolution, left when dropped (returned or unwound).
+struct Convolution;
+
+impl Convolution {
+    /// Enters one; says whether the thread was already inside another.
+    fn enter() -> (Self, bool) {
+        let depth = CONVOLUTIONS.with(|c| c.replace(c.get() + 1));
+        (Convolution, depth > 0)
+    }
+}
+
+impl Drop for Convolution {
+    fn drop(&mut self) {
+        CONVOLUTIONS.with(|c| c.set(c.get() - 1));
+    }
 }
 
 /// Clears [`Tuner::timing`] when a timing ends, returned or unwound: a candidate that panicked
@@ -1184,6 +1228,65 @@ mod tests {
             });
             assert!(runs.into_inner() > 1, "the next shape ran once, untimed");
         });
+    }
+
+    /// A run of 4 ms that counts how many runs are under way at once, and the most so far.
+    fn counted_run(running: &AtomicUsize, most: &AtomicUsize) -> Vec<f32> {
+        let now = running.fetch_add(1, Ordering::SeqCst) + 1;
+        most.fetch_max(now, Ordering::SeqCst);
+        std::thread::sleep(Duration::from_millis(4));
+        running.fetch_sub(1, Ordering::SeqCst);
+        Vec::new()
+    }
+
+    #[test]
+    fn a_shape_met_while_another_thread_times_it_waits_for_the_plan() {
+        let _alone = timing_test();
+        let g = Geometry::square(1, 7, 11, 5, [3, 1, 1]);
+        let (running, most) = (AtomicUsize::new(0), AtomicUsize::new(0));
+        let meet = || choose(Pass::Forward, &g, |_| counted_run(&running, &most));
+        // Three threads: two for the timer's candidate and its copy, one for the other
+        // stream, which without waiting ran its call beside them.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        pool.install(|| with_policy(Policy::Retune, || rayon::join(beside(meet), beside(meet))));
+        assert_eq!(
+            most.into_inner(),
+            2,
+            "a call ran beside the candidates' timing"
+        );
+        let timed = tuned().iter().filter(|e| e.shape == g).count();
+        assert_eq!(timed, 1);
+    }
+
+    #[test]
+    fn a_convolution_met_inside_a_timing_runs_without_waiting_for_it() {
+        let _alone = timing_test();
+        let (outer, inner) = (
+            Geometry::square(1, 9, 7, 3, [3, 1, 1]),
+            Geometry::square(1, 3, 7, 9, [3, 1, 1]),
+        );
+        // Each candidate of the outer shape meets the inner one while its own timing is
+        // under way, as a thread does that takes up another stream's work while it waits on
+        // a timed run: waiting there for the timing to end would wait forever.
+        let (done, finished) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            with_policy(Policy::Retune, || {
+                choose(Pass::Forward, &outer, |_| {
+                    choose(Pass::Forward, &inner, |_| Vec::new());
+                    Vec::new()
+                })
+            });
+            done.send(()).unwrap();
+        });
+        let ended = finished.recv_timeout(Duration::from_secs(30));
+        assert!(
+            ended.is_ok(),
+            "the inner convolution waited on the timing around it"
+        );
+        assert!(tuned().iter().any(|e| e.shape == outer));
     }
 
     #[test]
