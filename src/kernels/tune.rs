@@ -1297,15 +1297,7 @@ mod tests {
         // alone (each run long enough for the pool's other thread to take up a copy).
         let most_at_once = |is_beside: bool| {
             let (running, most) = (AtomicUsize::new(0), AtomicUsize::new(0));
-            let meet = || {
-                choose(Pass::Forward, &g, |_| {
-                    let now = running.fetch_add(1, Ordering::SeqCst) + 1;
-                    most.fetch_max(now, Ordering::SeqCst);
-                    std::thread::sleep(Duration::from_millis(4));
-                    running.fetch_sub(1, Ordering::SeqCst);
-                    Vec::new()
-                })
-            };
+            let meet = || choose(Pass::Forward, &g, |_| counted_run(&running, &most));
             if is_beside {
                 beside(meet)()
             } else {
