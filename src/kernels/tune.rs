@@ -810,7 +810,20 @@ fn time_candidates(
         let out = run_as_streams(streams, &|| run(plan));
         (start.elapsed(), out)
     };
-    let mut times: Vec<Duration> = plans.iter().map(|&plan| timed(plan).0).collect();
+    // A plan that reads the weight packed packs it at its first run, once for all later
+    // calls where the caller keeps the packs (inference): timed from its second run, as the
+    // calls after the first take. Its first run was timed once, packing included (up to 3 ms
+    // on top of layer 4.0's 1.6 ms at batch 1 on a Zen 3), and left it out of the finalists.
+    // Where the packs are not kept, every run packs and every time counts it.
+    let mut times: Vec<Duration> = plans
+        .iter()
+        .map(|&plan| {
+            if plan.reads_packed_weight() {
+                timed(plan);
+            }
+            timed(plan).0
+        })
+        .collect();
     let mut by_time: Vec<usize> = (0..plans.len()).collect();
     by_time.sort_by_key(|&i| times[i]);
     let close = times[by_time[0]].mul_f64(CLOSE_TO_FASTEST);
@@ -1140,6 +1153,14 @@ mod tests {
         }
     }
 
+    /// `plan`'s place among `plans`, and how many times it has run, this run counted.
+    fn count_run(plans: &[Plan], runs: &Mutex<Vec<usize>>, plan: Plan) -> (usize, usize) {
+        let i = plans.iter().position(|&p| p == plan).expect("a candidate");
+        let mut runs = runs.lock().unwrap();
+        runs[i] += 1;
+        (i, runs[i])
+    }
+
     #[test]
     fn the_closest_candidates_are_timed_again_and_the_fastest_of_them_wins() {
         // The second candidate is the fastest, but its first run is slow; the third's first
@@ -1150,12 +1171,7 @@ mod tests {
         assert!(plans.len() >= 3, "{plans:?}");
         let runs = Mutex::new(vec![0usize; plans.len()]);
         let run = |plan: Plan| {
-            let i = plans.iter().position(|&p| p == plan).expect("a candidate");
-            let n = {
-                let mut runs = runs.lock().unwrap();
-                runs[i] += 1;
-                runs[i]
-            };
+            let (i, n) = count_run(&plans, &runs, plan);
             // Margins of 10 ms and more, as a sleep on a busy machine runs over: the second
             // is within 30% of the third's first run, the others far outside it.
             let ms = match (i, n) {
@@ -1173,10 +1189,36 @@ mod tests {
         assert_eq!(output, [1.0], "the output is the winner's");
         assert!(entry.micros < 40_000, "{}", entry.micros);
         assert!(entry.default_micros >= 100_000, "{}", entry.default_micros);
-        // The distant candidates ran once; the two close ones and the default three times.
+        // The distant candidates ran once (twice, those that pack their weight); the two
+        // close ones and the default three times.
         let runs = runs.into_inner().unwrap();
         assert_eq!(&runs[..3], [3, 3, 3]);
-        assert!(runs[3..].iter().all(|&n| n == 1), "{runs:?}");
+        let once = |i: usize| 1 + usize::from(plans[i].reads_packed_weight());
+        assert!((3..plans.len()).all(|i| runs[i] == once(i)), "{runs:?}");
+    }
+
+    #[test]
+    fn a_plan_that_packs_its_weight_is_timed_after_its_packing_run() {
+        // Every plan that reads the weight packed is the fastest once it is packed, but its
+        // first run packs it and is the slowest of all; timed on it, none would be timed again.
+        let machine = test_machine();
+        let g = Geometry::square(1, 16, 28, 16, [3, 2, 1]);
+        let plans = candidates(Pass::Forward, &g, &machine, threads());
+        assert!(plans.iter().any(Plan::reads_packed_weight), "{plans:?}");
+        let runs = Mutex::new(vec![0usize; plans.len()]);
+        let run = |plan: Plan| {
+            let (i, n) = count_run(&plans, &runs, plan);
+            let ms = match (plan.reads_packed_weight(), n) {
+                (true, 1) => 120,
+                (true, _) => 10,
+                (false, _) => 40,
+            };
+            std::thread::sleep(Duration::from_millis(ms));
+            vec![i as f32]
+        };
+        let (entry, _) = time_candidates(Pass::Forward, &g, &machine, 1, run);
+        assert!(entry.plan.reads_packed_weight(), "{}", entry.plan);
+        assert!(entry.micros < 40_000, "{}", entry.micros);
     }
 
     #[test]
