@@ -230,13 +230,16 @@ impl Patches {
 }
 
 /// A register tile along the patches, weight rows × patches: 16 accumulators where 24 fit;
-/// where 6 do, four rows of one patch or two of two (one row of four patches, whose operands
-/// spill, ran the 256@14² projection at 5–7 GFLOP/s against 45 on a Zen 3).
+/// where 6 do, four rows of one patch, or of two patches with each sum in one register
+/// ([`Lanes::dots`] on AVX2): each patch is then read from cache once every four weight
+/// rows, not two, and the 256@14² projection (four patches) ran at 46–50 GFLOP/s against
+/// 41–43 for two rows of two, beside the other stream on a Zen 3. One row of four patches,
+/// whose operands spill, ran it at 5–7.
 fn patch_tile(isa: Isa, columns: usize) -> (usize, usize) {
     match (isa.holds_wide_tiles(), columns) {
         (true, _) => (4, 4),
         (false, 1) => (4, 1),
-        (false, _) => (2, 2),
+        (false, _) => (4, 2),
     }
 }
 
@@ -471,9 +474,10 @@ mod tests {
 
     #[test]
     fn the_portable_kernels_match_the_cpus_own() {
-        // One column (along the patch), and two, three and four vectors of columns.
+        // One column and four (along the patch), and two, three and four vectors of columns.
         let shapes = [
             g(1, 43, 5, 7, 5, 5, 0),
+            g(1, 5, 14, 9, 7, 7, 0),
             g(1, 2, 5, 25, 1, 1, 0),
             g(1, 5, 6, 19, 1, 1, 0),
             g(2, 4, 5, 29, 1, 1, 0),

@@ -95,23 +95,7 @@ pub(super) trait Lanes {
         w: [&[[f32; LANES]]; R],
         p: [&[[f32; LANES]]; Q],
     ) -> [[f32; Q]; R] {
-        let mut acc = [[Self::zero(); Q]; R];
-        for i in 0..p[0].len() {
-            let pv: [_; Q] = std::array::from_fn(|q| Self::load(&p[q][i]));
-            for r in 0..R {
-                let wv = Self::load(&w[r][i]);
-                for q in 0..Q {
-                    acc[r][q] = Self::mul_add(wv, pv[q], acc[r][q]);
-                }
-            }
-        }
-        let mut sums = [[0.0; Q]; R];
-        for r in 0..R {
-            for q in 0..Q {
-                sums[r][q] = Self::sum(acc[r][q]);
-            }
-        }
-        sums
+        dots_in_vectors::<Self, R, Q>(w, p)
     }
 
     /// `[r][v] = Σ_e w[r][e] · p[e · V + v]`: a vector of columns per weight element.
@@ -197,6 +181,31 @@ pub(super) trait Lanes {
         }
         Self::unload(acc)
     }
+}
+
+/// [`Lanes::dots`] with a vector of sums for each dot product.
+#[inline(always)]
+fn dots_in_vectors<L: Lanes + ?Sized, const R: usize, const Q: usize>(
+    w: [&[[f32; LANES]]; R],
+    p: [&[[f32; LANES]]; Q],
+) -> [[f32; Q]; R] {
+    let mut acc = [[L::zero(); Q]; R];
+    for i in 0..p[0].len() {
+        let pv: [_; Q] = std::array::from_fn(|q| L::load(&p[q][i]));
+        for r in 0..R {
+            let wv = L::load(&w[r][i]);
+            for q in 0..Q {
+                acc[r][q] = L::mul_add(wv, pv[q], acc[r][q]);
+            }
+        }
+    }
+    let mut sums = [[0.0; Q]; R];
+    for r in 0..R {
+        for q in 0..Q {
+            sums[r][q] = L::sum(acc[r][q]);
+        }
+    }
+    sums
 }
 
 /// Arrays that the compiler vectorises for the CPU the binary was built for (a separate
@@ -366,5 +375,45 @@ impl Lanes for Avx2 {
             std::arch::x86_64::_mm256_storeu_ps(high.as_mut_ptr(), v[1]);
         }
         lanes
+    }
+
+    /// As [`Lanes::dots`]; where a tile's sums as vectors (two registers each) would take
+    /// more than 12 registers, each dot product's two halves are summed into one register,
+    /// so that four weight rows by two patches (8 sums) fit beside their operands.
+    #[inline(always)]
+    fn dots<const R: usize, const Q: usize>(
+        w: [&[[f32; LANES]]; R],
+        p: [&[[f32; LANES]]; Q],
+    ) -> [[f32; Q]; R] {
+        use std::arch::x86_64::*;
+        if 2 * R * Q <= 12 {
+            return dots_in_vectors::<Self, R, Q>(w, p);
+        }
+        // SAFETY: AVX2 and FMA are there (see `Avx2`); no memory is touched.
+        let mut acc = [[unsafe { _mm256_setzero_ps() }; Q]; R];
+        for i in 0..p[0].len() {
+            for half in [0, LANES / 2] {
+                // SAFETY: AVX2 is there; each pointer is to the eight floats from `half` of a
+                // vector of sixteen, and the loads need no alignment.
+                let pv: [_; Q] =
+                    std::array::from_fn(|q| unsafe { _mm256_loadu_ps(p[q][i][half..].as_ptr()) });
+                for r in 0..R {
+                    // SAFETY: as for the patches.
+                    let wv = unsafe { _mm256_loadu_ps(w[r][i][half..].as_ptr()) };
+                    for q in 0..Q {
+                        // SAFETY: AVX2 and FMA are there; no memory is touched.
+                        acc[r][q] = unsafe { _mm256_fmadd_ps(wv, pv[q], acc[r][q]) };
+                    }
+                }
+            }
+        }
+        let mut sums = [[0.0; Q]; R];
+        for r in 0..R {
+            for q in 0..Q {
+                // SAFETY: AVX2 is there; no memory is touched.
+                sums[r][q] = Self::sum([acc[r][q], unsafe { _mm256_setzero_ps() }]);
+            }
+        }
+        sums
     }
 }
