@@ -754,7 +754,7 @@ pub fn forward_by(
 ) -> Vec<f32> {
     match plan {
         Plan::Im2col(cuts) => forward_with(x, w.values, g, epilogue, cuts),
-        Plan::Winograd(tiling) => winograd::forward(x, w.values, g, epilogue, tiling),
+        Plan::Winograd(tiling) => winograd::forward(x, w, g, epilogue, tiling),
         Plan::Dots(cuts) => dots::forward(x, w.values, g, epilogue, cuts),
         Plan::Direct(cut) => direct::forward(x, w, g, epilogue, cut),
     }

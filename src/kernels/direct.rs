@@ -36,6 +36,7 @@ use super::conv::{
 use super::lanes::{Avx2, Avx512};
 use super::lanes::{Isa, LANES, Lanes, Portable};
 use super::machine::Machine;
+use super::winograd::Form;
 
 /// How the work is cut: register tiles of `rows` output channels × `vectors` vectors of
 /// positions (or, along output channels, `rows` positions × `vectors` vectors of output
@@ -727,9 +728,13 @@ impl Packed {
 }
 
 /// The packed forms of one weight made so far, for a caller that keeps them from call to call
-/// while the weight does not change.
+/// while the weight does not change: packed along output channels, and transformed for
+/// Winograd's forms.
 #[derive(Default)]
-pub struct Packs(Mutex<Vec<Arc<Packed>>>);
+pub struct Packs {
+    along_channels: Mutex<Vec<Arc<Packed>>>,
+    transformed: Mutex<Vec<(Form, Arc<Vec<f32>>)>>,
+}
 
 impl Packs {
     /// `w` (`g`'s weight, the one these packs are kept for) packed for tiles of `vectors`
@@ -750,15 +755,39 @@ impl Packs {
         })
     }
 
-    /// How many packed forms are kept.
+    /// The weight in `form`'s transform, made by `transform` at the first call, kept for the
+    /// later ones. Made with the lock released, as for [`Packs::along_channels`].
+    pub fn transformed(&self, form: Form, transform: impl FnOnce() -> Vec<f32>) -> Arc<Vec<f32>> {
+        let find = |held: &[(Form, Arc<Vec<f32>>)]| {
+            held.iter()
+                .find(|(f, _)| *f == form)
+                .map(|(_, u)| u.clone())
+        };
+        if let Some(u) = find(&lock(&self.transformed)) {
+            return u;
+        }
+        let u = Arc::new(transform());
+        let mut held = lock(&self.transformed);
+        find(&held).unwrap_or_else(|| {
+            held.push((form, u.clone()));
+            u
+        })
+    }
+
+    /// How many forms are kept: packed along output channels, and transformed.
     #[cfg(test)]
-    fn len(&self) -> usize {
-        self.held().len()
+    pub(super) fn len(&self) -> (usize, usize) {
+        (self.held().len(), lock(&self.transformed).len())
     }
 
     fn held(&self) -> std::sync::MutexGuard<'_, Vec<Arc<Packed>>> {
-        self.0.lock().unwrap_or_else(PoisonError::into_inner)
+        lock(&self.along_channels)
     }
+}
+
+/// The kept forms, also after a panic elsewhere (each push is whole).
+fn lock<T>(held: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    held.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
 /// A tile's first output channel and first position, and the planes from its inputs on
@@ -915,7 +944,7 @@ mod tests {
             } else {
                 vectors.len()
             };
-            assert_eq!(packs.len(), expected, "{g:?}");
+            assert_eq!(packs.len(), (expected, 0), "{g:?}");
         }
     }
 

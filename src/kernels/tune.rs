@@ -58,10 +58,14 @@ pub enum Plan {
 }
 
 impl Plan {
-    /// Whether it reads the weight packed, so that a caller keeping the weight's packs has
-    /// them made at its first call.
+    /// Whether it reads the weight packed or transformed (Winograd's forward), so that a
+    /// caller keeping the weight's packs has them made at its first call.
     pub fn reads_packed_weight(&self) -> bool {
-        matches!(self, Plan::Direct(d) if d.reads_packed_weight())
+        match self {
+            Plan::Direct(d) => d.reads_packed_weight(),
+            Plan::Winograd(_) => true,
+            Plan::Im2col(_) | Plan::Dots(_) => false,
+        }
     }
 
     /// The plan used where nothing was tuned: dot products for a forward pass with few
@@ -810,10 +814,10 @@ fn time_candidates(
         let out = run_as_streams(streams, &|| run(plan));
         (start.elapsed(), out)
     };
-    // A plan that reads the weight packed packs it at its first run, once for all later
-    // calls where the caller keeps the packs (inference): timed from its second run, as the
-    // calls after the first take. Its first run was timed once, packing included (up to 3 ms
-    // on top of layer 4.0's 1.6 ms at batch 1 on a Zen 3), and left it out of the finalists.
+    // A plan that reads the weight packed (or transformed) packs it at its first run, once
+    // for all later calls where the caller keeps the packs (inference): timed from its second
+    // run, as the calls after the first take. Timed on its first, the packing (up to 3 ms on
+    // top of layer 4.0's 1.6 ms at batch 1 on a Zen 3) would leave it out of the finalists.
     // Where the packs are not kept, every run packs and every time counts it.
     let mut times: Vec<Duration> = plans
         .iter()
@@ -1154,7 +1158,7 @@ mod tests {
     }
 
     /// `plan`'s place among `plans`, and how many times it has run, this run counted.
-    fn count_run(plans: &[Plan], runs: &Mutex<Vec<usize>>, plan: Plan) -> (usize, usize) {
+    fn tally_run(plans: &[Plan], runs: &Mutex<Vec<usize>>, plan: Plan) -> (usize, usize) {
         let i = plans.iter().position(|&p| p == plan).expect("a candidate");
         let mut runs = runs.lock().unwrap();
         runs[i] += 1;
@@ -1171,7 +1175,7 @@ mod tests {
         assert!(plans.len() >= 3, "{plans:?}");
         let runs = Mutex::new(vec![0usize; plans.len()]);
         let run = |plan: Plan| {
-            let (i, n) = count_run(&plans, &runs, plan);
+            let (i, n) = tally_run(&plans, &runs, plan);
             // Margins of 10 ms and more, as a sleep on a busy machine runs over: the second
             // is within 30% of the third's first run, the others far outside it.
             let ms = match (i, n) {
@@ -1207,7 +1211,7 @@ mod tests {
         assert!(plans.iter().any(Plan::reads_packed_weight), "{plans:?}");
         let runs = Mutex::new(vec![0usize; plans.len()]);
         let run = |plan: Plan| {
-            let (i, n) = count_run(&plans, &runs, plan);
+            let (i, n) = tally_run(&plans, &runs, plan);
             let ms = match (plan.reads_packed_weight(), n) {
                 (true, 1) => 120,
                 (true, _) => 10,

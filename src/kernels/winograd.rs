@@ -17,9 +17,11 @@ use std::ops::Range;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use std::sync::Arc;
+
 use super::conv::{
-    Chunk, Epilogue, Geometry, Shared, View, all_chunks, check_epilogue, check_input, check_output,
-    check_weight, chunking, even_split, grow, matmul, unwritten,
+    Chunk, Epilogue, Geometry, Shared, View, Weight, all_chunks, check_epilogue, check_input,
+    check_output, check_weight, chunking, even_split, grow, matmul, unwritten,
 };
 use super::lanes::Isa;
 
@@ -89,6 +91,7 @@ const _: () = assert!(F2x2::A <= MAX_SIDE && F4x4::A <= MAX_SIDE);
 /// One form's three transforms. The input and output transforms are applied to whole rows of
 /// values at once, element by element, so that their loops are vectors.
 trait Transforms {
+    const FORM: Form;
     /// Outputs along a side of a block.
     const M: usize;
     /// A tile's side.
@@ -140,6 +143,7 @@ fn zip5(dst: &mut [f32], [a, b, c, e, g]: [&[f32]; 5], f: impl Fn(f32, f32, f32,
 struct F2x2;
 
 impl Transforms for F2x2 {
+    const FORM: Form = Form::F2x2;
     const M: usize = 2;
     const G: &'static [[f32; 3]] = &[
         [1.0, 0.0, 0.0],
@@ -176,6 +180,7 @@ impl Transforms for F2x2 {
 struct F4x4;
 
 impl Transforms for F4x4 {
+    const FORM: Form = Form::F4x4;
     const M: usize = 4;
     const G: &'static [[f32; 3]] = &[
         [1.0 / 4.0, 0.0, 0.0],
@@ -555,10 +560,12 @@ fn transform_output<F: Transforms>(
     }
 }
 
-/// `y = conv(x, w)` for a 3×3 stride-1 geometry, then `epilogue`.
+/// `y = conv(x, w)` for a 3×3 stride-1 geometry, then `epilogue`. The weight's transform is
+/// kept with its packs where the caller keeps them (inference's weights do not change), and
+/// made for the call otherwise.
 pub fn forward(
     x: &[f32],
-    w: &[f32],
+    w: Weight,
     g: &Geometry,
     epilogue: Option<Epilogue>,
     tiling: Tiling,
@@ -574,19 +581,23 @@ pub fn forward(
 fn forward_in<F: Transforms>(
     isa: Isa,
     x: &[f32],
-    w: &[f32],
+    w: Weight,
     g: &Geometry,
     epilogue: Option<Epilogue>,
     tiling: Tiling,
 ) -> Vec<f32> {
     assert!(eligible(g), "Winograd needs a 3×3 stride-1 convolution");
     check_input(g, x);
-    check_weight(g, w);
+    check_weight(g, w.values);
     check_epilogue(g, &epilogue);
     let xi_count = F::A * F::A;
     let positions = g.out_height() * g.out_width();
     let tiles = Tiles::of(g, F::M);
-    let u = transform_weight::<F>(w, g.out_channels, g.channels);
+    let transform = || transform_weight::<F>(w.values, g.out_channels, g.channels);
+    let u = match w.kept {
+        Some(packs) => packs().transformed(F::FORM, transform),
+        None => Arc::new(transform()),
+    };
     // SAFETY: every output is written before the function returns: the chunks cover each
     // tile row once, and tile row `ty` writes output rows `m ty` to `m ty + m - 1` whole (those
     // inside the output); `winograd_matches_the_definitions` sees a NaN wherever one is missed.
@@ -650,13 +661,14 @@ pub fn input_grad(dy: &[f32], w: &[f32], g: &Geometry, tiling: Tiling) -> Vec<f3
         stride: [1, 1],
         padding: [2 - g.padding[0], 2 - g.padding[1]],
     };
-    forward(dy, &turned, &transposed, None, tiling)
+    forward(dy, Weight::of(&turned), &transposed, None, tiling)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::kernels::conv::tests::{Maps, close, reference, values};
+    use crate::kernels::direct::Packs;
 
     /// Every eligible shape the kernel has paths for: padding 0, 1 and 2; even and odd output
     /// sizes (a last tile half outside); one channel; more channels than a block.
@@ -709,13 +721,40 @@ mod tests {
                     channels,
                 };
                 for (e, expected) in maps.cases(&g, &y) {
-                    let got = forward(&x, &w, &g, e, tiling);
+                    let got = forward(&x, Weight::of(&w), &g, e, tiling);
                     close(&got, &expected, &format!("y with {e:?}, {g:?}, {tiling:?}"));
                 }
                 let got = input_grad(&dy, &w, &g, tiling);
                 close(&got, &dx, &format!("dx {g:?}, {tiling:?}"));
             }
         }
+    }
+
+    #[test]
+    fn kept_transforms_are_made_once_and_read_again() {
+        let g = geometries()[0];
+        let x = values(g.batch * g.input_len(), 16);
+        let w = values(g.out_channels * g.patch_len(), 17);
+        let dy = values(g.batch * g.out_channels * g.positions(), 18);
+        let [y, ..] = reference(&x, &w, &dy, &g);
+        let packs = Arc::new(Packs::default());
+        let kept = || packs.clone();
+        // Each form twice, one after the other: the second of each reads what the first kept,
+        // and the other form's transform is not taken for its own.
+        for form in [Form::F2x2, Form::F2x2, Form::F4x4, Form::F4x4, Form::F2x2] {
+            let tiling = Tiling {
+                form,
+                tiles: 3,
+                channels: 2,
+            };
+            let weight = Weight {
+                values: &w,
+                kept: Some(&kept),
+            };
+            let got = forward(&x, weight, &g, None, tiling);
+            close(&got, &y, &format!("y, {form:?} kept"));
+        }
+        assert_eq!(packs.len(), (0, Form::ALL.len()));
     }
 
     #[test]
@@ -730,8 +769,8 @@ mod tests {
                     channels,
                 };
                 let on = |isa| match form {
-                    Form::F2x2 => forward_in::<F2x2>(isa, &x, &w, &g, None, tiling),
-                    Form::F4x4 => forward_in::<F4x4>(isa, &x, &w, &g, None, tiling),
+                    Form::F2x2 => forward_in::<F2x2>(isa, &x, Weight::of(&w), &g, None, tiling),
+                    Form::F4x4 => forward_in::<F4x4>(isa, &x, Weight::of(&w), &g, None, tiling),
                 };
                 let portable = on(Isa::Portable);
                 for isa in Isa::available() {
