@@ -13,11 +13,10 @@
 //! turned by 180°, the padding `2 - p`), so it runs here too.
 
 use std::ops::Range;
+use std::sync::Arc;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-
-use std::sync::Arc;
 
 use super::conv::{
     Chunk, Epilogue, Geometry, Shared, View, Weight, all_chunks, check_epilogue, check_input,
