@@ -740,49 +740,53 @@ impl Packs {
     /// `w` (`g`'s weight, the one these packs are kept for) packed for tiles of `vectors`
     /// vectors along output channels: packed at the first call, kept for the later ones.
     pub fn along_channels(&self, w: &[f32], g: &Geometry, vectors: usize) -> Arc<Packed> {
-        let find = |held: &[Arc<Packed>]| held.iter().find(|p| p.fits(g, vectors)).cloned();
-        if let Some(packed) = find(&self.held()) {
-            return packed;
-        }
-        // Packed with the lock released: the packing's parallel loop may take up another
-        // convolution that asks for these packs (two streams' copies of one weight, as the
-        // tuner runs them). Two that pack at once keep the first.
-        let packed = Arc::new(Packed::new(w, g, vectors));
-        let mut held = self.held();
-        find(&held).unwrap_or_else(|| {
-            held.push(packed.clone());
-            packed
-        })
+        find_or_make(
+            &self.along_channels,
+            |p| p.fits(g, vectors),
+            || Arc::new(Packed::new(w, g, vectors)),
+        )
     }
 
     /// The weight in `form`'s transform, made by `transform` at the first call, kept for the
-    /// later ones. Made with the lock released, as for [`Packs::along_channels`].
+    /// later ones.
     pub fn transformed(&self, form: Form, transform: impl FnOnce() -> Vec<f32>) -> Arc<Vec<f32>> {
-        let find = |held: &[(Form, Arc<Vec<f32>>)]| {
-            held.iter()
-                .find(|(f, _)| *f == form)
-                .map(|(_, u)| u.clone())
-        };
-        if let Some(u) = find(&lock(&self.transformed)) {
-            return u;
-        }
-        let u = Arc::new(transform());
-        let mut held = lock(&self.transformed);
-        find(&held).unwrap_or_else(|| {
-            held.push((form, u.clone()));
-            u
-        })
+        let (_, u) = find_or_make(
+            &self.transformed,
+            |(f, _)| *f == form,
+            || (form, Arc::new(transform())),
+        );
+        u
     }
 
     /// How many forms are kept: packed along output channels, and transformed.
     #[cfg(test)]
     pub(super) fn len(&self) -> (usize, usize) {
-        (self.held().len(), lock(&self.transformed).len())
+        (
+            lock(&self.along_channels).len(),
+            lock(&self.transformed).len(),
+        )
     }
+}
 
-    fn held(&self) -> std::sync::MutexGuard<'_, Vec<Arc<Packed>>> {
-        lock(&self.along_channels)
+/// The entry of `held` that `is` picks, else `make`'s, kept. Made with the lock released: a
+/// packing's parallel loop may take up another convolution that asks for the same weight's
+/// packs (two streams' copies of one weight, as the tuner runs them). Two made at once keep
+/// the first.
+fn find_or_make<E: Clone>(
+    held: &Mutex<Vec<E>>,
+    is: impl Fn(&E) -> bool,
+    make: impl FnOnce() -> E,
+) -> E {
+    if let Some(e) = lock(held).iter().find(|e| is(e)) {
+        return e.clone();
     }
+    let made = make();
+    let mut held = lock(held);
+    if let Some(e) = held.iter().find(|e| is(e)) {
+        return e.clone();
+    }
+    held.push(made.clone());
+    made
 }
 
 /// The kept forms, also after a panic elsewhere (each push is whole).
