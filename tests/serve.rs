@@ -320,6 +320,36 @@ fn the_server_tunes_while_warming_up_and_not_while_answering() {
     assert_eq!(batches(), [1, 4], "a batch of 3 was timed while answering");
 }
 
+/// The server runs with its heap marked for transparent huge pages where the kernel gives them
+/// only to memory marked for them (the caller's other glibc tunables kept), and as started
+/// where the caller chose otherwise.
+#[test]
+fn the_server_asks_for_huge_pages_where_the_kernel_waits_to_be_asked() {
+    let model = Model::new("gru_all_64");
+    let mode =
+        std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled").unwrap_or_default();
+    // Whether the kernel may back the heap with huge pages: `THPeligible` in the heap's smaps.
+    let heap_eligible = |tunables: &str| {
+        let server = Server::start_with(&model, &[], &[("GLIBC_TUNABLES", tunables)]);
+        let smaps = std::fs::read_to_string(format!("/proc/{}/smaps", server.child.id())).unwrap();
+        let heap = smaps.split_once("[heap]").expect("the server has a heap").1;
+        let eligible = heap.lines().find_map(|l| l.strip_prefix("THPeligible:"));
+        eligible.map(|e| e.trim() == "1")
+    };
+    let asked = mode.contains("[madvise]") || mode.contains("[always]");
+    assert_eq!(
+        heap_eligible("glibc.malloc.arena_max=2"),
+        Some(asked),
+        "{mode:?}"
+    );
+    let always = mode.contains("[always]");
+    assert_eq!(
+        heap_eligible("glibc.malloc.hugetlb=0"),
+        Some(always),
+        "{mode:?}"
+    );
+}
+
 #[test]
 fn a_model_that_cannot_be_loaded_ends_the_server_with_the_reason() {
     let dir = tempfile::tempdir().unwrap();

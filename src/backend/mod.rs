@@ -166,6 +166,61 @@ pub fn keep_freed_memory() {
     }
 }
 
+/// The glibc tunable (2.35 on) that has malloc mark its heap for transparent huge pages.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const HUGE_PAGE_HEAP: &str = "glibc.malloc.hugetlb=1";
+
+/// Runs this program again with its heap in transparent huge pages, where the kernel gives
+/// them only to memory marked for them (`madvise` in /sys/kernel/mm/transparent_hugepage/
+/// enabled) and the caller's GLIBC_TUNABLES does not choose otherwise: the weights (over
+/// 400 MB, most of them read once a pass from memory) then cost one TLB entry every 2 MB,
+/// not every 4 KB. On a Zen 3 this took inference at batch 1 from 13.6–14.0 to 14.0–14.2
+/// pairs/s and its page faults from 3,300 to 10 a run, training at batch 32 +2 %, for 2–14 MB
+/// more peak memory (docs/performance.md). glibc reads its tunables only as a program starts,
+/// hence the `exec`; where it fails (no /proc/self/exe, a sandbox), the program goes on with
+/// the pages it has. Call it first, before any thread starts.
+pub fn heap_in_huge_pages() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        use std::os::unix::process::CommandExt;
+        let mode = std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled");
+        let tunables = std::env::var("GLIBC_TUNABLES").ok();
+        let Some(tunables) =
+            tunables_for_huge_pages(tunables.as_deref(), &mode.unwrap_or_default())
+        else {
+            return;
+        };
+        let (Ok(program), mut args) = (std::env::current_exe(), std::env::args_os()) else {
+            return;
+        };
+        let mut again = std::process::Command::new(program);
+        if let Some(name) = args.next() {
+            again.arg0(name);
+        }
+        // Returns only where the program could not be run again.
+        let _ = again.args(args).env("GLIBC_TUNABLES", tunables).exec();
+    }
+}
+
+/// The GLIBC_TUNABLES to run again with for a heap in huge pages, given the current ones and
+/// the kernel's transparent-huge-page mode (the text of its `enabled` file, the mode in
+/// brackets); `None` where running again would change nothing: huge pages always or never
+/// given, or the tunable already chosen.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn tunables_for_huge_pages(tunables: Option<&str>, mode: &str) -> Option<String> {
+    let (name, _) = HUGE_PAGE_HEAP
+        .split_once('=')
+        .expect("a tunable is name=value");
+    let chosen = tunables.is_some_and(|t| t.split(':').any(|t| t.split('=').next() == Some(name)));
+    if chosen || !mode.contains("[madvise]") {
+        return None;
+    }
+    Some(match tunables {
+        Some(t) if !t.is_empty() => format!("{t}:{HUGE_PAGE_HEAP}"),
+        _ => HUGE_PAGE_HEAP.to_string(),
+    })
+}
+
 /// Runs `work` on a thread of rayon's pool (where the caller is already one, in place).
 /// A forward pass starts a few hundred parallel loops; started from a thread outside the pool,
 /// each is handed to the workers while the caller sleeps until it ends, and those hand-offs
@@ -252,6 +307,26 @@ pub(crate) fn seed_for_test(device: &Device, seed: u64) -> std::sync::MutexGuard
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[test]
+    fn the_heap_is_given_huge_pages_only_where_that_changes_something() {
+        let madvise = "always [madvise] never\n";
+        let tunables = |t, mode| tunables_for_huge_pages(t, mode);
+        assert_eq!(tunables(None, madvise).as_deref(), Some(HUGE_PAGE_HEAP));
+        assert_eq!(tunables(Some(""), madvise).as_deref(), Some(HUGE_PAGE_HEAP));
+        // The caller's own tunables are kept, and its choice of this one stands.
+        assert_eq!(
+            tunables(Some("glibc.malloc.arena_max=2"), madvise).as_deref(),
+            Some("glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1")
+        );
+        assert_eq!(tunables(Some("glibc.malloc.hugetlb=0"), madvise), None);
+        assert_eq!(tunables(Some("a=1:glibc.malloc.hugetlb=2"), madvise), None);
+        // Huge pages for all memory, for none, or no such file: nothing to ask for.
+        assert_eq!(tunables(None, "[always] madvise never"), None);
+        assert_eq!(tunables(None, "always madvise [never]"), None);
+        assert_eq!(tunables(None, ""), None);
+    }
 
     #[test]
     fn work_runs_on_a_pool_thread_from_outside_the_pool_and_within_it() {

@@ -416,13 +416,22 @@ impl Task<'_> {
     fn run_by<L: Lanes>(&self, y: Shared, scratch: &mut Scratch) {
         let taps = self.g.kernel[0] * self.g.kernel[1];
         let blocks = self.g.channels.div_ceil(self.cut.channels);
-        let (span, group_rows) = match self.cut.along {
-            Along::Positions => (self.tiles.len() * LANES * self.cut.vectors, self.cut.rows),
-            Along::Channels => (self.layout.positions, LANES * self.cut.vectors),
+        // Along output channels the sums are kept for whole blocks of output channels.
+        let (span, group_rows, kept_rows) = match self.cut.along {
+            Along::Positions => (
+                self.tiles.len() * LANES * self.cut.vectors,
+                self.cut.rows,
+                self.outputs.len(),
+            ),
+            Along::Channels => {
+                let block = LANES * self.cut.vectors;
+                let kept_rows = self.outputs.len().next_multiple_of(block);
+                (self.layout.positions, block, kept_rows)
+            }
         };
         if blocks > 1 {
             scratch.clear();
-            scratch.resize(self.outputs.len() * span, 0.0);
+            scratch.resize(kept_rows * span, 0.0);
         }
         for block in 0..blocks {
             let channels =
@@ -582,15 +591,30 @@ impl Task<'_> {
                         (row, column) = (row + 1, 0);
                     }
                 }
+                // The earlier blocks' sums of the tile, kept as the registers hold them: the
+                // tile's positions, each `V` vectors of its output channels.
+                let block = (at.o - self.outputs.start) / (LANES * V);
+                let kept = (pass.blocks > 1).then(|| {
+                    let tiles = sums.as_chunks_mut::<LANES>().0.as_chunks_mut::<V>().0;
+                    <&mut [_; R]>::try_from(&mut tiles[block * self.layout.positions + at.q..][..R])
+                        .expect("R positions are R sums")
+                });
+                let earlier = kept.as_deref().filter(|_| pass.k.start > 0);
                 // SAFETY: every row offset is at most `farthest`, every position's number at
                 // most the last output's, and `group_along_channels` checked that the planes
                 // hold their sum.
-                let values = unsafe { L::broadcast_inputs::<R, V>(at.packed, at.planes, rows, q) };
+                let values =
+                    unsafe { L::broadcast_inputs::<R, V>(at.packed, at.planes, rows, q, earlier) };
+                if let Some(kept) = kept
+                    && !pass.last
+                {
+                    *kept = values;
+                    return;
+                }
                 let outputs = (LANES * V).min(self.outputs.end - at.o);
                 for c in 0..outputs {
-                    let mut run: [f32; R] =
-                        std::array::from_fn(|r| values[r][c / LANES][c % LANES]);
-                    self.emit_run(at.o + c, at.q, &mut run, pass, y, sums);
+                    let run: [f32; R] = std::array::from_fn(|r| values[r][c / LANES][c % LANES]);
+                    self.emit_run(at.o + c, at.q, &run, y);
                 }
             }
         }
@@ -632,22 +656,11 @@ impl Task<'_> {
         }
     }
 
-    /// As [`Task::emit`], along output channels: output channel `o`'s sums at the positions
-    /// `p..` (numbered over the output's width), a run of them.
+    /// As [`Task::emit`] in the last block, along output channels: output channel `o`'s sums
+    /// at the positions `p..` (numbered over the output's width), a run of them.
     #[inline(always)]
-    fn emit_run(
-        &self,
-        o: usize,
-        p: usize,
-        values: &mut [f32],
-        pass: &Block,
-        y: Shared,
-        sums: &mut [f32],
-    ) {
+    fn emit_run(&self, o: usize, p: usize, values: &[f32], y: Shared) {
         let positions = self.layout.positions;
-        if !pass.accumulate(values, sums, (o - self.outputs.start) * positions + p) {
-            return;
-        }
         let at = (self.image * self.g.out_channels + o) * positions + p;
         // SAFETY: output channel `o` of this image belongs to this task alone: the tasks
         // split the images and the output channels (`direct_convolutions_match_the_definition`

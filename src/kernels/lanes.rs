@@ -151,8 +151,9 @@ pub(super) trait Lanes {
         Self::unload(acc)
     }
 
-    /// `[p][v] = Σ_e b[at[p] + rows[e]] · w[e · V + v]`: vectors of output channels, the
-    /// weight packed `V` vectors an im2col row, each position's input broadcast to them.
+    /// `[p][v] = earlier[p][v] + Σ_e b[at[p] + rows[e]] · w[e · V + v]`: vectors of output
+    /// channels, the weight packed `V` vectors an im2col row, each position's input broadcast
+    /// to them; the sums start from `earlier` where it is given, else from zero.
     ///
     /// # Safety
     /// `at[p] + rows[e] < b.len()` for every `p` and `e`.
@@ -162,8 +163,16 @@ pub(super) trait Lanes {
         b: &[f32],
         rows: &[usize],
         at: [usize; P],
+        earlier: Option<&[[[f32; LANES]; V]; P]>,
     ) -> [[[f32; LANES]; V]; P] {
         let mut acc = [[Self::zero(); V]; P];
+        if let Some(earlier) = earlier {
+            for p in 0..P {
+                for v in 0..V {
+                    acc[p][v] = Self::load(&earlier[p][v]);
+                }
+            }
+        }
         // Where each position's reads start; read only at the offsets `rows` gives.
         let b = at.map(|at| b.as_ptr().wrapping_add(at));
         for (wv, &row) in w.as_chunks::<V>().0.iter().zip(rows) {

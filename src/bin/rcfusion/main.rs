@@ -130,6 +130,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    rcfusion::backend::heap_in_huge_pages();
     rcfusion::backend::keep_freed_memory();
     let command = Cli::parse().command;
     rcfusion::kernels::tune::configure_from_env();
