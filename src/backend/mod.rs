@@ -184,7 +184,12 @@ pub fn heap_in_huge_pages() {
     {
         use std::os::unix::process::CommandExt;
         let mode = std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled");
-        let tunables = std::env::var("GLIBC_TUNABLES").ok();
+        // Tunables that are not UTF-8 are the caller's to keep as they are.
+        let tunables = match std::env::var("GLIBC_TUNABLES") {
+            Ok(tunables) => Some(tunables),
+            Err(std::env::VarError::NotPresent) => None,
+            Err(std::env::VarError::NotUnicode(_)) => return,
+        };
         let Some(tunables) =
             tunables_for_huge_pages(tunables.as_deref(), &mode.unwrap_or_default())
         else {
