@@ -166,9 +166,9 @@ pub fn keep_freed_memory() {
     }
 }
 
-/// The glibc tunable (2.35 on) that has malloc mark its heap for transparent huge pages.
+/// The glibc tunable (2.35 on) that, at 1, has malloc mark its heap for transparent huge pages.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
-const HUGE_PAGE_HEAP: &str = "glibc.malloc.hugetlb=1";
+const HUGE_PAGE_TUNABLE: &str = "glibc.malloc.hugetlb";
 
 /// Runs this program again with its heap in transparent huge pages, where the kernel gives
 /// them only to memory marked for them (`madvise` in /sys/kernel/mm/transparent_hugepage/
@@ -213,16 +213,14 @@ pub fn heap_in_huge_pages() {
 /// given, or the tunable already chosen.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn tunables_for_huge_pages(tunables: Option<&str>, mode: &str) -> Option<String> {
-    let (name, _) = HUGE_PAGE_HEAP
-        .split_once('=')
-        .expect("a tunable is name=value");
-    let chosen = tunables.is_some_and(|t| t.split(':').any(|t| t.split('=').next() == Some(name)));
+    let named = |t: &str| t.split('=').next() == Some(HUGE_PAGE_TUNABLE);
+    let chosen = tunables.is_some_and(|t| t.split(':').any(named));
     if chosen || !mode.contains("[madvise]") {
         return None;
     }
     Some(match tunables {
-        Some(t) if !t.is_empty() => format!("{t}:{HUGE_PAGE_HEAP}"),
-        _ => HUGE_PAGE_HEAP.to_string(),
+        Some(t) if !t.is_empty() => format!("{t}:{HUGE_PAGE_TUNABLE}=1"),
+        _ => format!("{HUGE_PAGE_TUNABLE}=1"),
     })
 }
 
@@ -318,8 +316,14 @@ mod tests {
     fn the_heap_is_given_huge_pages_only_where_that_changes_something() {
         let madvise = "always [madvise] never\n";
         let tunables = |t, mode| tunables_for_huge_pages(t, mode);
-        assert_eq!(tunables(None, madvise).as_deref(), Some(HUGE_PAGE_HEAP));
-        assert_eq!(tunables(Some(""), madvise).as_deref(), Some(HUGE_PAGE_HEAP));
+        assert_eq!(
+            tunables(None, madvise).as_deref(),
+            Some("glibc.malloc.hugetlb=1")
+        );
+        assert_eq!(
+            tunables(Some(""), madvise).as_deref(),
+            Some("glibc.malloc.hugetlb=1")
+        );
         // The caller's own tunables are kept, and its choice of this one stands.
         assert_eq!(
             tunables(Some("glibc.malloc.arena_max=2"), madvise).as_deref(),

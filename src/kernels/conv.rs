@@ -10,7 +10,7 @@
 //! every product is wide; the weight gradient is one product over all chunks.
 
 use std::ops::Range;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, PoisonError};
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -734,7 +734,7 @@ pub struct Weight<'a> {
     /// The weight's packs, kept by the caller for as long as `values` stay as they are (an
     /// inference weight's, read unchanged call after call); asked for only by a plan that
     /// reads the weight packed. Without them such a plan packs it for the call.
-    pub kept: Option<&'a (dyn Fn() -> Arc<direct::Packs> + Sync)>,
+    pub kept: Option<&'a (dyn Fn() -> Arc<Packs> + Sync)>,
 }
 
 impl<'a> Weight<'a> {
@@ -742,6 +742,77 @@ impl<'a> Weight<'a> {
     pub fn of(values: &'a [f32]) -> Self {
         Self { values, kept: None }
     }
+}
+
+/// The packed forms of one weight made so far, for a caller that keeps them from call to call
+/// while the weight does not change: packed along output channels, and transformed for
+/// Winograd's forms.
+#[derive(Default)]
+pub struct Packs {
+    along_channels: Mutex<Vec<Arc<direct::Packed>>>,
+    transformed: Mutex<Vec<(winograd::Form, Arc<Vec<f32>>)>>,
+}
+
+impl Packs {
+    /// `w` (`g`'s weight, the one these packs are kept for) packed for tiles of `vectors`
+    /// vectors along output channels: packed at the first call, kept for the later ones.
+    pub fn along_channels(&self, w: &[f32], g: &Geometry, vectors: usize) -> Arc<direct::Packed> {
+        find_or_make(
+            &self.along_channels,
+            |p| p.fits(g, vectors),
+            || Arc::new(direct::Packed::new(w, g, vectors)),
+        )
+    }
+
+    /// The weight in `form`'s transform, made by `transform` at the first call, kept for the
+    /// later ones.
+    pub fn transformed(
+        &self,
+        form: winograd::Form,
+        transform: impl FnOnce() -> Vec<f32>,
+    ) -> Arc<Vec<f32>> {
+        let (_, u) = find_or_make(
+            &self.transformed,
+            |(f, _)| *f == form,
+            || (form, Arc::new(transform())),
+        );
+        u
+    }
+
+    /// How many forms are kept: packed along output channels, and transformed.
+    #[cfg(test)]
+    pub(super) fn len(&self) -> (usize, usize) {
+        (
+            lock(&self.along_channels).len(),
+            lock(&self.transformed).len(),
+        )
+    }
+}
+
+/// The entry of `held` that `is` picks, else `make`'s, kept. Made with the lock released: a
+/// packing's parallel loop may take up another convolution that asks for the same weight's
+/// packs (two streams' copies of one weight, as the tuner runs them). Two made at once keep
+/// the first.
+fn find_or_make<E: Clone>(
+    held: &Mutex<Vec<E>>,
+    is: impl Fn(&E) -> bool,
+    make: impl FnOnce() -> E,
+) -> E {
+    if let Some(e) = lock(held).iter().find(|e| is(e)) {
+        return e.clone();
+    }
+    let made = make();
+    let mut held = lock(held);
+    if let Some(e) = held.iter().find(|e| is(e)) {
+        return e.clone();
+    }
+    held.push(made.clone());
+    made
+}
+
+/// The kept forms, also after a panic elsewhere (each push is whole).
+fn lock<T>(held: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    held.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
 /// [`forward`] by a given plan (one that [`Plan::fits`] the pass and shape).

@@ -18,12 +18,12 @@
 //! NCHWc kernels do): a tile is `rows` positions × `vectors` vectors of 16 output channels,
 //! each position's input broadcast to the vectors, from the same planes. Only the outputs that
 //! exist are computed, which suits the small deep maps. The weight is read packed 16 output
-//! channels to a vector ([`Packed`]), which a caller that keeps a weight's [`Packs`] from call
-//! to call (inference's, whose weights do not change) packs once, as ONNX Runtime reorders its
-//! weights once, when a session is made.
+//! channels to a vector ([`Packed`]), which a caller that keeps a weight's
+//! [`Packs`](super::conv::Packs) from call to call (inference's, whose weights do not change)
+//! packs once, as ONNX Runtime reorders its weights once, when a session is made.
 
 use std::ops::Range;
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::Arc;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -36,7 +36,6 @@ use super::conv::{
 use super::lanes::{Avx2, Avx512};
 use super::lanes::{Isa, LANES, Lanes, Portable};
 use super::machine::Machine;
-use super::winograd::Form;
 
 /// How the work is cut: register tiles of `rows` output channels × `vectors` vectors of
 /// positions (or, along output channels, `rows` positions × `vectors` vectors of output
@@ -593,8 +592,8 @@ impl Task<'_> {
                 }
                 // The earlier blocks' sums of the tile, kept as the registers hold them: the
                 // tile's positions, each `V` vectors of its output channels.
-                let block = (at.o - self.outputs.start) / (LANES * V);
                 let kept = (pass.blocks > 1).then(|| {
+                    let block = (at.o - self.outputs.start) / (LANES * V);
                     let tiles = sums.as_chunks_mut::<LANES>().0.as_chunks_mut::<V>().0;
                     <&mut [_; R]>::try_from(&mut tiles[block * self.layout.positions + at.q..][..R])
                         .expect("R positions are R sums")
@@ -727,7 +726,7 @@ impl Packed {
     }
 
     /// Whether it is `g`'s weight packed for tiles of `vectors` vectors.
-    fn fits(&self, g: &Geometry, vectors: usize) -> bool {
+    pub(super) fn fits(&self, g: &Geometry, vectors: usize) -> bool {
         (self.vectors, self.patch, self.out_channels) == (vectors, g.patch_len(), g.out_channels)
     }
 
@@ -738,73 +737,6 @@ impl Packed {
         let at = (block * self.patch + k.start) * self.vectors;
         &self.values[at..][..k.len() * self.vectors]
     }
-}
-
-/// The packed forms of one weight made so far, for a caller that keeps them from call to call
-/// while the weight does not change: packed along output channels, and transformed for
-/// Winograd's forms.
-#[derive(Default)]
-pub struct Packs {
-    along_channels: Mutex<Vec<Arc<Packed>>>,
-    transformed: Mutex<Vec<(Form, Arc<Vec<f32>>)>>,
-}
-
-impl Packs {
-    /// `w` (`g`'s weight, the one these packs are kept for) packed for tiles of `vectors`
-    /// vectors along output channels: packed at the first call, kept for the later ones.
-    pub fn along_channels(&self, w: &[f32], g: &Geometry, vectors: usize) -> Arc<Packed> {
-        find_or_make(
-            &self.along_channels,
-            |p| p.fits(g, vectors),
-            || Arc::new(Packed::new(w, g, vectors)),
-        )
-    }
-
-    /// The weight in `form`'s transform, made by `transform` at the first call, kept for the
-    /// later ones.
-    pub fn transformed(&self, form: Form, transform: impl FnOnce() -> Vec<f32>) -> Arc<Vec<f32>> {
-        let (_, u) = find_or_make(
-            &self.transformed,
-            |(f, _)| *f == form,
-            || (form, Arc::new(transform())),
-        );
-        u
-    }
-
-    /// How many forms are kept: packed along output channels, and transformed.
-    #[cfg(test)]
-    pub(super) fn len(&self) -> (usize, usize) {
-        (
-            lock(&self.along_channels).len(),
-            lock(&self.transformed).len(),
-        )
-    }
-}
-
-/// The entry of `held` that `is` picks, else `make`'s, kept. Made with the lock released: a
-/// packing's parallel loop may take up another convolution that asks for the same weight's
-/// packs (two streams' copies of one weight, as the tuner runs them). Two made at once keep
-/// the first.
-fn find_or_make<E: Clone>(
-    held: &Mutex<Vec<E>>,
-    is: impl Fn(&E) -> bool,
-    make: impl FnOnce() -> E,
-) -> E {
-    if let Some(e) = lock(held).iter().find(|e| is(e)) {
-        return e.clone();
-    }
-    let made = make();
-    let mut held = lock(held);
-    if let Some(e) = held.iter().find(|e| is(e)) {
-        return e.clone();
-    }
-    held.push(made.clone());
-    made
-}
-
-/// The kept forms, also after a panic elsewhere (each push is whole).
-fn lock<T>(held: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    held.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
 /// A tile's first output channel and first position, and the planes from its inputs on
@@ -851,6 +783,7 @@ impl Block {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::conv::Packs;
     use crate::kernels::conv::tests::{close, forward_matches_the_definition, values};
 
     fn g(

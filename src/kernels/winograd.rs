@@ -666,8 +666,8 @@ pub fn input_grad(dy: &[f32], w: &[f32], g: &Geometry, tiling: Tiling) -> Vec<f3
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::conv::Packs;
     use crate::kernels::conv::tests::{Maps, close, reference, values};
-    use crate::kernels::direct::Packs;
 
     /// Every eligible shape the kernel has paths for: padding 0, 1 and 2; even and odd output
     /// sizes (a last tile half outside); one channel; more channels than a block.

@@ -10,8 +10,8 @@ use burn::backend::{Flex, TensorMetadata};
 use burn::tensor::{DType, Shape, TensorData};
 
 use super::{KernelOps, Residual, conv2d_batch_norm_in_steps, max_pool2d_grad_by_indices};
+use crate::kernels::conv::Packs;
 use crate::kernels::conv::{self, Geometry, Weight};
-use crate::kernels::direct::Packs;
 use crate::kernels::{norm, pool};
 
 /// The convolution kernel's geometry, where they apply: f32, one group, no dilation, the same
