@@ -33,7 +33,7 @@ fn stderr(out: &Output) -> String {
 fn entries(cache: &Path) -> Vec<serde_json::Value> {
     let text = std::fs::read(cache.join("conv-plans.json")).unwrap();
     let file: serde_json::Value = serde_json::from_slice(&text).unwrap();
-    assert_eq!(file["format"], 5);
+    assert_eq!(file["format"], 6);
     file["entries"].as_array().unwrap().clone()
 }
 
@@ -143,12 +143,13 @@ fn tuning_off_runs_the_defaults_and_writes_nothing() {
 #[test]
 fn corrupt_stale_and_foreign_caches_fall_back_with_a_warning() {
     let foreign = serde_json::json!({
-        "format": 5,
+        "format": 6,
         "entries": [{
             "cpu": "Some Other CPU", "threads": 64, "pass": "forward", "streams": 1,
             "shape": {"batch": 2, "channels": 64, "height": 16, "width": 16, "out_channels": 64,
                       "kernel": [3, 3], "stride": [1, 1], "padding": [1, 1]},
-            "plan": {"algorithm": "winograd", "form": "4x4", "tiles": 64, "channels": 64},
+            "plan": {"algorithm": "winograd", "form": "4x4", "tiles": 64, "channels": 64,
+                     "product": "gemm"},
             "micros": 5, "default_micros": 9
         }]
     })

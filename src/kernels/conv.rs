@@ -751,6 +751,7 @@ impl<'a> Weight<'a> {
 pub struct Packs {
     along_channels: Mutex<Vec<Arc<direct::Packed>>>,
     transformed: Mutex<Vec<(winograd::Form, Arc<Vec<f32>>)>>,
+    transformed_along_channels: Mutex<Vec<(winograd::Form, Arc<Vec<direct::Packed>>)>>,
 }
 
 impl Packs {
@@ -771,22 +772,39 @@ impl Packs {
         form: winograd::Form,
         transform: impl FnOnce() -> Vec<f32>,
     ) -> Arc<Vec<f32>> {
-        let (_, u) = find_or_make(
-            &self.transformed,
-            |(f, _)| *f == form,
-            || (form, Arc::new(transform())),
-        );
-        u
+        find_or_make_for(&self.transformed, form, transform)
     }
 
-    /// How many forms are kept: packed along output channels, and transformed.
+    /// The weight in `form`'s transform packed along output channels, one packed matrix a
+    /// position ξ, made by `pack` at the first call, kept for the later ones.
+    pub fn transformed_along_channels(
+        &self,
+        form: winograd::Form,
+        pack: impl FnOnce() -> Vec<direct::Packed>,
+    ) -> Arc<Vec<direct::Packed>> {
+        find_or_make_for(&self.transformed_along_channels, form, pack)
+    }
+
+    /// How many forms are kept: packed along output channels, transformed, and transformed
+    /// and packed along output channels.
     #[cfg(test)]
-    pub(super) fn len(&self) -> (usize, usize) {
+    pub(super) fn len(&self) -> (usize, usize, usize) {
         (
             lock(&self.along_channels).len(),
             lock(&self.transformed).len(),
+            lock(&self.transformed_along_channels).len(),
         )
     }
+}
+
+/// [`find_or_make`] over entries kept one a Winograd form: `form`'s, else `make`'s.
+fn find_or_make_for<T>(
+    held: &Mutex<Vec<(winograd::Form, Arc<T>)>>,
+    form: winograd::Form,
+    make: impl FnOnce() -> T,
+) -> Arc<T> {
+    let (_, kept) = find_or_make(held, |(f, _)| *f == form, || (form, Arc::new(make())));
+    kept
 }
 
 /// The entry of `held` that `is` picks, else `make`'s, kept. Made with the lock released: a

@@ -730,9 +730,14 @@ impl Packed {
         (self.vectors, self.patch, self.out_channels) == (vectors, g.patch_len(), g.out_channels)
     }
 
+    /// Im2col rows a block of output channels (the patch).
+    pub(super) fn patch_len(&self) -> usize {
+        self.patch
+    }
+
     /// The im2col rows `k` of the block of output channels from `o` on (a multiple of the
     /// block): `vectors` vectors a row.
-    fn rows(&self, o: usize, k: Range<usize>) -> &[[f32; LANES]] {
+    pub(super) fn rows(&self, o: usize, k: Range<usize>) -> &[[f32; LANES]] {
         let block = o / (LANES * self.vectors);
         let at = (block * self.patch + k.start) * self.vectors;
         &self.values[at..][..k.len() * self.vectors]
@@ -894,7 +899,7 @@ mod tests {
             } else {
                 vectors.len()
             };
-            assert_eq!(packs.len(), (expected, 0), "{g:?}");
+            assert_eq!(packs.len(), (expected, 0, 0), "{g:?}");
         }
     }
 

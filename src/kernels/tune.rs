@@ -36,7 +36,7 @@ use super::conv::{Geometry, Im2col};
 use super::direct::{self, Along, Direct};
 use super::dots::{self, Dots};
 use super::machine::Machine;
-use super::winograd::{self, Form, Tiling};
+use super::winograd::{self, Form, Product, Tiling};
 
 /// Which of a convolution's three products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -102,11 +102,18 @@ impl std::fmt::Display for Plan {
                 }
                 Ok(())
             }
-            Plan::Winograd(t) => write!(
-                f,
-                "winograd {} {} tiles × {} channels",
-                t.form, t.tiles, t.channels
-            ),
+            Plan::Winograd(t) => match t.product {
+                Product::Gemm => write!(
+                    f,
+                    "winograd {} {} tiles × {} channels",
+                    t.form, t.tiles, t.channels
+                ),
+                Product::AlongChannels => write!(
+                    f,
+                    "winograd {} {} tiles along output channels",
+                    t.form, t.tiles
+                ),
+            },
             Plan::Dots(d) => write!(f, "dot products, {} output channels a task", d.rows),
             Plan::Direct(d) => match d.along {
                 Along::Positions => write!(
@@ -232,6 +239,21 @@ pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -
                         form,
                         tiles: tiles * times,
                         channels,
+                        product: Product::Gemm,
+                    }));
+                }
+            }
+            // Along output channels, forward only (its packed transform is kept with an
+            // inference weight): chunks whose transformed input, at each position ξ, fills half
+            // of L2, and a quarter of that.
+            if pass == Pass::Forward {
+                let tiles = machine.l2_bytes / (8 * g.channels.max(1));
+                for tiles in [tiles / 4, tiles] {
+                    plans.push(Plan::Winograd(Tiling {
+                        form,
+                        tiles: tiles.max(16),
+                        channels: g.channels,
+                        product: Product::AlongChannels,
                     }));
                 }
             }
@@ -309,8 +331,9 @@ struct CacheFile {
 
 /// Bumped whenever a plan's meaning or the set of candidates changes, so an older file is
 /// not read as this one and its shapes are timed again against the new candidates
-/// (format 2: dot products; 3: direct convolutions; 4: Winograd F(4×4, 3×3); 5: streams).
-const FORMAT: u32 = 5;
+/// (format 2: dot products; 3: direct convolutions; 4: Winograd F(4×4, 3×3); 5: streams;
+/// 6: Winograd products along output channels).
+const FORMAT: u32 = 6;
 const FILE_NAME: &str = "conv-plans.json";
 
 /// Pass, shape and [`Entry::streams`].
@@ -918,6 +941,7 @@ mod tests {
         form: Form::F4x4,
         tiles: 64,
         channels: 8,
+        product: Product::Gemm,
     });
 
     #[test]
@@ -1055,6 +1079,10 @@ mod tests {
                 let winograd = plans.iter().any(|p| matches!(p, Plan::Winograd(_)));
                 let eligible = pass != Pass::WeightGrad && g.stride == [1, 1];
                 assert_eq!(winograd, eligible, "{pass:?} {g:?}");
+                let along = plans
+                    .iter()
+                    .any(|p| matches!(p, Plan::Winograd(t) if t.product == Product::AlongChannels));
+                assert_eq!(along, eligible && pass == Pass::Forward, "{pass:?} {g:?}");
                 let groups = plans
                     .iter()
                     .any(|p| matches!(p, Plan::Im2col(c) if c.out_blocks > 1));

@@ -9,6 +9,13 @@
 //! is `Aᵀ m A`. The tiles are cut into chunks and the input channels into blocks as im2col's
 //! columns and rows are, so one chunk's transformed input stays in cache while it is used.
 //!
+//! Each product is taken by the matrix library, or along output channels
+//! ([`Product::AlongChannels`]): `U[ξ]` packed 16 output channels to a vector, as direct
+//! convolutions along output channels read their weight, and each element of `V[ξ]` broadcast
+//! to them. The matrix library packs `U[ξ]` afresh for every product, which is as much work as
+//! the product where a chunk has few tiles (deep layers of one image: 16 tiles at 7², 49 at
+//! 14²); kept packed with the weight, it streams from memory once a call.
+//!
 //! The input gradient of a 3×3 stride-1 convolution is itself one (the weight transposed and
 //! turned by 180°, the padding `2 - p`), so it runs here too.
 
@@ -22,7 +29,10 @@ use super::conv::{
     Chunk, Epilogue, Geometry, Shared, View, Weight, all_chunks, check_epilogue, check_input,
     check_output, check_weight, chunking, even_split, grow, matmul, unwritten,
 };
-use super::lanes::Isa;
+use super::direct::Packed;
+#[cfg(target_arch = "x86_64")]
+use super::lanes::{Avx2, Avx512};
+use super::lanes::{Isa, LANES, Lanes, Portable};
 
 /// Which Winograd form: the side of the block of outputs a tile gives.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -60,17 +70,35 @@ impl std::fmt::Display for Form {
 }
 
 /// How the tiles are cut: the form, about `tiles` tiles per chunk, `channels` input channels
-/// per block of the transformed input.
+/// per block of the transformed input, and how each position's product is taken.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct Tiling {
     pub form: Form,
     pub tiles: usize,
     pub channels: usize,
+    pub product: Product,
+}
+
+/// How each `M[ξ] = U[ξ] · V[ξ]` is taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Product {
+    /// By the matrix library, block by block of `channels` input channels.
+    Gemm,
+    /// In register tiles of a few tiles × 16 output channels over every input channel at
+    /// once (`channels` is all of them), `U[ξ]` packed along output channels; for an image
+    /// with fewer chunks than threads, the output channels are cut into bands instead of the
+    /// tiles, so that each band of `U` is read once a call.
+    AlongChannels,
 }
 
 impl Tiling {
     pub fn fits(&self, g: &Geometry) -> bool {
-        eligible(g) && self.tiles >= 1 && self.channels >= 1
+        let channels_ok = match self.product {
+            Product::Gemm => self.channels >= 1,
+            Product::AlongChannels => self.channels == g.channels,
+        };
+        eligible(g) && self.tiles >= 1 && channels_ok
     }
 }
 
@@ -237,10 +265,8 @@ fn sides(rows: &[Vec<f32>]) -> [&[f32]; MAX_SIDE] {
     first_rows(rows.len(), |k| &rows[k])
 }
 
-/// Filters the weight transform takes at a time.
-const LANES: usize = 16;
-
-/// `LANES` filters' values at one place, a vector over the filters.
+/// [`LANES`] filters' values at one place, a vector over the filters: the filters the weight
+/// transform takes at a time.
 type Across = [f32; LANES];
 
 /// `g · [a, b, c]` for each of the filters.
@@ -405,6 +431,7 @@ fn transform_output_portable<F: Transforms>(
     g: &Geometry,
     tiles: Tiles,
     chunk: &Chunk,
+    outputs: Range<usize>,
     out: Shared,
     epilogue: Option<&Epilogue>,
 ) {
@@ -413,7 +440,7 @@ fn transform_output_portable<F: Transforms>(
     let positions = out_h * out_w;
     let cols = tiles.cols;
     let chunk_tiles = chunk.images * chunk.rows.len() * cols;
-    let o_count = g.out_channels;
+    let (o_count, band) = (g.out_channels, outputs.len());
     // Over all of an image's tiles in the chunk at once, so that the vectors are long:
     // `down[r * side + j]`: row `r` of Aᵀ m, column `j`; `y[r * m + b]`: output (r, b) of
     // each tile.
@@ -423,11 +450,12 @@ fn transform_output_portable<F: Transforms>(
     let first_row = m * chunk.rows.start;
     let end_row = (m * chunk.rows.end).min(out_h);
     for (il, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
-        for o in 0..o_count {
+        for o in outputs.clone() {
             let t0 = il * image_tiles;
+            let at = o - outputs.start;
             for j in 0..side {
                 let column = first_rows(side, |i| {
-                    &products[((i * side + j) * o_count + o) * chunk_tiles + t0..][..image_tiles]
+                    &products[((i * side + j) * band + at) * chunk_tiles + t0..][..image_tiles]
                 });
                 for r in 0..m {
                     F::output_row(r, &column, &mut down[r * side + j]);
@@ -440,9 +468,10 @@ fn transform_output_portable<F: Transforms>(
                 }
             }
             let plane = (image * o_count + o) * positions;
-            // SAFETY: the chunk's output rows of plane `o` of image `image` belong to this chunk
-            // alone: the chunking covers each tile row once, and tile row `ty` owns output rows
-            // `m ty` to `m ty + m - 1` (`winograd_matches_the_definitions` checks every output).
+            // SAFETY: the chunk's output rows of plane `o` of image `image` belong to this task
+            // alone: the tasks cover each tile row and output channel once, and tile row `ty`
+            // owns output rows `m ty` to `m ty + m - 1` (`winograd_matches_the_definitions`
+            // checks every output).
             let region =
                 unsafe { out.slice_mut(plane + first_row * out_w, (end_row - first_row) * out_w) };
             for (rl, ty) in chunk.rows.clone().enumerate() {
@@ -506,8 +535,8 @@ compiled_for!(transform_input_portable(
     scratch: &mut InputScratch
 ) as transform_input_avx512 "avx512f", transform_input_avx2 "avx2,fma");
 compiled_for!(transform_output_portable(
-    products: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, out: Shared,
-    epilogue: Option<&Epilogue>
+    products: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, outputs: Range<usize>,
+    out: Shared, epilogue: Option<&Epilogue>
 ) as transform_output_avx512 "avx512f", transform_output_avx2 "avx2,fma");
 
 #[allow(clippy::too_many_arguments)]
@@ -535,12 +564,16 @@ fn transform_input<F: Transforms>(
     }
 }
 
+/// [`transform_output_portable`] compiled for `isa`, for the output channels `outputs`,
+/// whose products `products` holds (`[ξ][o - outputs.start][tile in chunk]`).
+#[allow(clippy::too_many_arguments)]
 fn transform_output<F: Transforms>(
     isa: Isa,
     products: &[f32],
     g: &Geometry,
     tiles: Tiles,
     chunk: &Chunk,
+    outputs: Range<usize>,
     out: Shared,
     epilogue: Option<&Epilogue>,
 ) {
@@ -548,14 +581,14 @@ fn transform_output<F: Transforms>(
         // SAFETY: as for `transform_input`.
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => unsafe {
-            transform_output_avx512::<F>(products, g, tiles, chunk, out, epilogue)
+            transform_output_avx512::<F>(products, g, tiles, chunk, outputs, out, epilogue)
         },
         // SAFETY: as for `transform_input`.
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe {
-            transform_output_avx2::<F>(products, g, tiles, chunk, out, epilogue)
+            transform_output_avx2::<F>(products, g, tiles, chunk, outputs, out, epilogue)
         },
-        _ => transform_output_portable::<F>(products, g, tiles, chunk, out, epilogue),
+        _ => transform_output_portable::<F>(products, g, tiles, chunk, outputs, out, epilogue),
     }
 }
 
@@ -593,6 +626,14 @@ fn forward_in<F: Transforms>(
     let positions = g.out_height() * g.out_width();
     let tiles = Tiles::of(g, F::M);
     let transform = || transform_weight::<F>(w.values, g.out_channels, g.channels);
+    if tiling.product == Product::AlongChannels {
+        let pack = || pack_along_channels(&transform(), g);
+        let u = match w.kept {
+            Some(packs) => packs().transformed_along_channels(F::FORM, pack),
+            None => Arc::new(pack()),
+        };
+        return forward_along_channels::<F>(isa, x, &u, g, epilogue, tiling);
+    }
     let u = match w.kept {
         Some(packs) => packs().transformed(F::FORM, transform),
         None => Arc::new(transform()),
@@ -629,10 +670,186 @@ fn forward_in<F: Transforms>(
                     matmul(dims, dst, chunk_tiles, block.start > 0, lhs, rhs);
                 }
             }
-            transform_output::<F>(isa, m, g, tiles, chunk, out, epilogue.as_ref());
+            let outputs = 0..o_count;
+            transform_output::<F>(isa, m, g, tiles, chunk, outputs, out, epilogue.as_ref());
         })
     });
     y
+}
+
+/// `U[ξ]` (`u`, `[ξ][out_channels][channels]`) packed along output channels, one vector of
+/// them a tile: each position's matrix as the weight of a 1×1 convolution.
+fn pack_along_channels(u: &[f32], g: &Geometry) -> Vec<Packed> {
+    let point = point_geometry(g);
+    u.chunks_exact(g.out_channels * g.channels)
+        .map(|u_xi| Packed::new(u_xi, &point, 1))
+        .collect()
+}
+
+/// The 1×1 convolution from `g`'s input channels to its output channels whose weight is one
+/// position's `U[ξ]`.
+fn point_geometry(g: &Geometry) -> Geometry {
+    Geometry::square(1, g.channels, 1, g.out_channels, [1, 1, 0])
+}
+
+/// [`forward_in`] with the products along output channels (`u`, one packed matrix a position).
+fn forward_along_channels<F: Transforms>(
+    isa: Isa,
+    x: &[f32],
+    u: &[Packed],
+    g: &Geometry,
+    epilogue: Option<Epilogue>,
+    tiling: Tiling,
+) -> Vec<f32> {
+    let xi_count = F::A * F::A;
+    let positions = g.out_height() * g.out_width();
+    let tiles = Tiles::of(g, F::M);
+    let threads = rayon::current_num_threads();
+    // An image of fewer tiles than a chunk per thread is cut along its output channels: each
+    // band then reads its part of `U` once, where chunks of tile rows each read all of it.
+    let chunk_threads = if g.batch < threads { 1 } else { threads };
+    let chunking = chunking(g.batch, tiles.rows, tiles.cols, tiling.tiles, chunk_threads);
+    let chunks = all_chunks(&chunking);
+    let blocks = g.out_channels.div_ceil(LANES);
+    let bands = threads.div_ceil(chunks.len()).clamp(1, blocks);
+    let band_rows = blocks.div_ceil(bands) * LANES;
+    let tasks: Vec<(&Chunk, Range<usize>)> = chunks
+        .iter()
+        .flat_map(|&chunk| {
+            (0..g.out_channels)
+                .step_by(band_rows)
+                .map(move |o| (chunk, o..(o + band_rows).min(g.out_channels)))
+        })
+        .collect();
+    // SAFETY: every output is written before the function returns: the tasks cover each tile
+    // row and output channel once, and tile row `ty` writes output rows `m ty` to
+    // `m ty + m - 1` whole (those inside the output) of its band's channels;
+    // `winograd_matches_the_definitions` sees a NaN wherever one is missed.
+    let mut y = unsafe { unwritten(g.batch * g.out_channels * positions) };
+    let out = Shared::new(&mut y);
+    tasks.into_par_iter().for_each(|(chunk, outputs)| {
+        BUFFERS.with_borrow_mut(|Buffers { v, m, rows }| {
+            let chunk_tiles = chunk.images * chunk.rows.len() * tiles.cols;
+            let rows = InputScratch::for_shape(rows, tiling.form, g, tiles.cols);
+            let v = grow(v, xi_count * g.channels * chunk_tiles);
+            transform_input::<F>(isa, x, g, tiles, chunk, 0..g.channels, v, rows);
+            let m = grow(m, xi_count * outputs.len() * chunk_tiles);
+            products_along_channels(isa, u, v, m, outputs.clone(), chunk_tiles);
+            transform_output::<F>(isa, m, g, tiles, chunk, outputs, out, epilogue.as_ref());
+        })
+    });
+    y
+}
+
+/// `m[ξ][o - outputs.start][t] = Σ_c U[ξ][o][c] · v[ξ][c][t]` for the output channels
+/// `outputs` (a whole number of vectors from its start) and `tiles` tiles, on `isa`'s
+/// kernels, which the CPU has.
+fn products_along_channels(
+    isa: Isa,
+    u: &[Packed],
+    v: &[f32],
+    m: &mut [f32],
+    outputs: Range<usize>,
+    tiles: usize,
+) {
+    match isa {
+        // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the function
+        // is the portable one over that ISA's kernels (`the_transforms_match_on_every_isa`).
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { products_avx512(u, v, m, outputs, tiles) },
+        // SAFETY: as for AVX-512.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { products_avx2(u, v, m, outputs, tiles) },
+        _ => products_by::<Portable>(u, v, m, outputs, tiles),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn products_avx512(u: &[Packed], v: &[f32], m: &mut [f32], outputs: Range<usize>, tiles: usize) {
+    products_by::<Avx512>(u, v, m, outputs, tiles)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn products_avx2(u: &[Packed], v: &[f32], m: &mut [f32], outputs: Range<usize>, tiles: usize) {
+    products_by::<Avx2>(u, v, m, outputs, tiles)
+}
+
+/// The most tiles a register tile of [`products_by`] holds: 12 vectors of sums where 24 fit,
+/// 6 (12 of AVX2's 16 registers) where they do not.
+fn tile_tiles(isa: Isa) -> usize {
+    if isa.holds_wide_tiles() { 12 } else { 6 }
+}
+
+#[inline(always)]
+fn products_by<L: Lanes>(
+    u: &[Packed],
+    v: &[f32],
+    m: &mut [f32],
+    outputs: Range<usize>,
+    tiles: usize,
+) {
+    let channels = u.first().map_or(0, |u| u.patch_len());
+    // Where input channel `c`'s value of a tile lies in `v[ξ]`, from that tile's.
+    let rows: Vec<usize> = (0..channels).map(|c| c * tiles).collect();
+    // The tiles in near-equal groups, so that no group is left with one or two.
+    let groups = tiles.div_ceil(tile_tiles(L::ISA));
+    let band = outputs.len();
+    for (xi, u) in u.iter().enumerate() {
+        let v = &v[xi * channels * tiles..][..channels * tiles];
+        let m = &mut m[xi * band * tiles..][..band * tiles];
+        for o in outputs.clone().step_by(LANES) {
+            let w = u.rows(o, 0..channels);
+            for group in even_split(tiles, groups) {
+                let at = Products {
+                    w,
+                    v,
+                    rows: &rows,
+                    first: group.start,
+                };
+                let sums = &mut m[(o - outputs.start) * tiles..];
+                let lanes = LANES.min(outputs.end - o);
+                macro_rules! tile {
+                    ($($p:literal)*) => {
+                        match group.len() {
+                            $($p => at.write::<L, $p>(sums, tiles, lanes),)*
+                            _ => unreachable!("a group holds at most 12 tiles"),
+                        }
+                    };
+                }
+                tile!(1 2 3 4 5 6 7 8 9 10 11 12);
+            }
+        }
+    }
+}
+
+/// A register tile of [`products_by`]: a vector of output channels (packed weight `w`, one
+/// vector an input channel) by the tiles from `first`.
+struct Products<'a> {
+    w: &'a [[f32; LANES]],
+    v: &'a [f32],
+    rows: &'a [usize],
+    first: usize,
+}
+
+impl Products<'_> {
+    /// Writes the tile's sums of its first `lanes` output channels into `sums` (rows of
+    /// `tiles`, one an output channel).
+    #[inline(always)]
+    fn write<L: Lanes, const P: usize>(&self, sums: &mut [f32], tiles: usize, lanes: usize) {
+        assert!(self.first + P <= tiles && self.v.len() == self.rows.len() * tiles);
+        let at: [usize; P] = std::array::from_fn(|p| self.first + p);
+        // SAFETY: `at[p] + rows[c] = first + p + c · tiles < channels · tiles = v.len()`
+        // (checked above) for every `p < P` and channel `c`.
+        let values = unsafe { L::broadcast_inputs::<P, 1>(self.w, self.v, self.rows, at, None) };
+        for lane in 0..lanes {
+            let row = &mut sums[lane * tiles + self.first..][..P];
+            for (dst, value) in row.iter_mut().zip(&values) {
+                *dst = value[0][lane];
+            }
+        }
+    }
 }
 
 /// The gradient of the loss with respect to `x` of a 3×3 stride-1 convolution: the
@@ -694,13 +911,24 @@ mod tests {
         ]
     }
 
-    /// Each form with one tile per chunk, a few, a band, and the whole batch at once, and
-    /// one channel a block, two, and all of them.
-    fn tilings() -> impl Iterator<Item = (Form, usize, usize)> {
-        Form::ALL.into_iter().flat_map(|form| {
-            [1, 3, 17, 10_000]
-                .into_iter()
-                .flat_map(move |tiles| [1, 2, usize::MAX].map(|channels| (form, tiles, channels)))
+    /// Each form with one tile per chunk, a few, a band, and the whole batch at once: by the
+    /// matrix library with one channel a block, two, and all of them, and along output
+    /// channels.
+    fn tilings(g: &Geometry) -> impl Iterator<Item = Tiling> {
+        let channels = g.channels;
+        Form::ALL.into_iter().flat_map(move |form| {
+            [1, 3, 17, 10_000].into_iter().flat_map(move |tiles| {
+                let gemm = [1, 2, usize::MAX].map(|channels| (channels, Product::Gemm));
+                let along = [(channels, Product::AlongChannels)];
+                gemm.into_iter()
+                    .chain(along)
+                    .map(move |(channels, product)| Tiling {
+                        form,
+                        tiles,
+                        channels,
+                        product,
+                    })
+            })
         })
     }
 
@@ -713,18 +941,43 @@ mod tests {
             let dy = values(g.batch * g.out_channels * g.positions(), 13);
             let [y, dx, _] = reference(&x, &w, &dy, &g);
             let maps = Maps::new(&g);
-            for (form, tiles, channels) in tilings() {
-                let tiling = Tiling {
-                    form,
-                    tiles,
-                    channels,
-                };
+            for tiling in tilings(&g) {
                 for (e, expected) in maps.cases(&g, &y) {
                     let got = forward(&x, Weight::of(&w), &g, e, tiling);
                     close(&got, &expected, &format!("y with {e:?}, {g:?}, {tiling:?}"));
                 }
                 let got = input_grad(&dy, &w, &g, tiling);
                 close(&got, &dx, &format!("dx {g:?}, {tiling:?}"));
+            }
+        }
+    }
+
+    /// Along output channels, an image with fewer chunks than threads is cut into bands of
+    /// output channels: with four threads, one image and several (its last band a part of a
+    /// vector), two images, and chunks of one tile row each, in both forms.
+    #[test]
+    fn products_in_bands_of_output_channels_match_the_definition() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(4)
+            .build()
+            .unwrap();
+        for (batch, channels, size, out) in [(1, 5, 6, 40), (2, 3, 5, 33), (1, 4, 9, 16)] {
+            let g = Geometry::square(batch, channels, size, out, [3, 1, 1]);
+            let x = values(g.batch * g.input_len(), 21);
+            let w = values(g.out_channels * g.patch_len(), 22);
+            let dy = values(g.batch * g.out_channels * g.positions(), 23);
+            let [y, ..] = reference(&x, &w, &dy, &g);
+            for form in Form::ALL {
+                for tiles in [1, 10_000] {
+                    let tiling = Tiling {
+                        form,
+                        tiles,
+                        channels,
+                        product: Product::AlongChannels,
+                    };
+                    let got = pool.install(|| forward(&x, Weight::of(&w), &g, None, tiling));
+                    close(&got, &y, &format!("y, {g:?}, {tiling:?}"));
+                }
             }
         }
     }
@@ -738,22 +991,34 @@ mod tests {
         let [y, ..] = reference(&x, &w, &dy, &g);
         let packs = Arc::new(Packs::default());
         let kept = || packs.clone();
-        // Each form twice, one after the other: the second of each reads what the first kept,
-        // and the other form's transform is not taken for its own.
-        for form in [Form::F2x2, Form::F2x2, Form::F4x4, Form::F4x4, Form::F2x2] {
+        // Each form and product twice, one after the other: the second of each reads what the
+        // first kept, and neither the other form's transform nor the other product's is taken
+        // for its own.
+        let twice = |product| {
+            [Form::F2x2, Form::F2x2, Form::F4x4, Form::F4x4, Form::F2x2].map(|f| (f, product))
+        };
+        for (form, product) in twice(Product::Gemm)
+            .into_iter()
+            .chain(twice(Product::AlongChannels))
+        {
             let tiling = Tiling {
                 form,
                 tiles: 3,
-                channels: 2,
+                channels: if product == Product::Gemm {
+                    2
+                } else {
+                    g.channels
+                },
+                product,
             };
             let weight = Weight {
                 values: &w,
                 kept: Some(&kept),
             };
             let got = forward(&x, weight, &g, None, tiling);
-            close(&got, &y, &format!("y, {form:?} kept"));
+            close(&got, &y, &format!("y, {tiling:?} kept"));
         }
-        assert_eq!(packs.len(), (0, Form::ALL.len()));
+        assert_eq!(packs.len(), (0, Form::ALL.len(), Form::ALL.len()));
     }
 
     #[test]
@@ -761,13 +1026,8 @@ mod tests {
         for g in geometries().into_iter().take(3) {
             let x = values(g.batch * g.input_len(), 14);
             let w = values(g.out_channels * g.patch_len(), 15);
-            for (form, tiles, channels) in tilings() {
-                let tiling = Tiling {
-                    form,
-                    tiles,
-                    channels,
-                };
-                let on = |isa| match form {
+            for tiling in tilings(&g) {
+                let on = |isa| match tiling.form {
                     Form::F2x2 => forward_in::<F2x2>(isa, &x, Weight::of(&w), &g, None, tiling),
                     Form::F4x4 => forward_in::<F4x4>(isa, &x, Weight::of(&w), &g, None, tiling),
                 };
