@@ -705,11 +705,11 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
     // convolution's parallel loop may take up another convolution (the other stream's, or
     // another request's) and would block on the lock it holds itself. One thread times at
     // a time.
-    let decided = loop {
+    let (decided, cached) = loop {
         let mut t = lock();
         let tuned_here = t.tuned.iter().any(|e| e.key() == key);
         let cached = t.plans.get(&key).copied();
-        break match (policy, cached) {
+        let decided = match (policy, cached) {
             (Policy::On, Some(plan)) => Some(plan),
             (Policy::Retune, Some(plan)) if tuned_here => Some(plan),
             _ if t.closed => Some(default),
@@ -735,13 +735,15 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
                 None
             }
         };
+        break (decided, cached);
     };
     if let Some(plan) = decided {
         return run(plan);
     }
     let started = Instant::now();
     let timing = Timing;
-    let (entry, output) = time_candidates(pass, g, machine, context.streams, run);
+    // Retuned, a shape has the plan its cache held, if any, to beat.
+    let (entry, output) = time_candidates(pass, g, machine, context.streams, cached, run);
     drop(timing);
     let mut t = lock();
     t.spent += started.elapsed();
@@ -817,11 +819,16 @@ const CLOSE_TO_FASTEST: f64 = 1.3;
 const FINALISTS: usize = 4;
 /// ...this many times more each, keeping each one's fastest time.
 const RETIMES: usize = 2;
+/// A plan the cache held for a shape tuned again stays unless a candidate is this many times
+/// faster: the best few plans of a shape lie within a few per cent of each other, and a
+/// retune in a noisy sitting would otherwise trade them by chance (docs/performance.md).
+const BEATS_HELD: f64 = 1.1;
 
-/// Times every candidate once, then the fastest few and the default [`RETIMES`] more times
-/// each, and returns the winner's entry and the result of a run of it. One timing is not
-/// enough where calls vary from run to run: on a 2-core Xeon the mean of a batch-1 layer is
-/// 15–40 % above its fastest run, more than the gaps between the best plans.
+/// Times every candidate once, then the fastest few, the default and the `held` plan (the
+/// cache's, where a shape is tuned again) [`RETIMES`] more times each, and returns the
+/// winner's entry and the result of a run of it; `held` wins unless beaten by [`BEATS_HELD`].
+/// One timing is not enough where calls vary from run to run: on a 2-core Xeon the mean of a
+/// batch-1 layer is 15–40 % above its fastest run, more than the gaps between the best plans.
 /// Among `streams`, each candidate runs beside copies of itself ([`run_as_streams`]) and is
 /// offered as for the pool's share of one stream.
 fn time_candidates(
@@ -829,9 +836,11 @@ fn time_candidates(
     g: &Geometry,
     machine: &Machine,
     streams: usize,
+    held: Option<Plan>,
     run: impl Fn(Plan) -> Vec<f32> + Sync,
 ) -> (Entry, Vec<f32>) {
     let plans = candidates(pass, g, machine, threads_per_stream(streams));
+    let held = held.and_then(|plan| plans.iter().position(|&p| p == plan));
     let timed = |plan: Plan| {
         let start = Instant::now();
         let out = run_as_streams(streams, &|| run(plan));
@@ -859,8 +868,10 @@ fn time_candidates(
         .filter(|&i| times[i] <= close)
         .take(FINALISTS)
         .collect();
-    if !finalists.contains(&0) {
-        finalists.push(0);
+    for i in std::iter::once(0).chain(held) {
+        if !finalists.contains(&i) {
+            finalists.push(i);
+        }
     }
     // The fastest so far (a tie keeps the default), and the output of its latest run.
     let leader = |times: &[Duration]| {
@@ -878,7 +889,10 @@ fn time_candidates(
             }
         }
     }
-    let winner = leader(&times);
+    let winner = match held {
+        Some(h) if times[leader(&times)].mul_f64(BEATS_HELD) > times[h] => h,
+        _ => leader(&times),
+    };
     let output = match kept {
         Some((i, out)) if i == winner => out,
         _ => run(plans[winner]),
@@ -1216,7 +1230,7 @@ mod tests {
             std::thread::sleep(Duration::from_millis(ms));
             vec![i as f32]
         };
-        let (entry, output) = time_candidates(Pass::Forward, &g, &machine, 1, run);
+        let (entry, output) = time_candidates(Pass::Forward, &g, &machine, 1, None, run);
         assert_eq!(entry.plan, plans[1]);
         assert_eq!(output, [1.0], "the output is the winner's");
         assert!(entry.micros < 40_000, "{}", entry.micros);
@@ -1227,6 +1241,36 @@ mod tests {
         assert_eq!(&runs[..3], [3, 3, 3]);
         let once = |i: usize| 1 + usize::from(plans[i].reads_packed_weight());
         assert!((3..plans.len()).all(|i| runs[i] == once(i)), "{runs:?}");
+    }
+
+    #[test]
+    fn a_plan_the_cache_held_stays_unless_clearly_beaten() {
+        // The third candidate is held, and timed again though far from the fastest first
+        // timing: a second within 10% of it leaves it, one twice as fast takes its place.
+        let machine = test_machine();
+        let g = Geometry::square(1, 16, 28, 16, [3, 1, 1]);
+        let plans = candidates(Pass::Forward, &g, &machine, threads());
+        assert!(plans.len() >= 3, "{plans:?}");
+        for (held_first_ms, challenger_ms, winner) in [(80, 39, 2), (40, 20, 1)] {
+            let runs = Mutex::new(vec![0usize; plans.len()]);
+            let run = |plan: Plan| {
+                let (i, n) = tally_run(&plans, &runs, plan);
+                let ms = match (i, n) {
+                    (1, _) => challenger_ms,
+                    (2, 1) => held_first_ms,
+                    (2, _) => 40,
+                    _ => 100,
+                };
+                std::thread::sleep(Duration::from_millis(ms));
+                vec![i as f32]
+            };
+            let (entry, output) =
+                time_candidates(Pass::Forward, &g, &machine, 1, Some(plans[2]), run);
+            assert_eq!(entry.plan, plans[winner], "{challenger_ms} ms");
+            assert_eq!(output, [winner as f32], "the output is the winner's");
+            let runs = runs.into_inner().unwrap();
+            assert!(runs[2] >= 3, "the held plan is timed again: {runs:?}");
+        }
     }
 
     #[test]
@@ -1248,7 +1292,7 @@ mod tests {
             std::thread::sleep(Duration::from_millis(ms));
             vec![i as f32]
         };
-        let (entry, _) = time_candidates(Pass::Forward, &g, &machine, 1, run);
+        let (entry, _) = time_candidates(Pass::Forward, &g, &machine, 1, None, run);
         assert!(entry.plan.reads_packed_weight(), "{}", entry.plan);
         assert!(entry.micros < 40_000, "{}", entry.micros);
     }
