@@ -85,7 +85,15 @@ impl Plan {
     pub fn fits(&self, pass: Pass, g: &Geometry) -> bool {
         match self {
             Plan::Im2col(cuts) => cuts.fits(pass, g),
-            Plan::Winograd(tiling) => pass != Pass::WeightGrad && tiling.fits(g),
+            Plan::Winograd(tiling) => {
+                let pass_ok = match tiling.product {
+                    Product::Gemm => pass != Pass::WeightGrad,
+                    // As `candidates` offers it: its packed transform is kept with an
+                    // inference weight.
+                    Product::AlongChannels => pass == Pass::Forward,
+                };
+                pass_ok && tiling.fits(g)
+            }
             Plan::Dots(cuts) => pass == Pass::Forward && cuts.fits(),
             Plan::Direct(cut) => pass == Pass::Forward && cut.fits(),
         }
@@ -1065,12 +1073,24 @@ mod tests {
         )
         .unwrap();
         store(&path, &entry("cpu", 2, Pass::InputGrad, shape(4), zero)).unwrap();
+        // Products along output channels are a forward plan only.
+        let along = |pass| {
+            let tiling = Tiling {
+                form: Form::F4x4,
+                tiles: 16,
+                channels: shape(2).channels,
+                product: Product::AlongChannels,
+            };
+            entry("cpu", 2, pass, shape(2), Plan::Winograd(tiling))
+        };
+        store(&path, &along(Pass::InputGrad)).unwrap();
+        store(&path, &along(Pass::Forward)).unwrap();
         store(&path, &entry("cpu", 2, Pass::Forward, shape(4), WINOGRAD)).unwrap();
         let (plans, warnings) = load(&path, "cpu", 2);
-        assert_eq!(plans.len(), 1);
+        assert_eq!(plans.len(), 2);
         assert_eq!(warnings.len(), 1, "{warnings:?}");
         assert!(
-            warnings[0].contains("3 plan(s) that do not fit"),
+            warnings[0].contains("4 plan(s) that do not fit"),
             "{warnings:?}"
         );
     }
