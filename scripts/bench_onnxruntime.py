@@ -48,6 +48,7 @@ def main():
         "pairs_per_s": statistics.median(rates),
         "min_pairs_per_s": min(rates),
         "max_pairs_per_s": max(rates),
+        "step_rates": rates,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }))
 

@@ -80,7 +80,6 @@ def main():
             torch.cuda.synchronize()
         if i > 0:
             rates.append(args.batch / (time.perf_counter() - start))
-    rates.sort()
     if device.type == "cuda":
         peak = torch.cuda.max_memory_allocated() / 2**20
     else:
@@ -90,8 +89,9 @@ def main():
         "backend": f"pytorch-{device.type}",
         "batch": args.batch,
         "pairs_per_s": statistics.median(rates),
-        "min_pairs_per_s": rates[0],
-        "max_pairs_per_s": rates[-1],
+        "min_pairs_per_s": min(rates),
+        "max_pairs_per_s": max(rates),
+        "step_rates": rates,
         "peak_rss_mb": peak,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,

@@ -46,12 +46,18 @@ fn bench_reports_every_mode_as_json() {
             "{v}"
         );
         assert_eq!(v["serve"].is_object(), mode == "serve", "{v}");
-        // The spread of the steps and the page faults they took.
-        let rates = v["step_rates"].as_array().unwrap();
+        // The spread of the steps, in the order they ran, and the page faults they took.
+        let rates: Vec<f64> = v["step_rates"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r.as_f64().unwrap())
+            .collect();
         assert!(!rates.is_empty(), "{v}");
-        let (min, max) = (&v["min_pairs_per_s"], &v["max_pairs_per_s"]);
-        assert_eq!(rates.first(), Some(min), "{v}");
-        assert_eq!(rates.last(), Some(max), "{v}");
+        let lowest = rates.iter().copied().fold(f64::INFINITY, f64::min);
+        let highest = rates.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(v["min_pairs_per_s"].as_f64(), Some(lowest), "{v}");
+        assert_eq!(v["max_pairs_per_s"].as_f64(), Some(highest), "{v}");
         assert!(v["spread_percent"].as_f64().unwrap() >= 0.0, "{v}");
         if mode != "serve" {
             let faults = &v["page_faults"];

@@ -60,7 +60,8 @@ pub struct Report {
     pub gflops: Option<f64>,
     /// `100 × (max − min) / median` of the timed steps.
     pub spread_percent: f64,
-    /// Every timed step's rate, slowest first.
+    /// Every timed step's rate, in the order the steps ran: a warm-up or a slow stretch of
+    /// the host shows as a run of low rates, where one slow step among many is noise.
     pub step_rates: Vec<f64>,
     /// Page faults the process took during the timed steps (Linux; none elsewhere).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -178,7 +179,7 @@ pub fn peak_rss_mb() -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
-/// Rates of timed steps, slowest first, and the page faults taken while they ran.
+/// Rates of timed steps, in the order they ran, and the page faults taken while they ran.
 pub struct Timed {
     pub rates: Vec<f64>,
     pub faults: Option<PageFaults>,
@@ -194,7 +195,6 @@ fn time(steps: usize, items: usize, mut step: impl FnMut() -> Result<()>) -> Res
         step()?;
         rates.push(items as f64 / start.elapsed().as_secs_f64());
     }
-    rates.sort_by(f64::total_cmp);
     let faults = PageFaults::now()
         .zip(before)
         .map(|(after, before)| after.since(before));
@@ -338,7 +338,8 @@ pub fn run(
     };
     let rates = timed.rates;
     let pairs_per_s = median(&rates);
-    let (min, max) = (rates[0], rates[rates.len() - 1]);
+    let min = rates.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = rates.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     Ok(Report {
         mode,
         backend: config.backend,
@@ -435,11 +436,32 @@ fn tempfile_dir() -> Result<std::path::PathBuf> {
     Ok(dir)
 }
 
-/// The median of sorted rates (the mean of the middle two for an even count).
-fn median(sorted: &[f64]) -> f64 {
+/// The median of `values`, in any order (the mean of the middle two for an even count).
+fn median(values: &[f64]) -> f64 {
+    let sorted = sorted(values.to_vec());
     match sorted.len() {
         0 => f64::NAN,
         n if n % 2 == 1 => sorted[n / 2],
         n => (sorted[n / 2 - 1] + sorted[n / 2]) / 2.0,
+    }
+}
+
+/// `values` from the lowest.
+fn sorted(mut values: Vec<f64>) -> Vec<f64> {
+    values.sort_by(f64::total_cmp);
+    values
+}
+
+#[cfg(test)]
+mod tests {
+    use super::median;
+
+    /// Steps are reported in the order they ran, so the median sorts for itself.
+    #[test]
+    fn the_median_of_rates_in_the_order_they_ran() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert_eq!(median(&[7.0]), 7.0);
+        assert!(median(&[]).is_nan());
     }
 }

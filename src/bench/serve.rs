@@ -151,8 +151,8 @@ pub fn measure(
         let single = seconds(2 * steps, || direct.probabilities(&batch[..1]).map(drop))?;
         (full, single)
     };
-    let forward_pairs_per_s = clients as f64 / median(&sorted(forward));
-    let forward_1_ms = 1e3 * median(&sorted(forward_1));
+    let forward_pairs_per_s = clients as f64 / median(&forward);
+    let forward_1_ms = 1e3 * median(&forward_1);
 
     let bodies: Vec<String> = (0..clients)
         .map(|c| request(size as u32, c as u64))
@@ -194,7 +194,7 @@ pub fn measure(
     let infer = format!("{base}/v2/models/{}/infer", serve::MODEL_NAME);
 
     let idle = seconds(2 * steps, || post(&agent, &infer, &bodies[0]).map(drop))?;
-    let idle_request_ms = 1e3 * median(&sorted(idle));
+    let idle_request_ms = 1e3 * median(&idle);
 
     let barrier = Barrier::new(clients + 1);
     type Phase = (Vec<f64>, Vec<f64>, (f64, f64));
@@ -250,13 +250,13 @@ pub fn measure(
         .block_on(server)
         .context("the server task failed")??;
 
-    let rounds = sorted(rounds);
+    let throughput_ratio = median(&rounds) / forward_pairs_per_s;
     Ok((
-        rounds.clone(),
+        rounds,
         ServeFigures {
             clients,
             forward_pairs_per_s,
-            throughput_ratio: median(&rounds) / forward_pairs_per_s,
+            throughput_ratio,
             latency_p50_ms: 1e3 * percentile(&latencies, 0.5),
             latency_p99_ms: 1e3 * percentile(&latencies, 0.99),
             mean_batch,
@@ -264,9 +264,4 @@ pub fn measure(
             forward_1_ms,
         },
     ))
-}
-
-fn sorted(mut v: Vec<f64>) -> Vec<f64> {
-    v.sort_by(f64::total_cmp);
-    v
 }
