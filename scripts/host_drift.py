@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Samples how fast this host is right now, to tell its drift from a build's: a multiply of
-operands that stay in cache (arithmetic only) and a sum over a buffer far beyond the cache
-(memory reads only), both on one thread, every `--every` seconds for `--seconds`.
+an operand that stays in cache (arithmetic) and a sum over a buffer far beyond the cache
+(reads from memory, through numpy's pairwise sum: a pace to compare from sample to sample, not
+the machine's peak bandwidth), both on one thread, every `--every` seconds for `--seconds`.
 
     python3 scripts/host_drift.py --seconds 60
 
@@ -31,7 +32,7 @@ def main():
     p.add_argument("--buffer-mb", type=int, default=128, help="size of the summed buffer")
     args = p.parse_args()
 
-    n, repeats = 256, 20  # 256² operands (768 KB) stay in L2 on the CPUs this targets
+    n, repeats = 256, 20  # the operand and each product, 256 KB apiece, stay in L2 or L3
     a = np.random.default_rng(0).random((n, n), dtype=np.float32)
     buffer = np.ones(args.buffer_mb << 18, dtype=np.float32)
     buffer.sum()  # fault its pages in before timing
