@@ -517,6 +517,7 @@ fn timing_check(config: &Config, network: &NetworkConfig, dataset: Option<&Datas
         1,
         network.num_classes,
         config.train.freeze_backbones,
+        false,
     );
     match (timed, pairs) {
         (Ok(timed), Some((n, what))) => {

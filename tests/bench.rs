@@ -10,10 +10,16 @@ fn bench(mode: &str) -> serde_json::Value {
 }
 
 fn bench_with(config: &str, mode: &str) -> serde_json::Value {
+    bench_json(config, mode, &["--steps", "1"])
+}
+
+/// `bench --json` at batch 2 with `args`, which must succeed.
+fn bench_json(config: &str, mode: &str, args: &[&str]) -> serde_json::Value {
     let out = common::command()
         .args([
-            "bench", "--config", config, "--mode", mode, "--batch", "2", "--steps", "1", "--json",
+            "bench", "--config", config, "--mode", mode, "--batch", "2", "--json",
         ])
+        .args(args)
         .output()
         .unwrap();
     assert!(
@@ -64,7 +70,64 @@ fn bench_reports_every_mode_as_json() {
             assert!(faults["minor"].is_u64() && faults["major"].is_u64(), "{v}");
         }
         assert!(v.get("tuned").is_none(), "{v}");
+        assert!(v.get("convolutions").is_none(), "{v}");
     }
+}
+
+/// `--profile` lists every convolution the timed steps ran, by pass, shape and plan.
+#[test]
+fn bench_profile_counts_every_convolution_of_the_timed_steps() {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/synthetic.toml");
+    let steps = 2;
+    let profile = |mode: &str| {
+        let v = bench_json(config, mode, &["--steps", &steps.to_string(), "--profile"]);
+        let convolutions = v["convolutions"].as_array().unwrap().clone();
+        let micros: Vec<u64> = convolutions
+            .iter()
+            .map(|c| c["micros"].as_u64().unwrap())
+            .collect();
+        assert!(
+            micros.windows(2).all(|w| w[0] >= w[1]),
+            "longest first: {v}"
+        );
+        assert!(micros.iter().all(|&m| m > 0), "{v}");
+        convolutions
+    };
+    let calls = |convolutions: &[serde_json::Value], pass: &str| -> u64 {
+        convolutions
+            .iter()
+            .filter(|c| c["pass"] == pass)
+            .map(|c| c["calls"].as_u64().unwrap())
+            .sum()
+    };
+    // An inference pass: per stream ResNet-18's 20 convolutions and the nine projection
+    // blocks' two each, the two streams side by side.
+    let infer = profile("infer");
+    assert_eq!(calls(&infer, "forward"), steps * 2 * (20 + 2 * 9));
+    assert!(
+        infer
+            .iter()
+            .all(|c| c["streams"] == 2 && c["plan"]["algorithm"].is_string())
+    );
+    // A training step, the streams one after the other: only the backbones' convolutions,
+    // since its projection blocks take their matrix form, each forward, back to its input
+    // (but not to the images) and to its weight.
+    let train = profile("train");
+    assert_eq!(calls(&train, "forward"), steps * 2 * 20);
+    assert_eq!(calls(&train, "input-grad"), steps * 2 * 19);
+    assert_eq!(calls(&train, "weight-grad"), steps * 2 * 20);
+    assert!(train.iter().all(|c| c["streams"] == 1));
+    // Modes that run no convolution refuse it.
+    let out = common::command()
+        .args(["bench", "--config", config, "--mode", "load", "--profile"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("--profile") && stderr.contains("load"),
+        "{stderr}"
+    );
 }
 
 /// `serve` mode drives a real server with its clients and reports the figures it is judged

@@ -12,6 +12,7 @@ use crate::data::loader::{Augment, Batch, Loader, LoaderOptions, ProcessedSet, S
 use crate::data::preprocess::{self, Options};
 use crate::data::synth::{SynthSpec, generate};
 use crate::data::{DataConfig, DataFormat};
+use crate::kernels::conv::Geometry;
 use crate::kernels::tune::{self, Policy};
 use crate::model::{Modality, Network, NetworkConfig};
 use crate::train::{Stepper, Trainable};
@@ -73,6 +74,10 @@ pub struct Report {
     /// `tune` mode: the plan each convolution got, and its time against the default's.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub tuned: Vec<tune::Entry>,
+    /// `--profile`: each pass, shape and plan's calls over all the timed steps and their
+    /// summed wall time, the longest first.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub convolutions: Vec<tune::Calls>,
 }
 
 /// Minor (the page was in memory: a fresh or copied mapping) and major (read from disk)
@@ -104,6 +109,24 @@ impl PageFaults {
     }
 }
 
+/// One convolution's line: its pass (and how many streams ran beside it), shape and plan, then
+/// `figures`.
+fn write_convolution(
+    f: &mut std::fmt::Formatter<'_>,
+    pass: tune::Pass,
+    streams: usize,
+    shape: &Geometry,
+    plan: &tune::Plan,
+    figures: &str,
+) -> std::fmt::Result {
+    let pass = match streams {
+        1 => format!("{pass:?}"),
+        n => format!("{pass:?} ({n} streams)"),
+    };
+    let (shape, plan) = (tune::describe(shape), plan.to_string());
+    writeln!(f, "{pass:<21} {shape:<36} {plan:<42} {figures}")
+}
+
 impl std::fmt::Display for Report {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let unit = if self.mode == Mode::Preprocess {
@@ -112,18 +135,31 @@ impl std::fmt::Display for Report {
             "pairs/s"
         };
         for e in &self.tuned {
+            let (ms, default_ms) = (e.micros as f64 / 1e3, e.default_micros as f64 / 1e3);
+            let figures = format!(
+                "{ms:>8.1} ms  ({:.2}× the default, {default_ms:.1} ms)",
+                e.speedup()
+            );
+            write_convolution(f, e.pass, e.streams, &e.shape, &e.plan, &figures)?;
+        }
+        if !self.convolutions.is_empty() {
+            let steps = self.step_rates.len().max(1) as f64;
             writeln!(
                 f,
-                "{:<21} {:<36} {:<42} {:>8.1} ms  ({:.2}× the default, {:.1} ms)",
-                match e.streams {
-                    1 => format!("{:?}", e.pass),
-                    n => format!("{:?} ({n} streams)", e.pass),
-                },
-                tune::describe(&e.shape),
-                e.plan.to_string(),
-                e.micros as f64 / 1e3,
-                e.speedup(),
-                e.default_micros as f64 / 1e3
+                "convolutions a timed step (wall time of each call, summed):"
+            )?;
+            for c in &self.convolutions {
+                let (ms, calls) = (c.micros as f64 / 1e3 / steps, c.calls as f64 / steps);
+                let figures = format!("{ms:>8.2} ms  ({calls} calls)");
+                write_convolution(f, c.pass, c.streams, &c.shape, &c.plan, &figures)?;
+            }
+            let total: u64 = self.convolutions.iter().map(|c| c.micros).sum();
+            writeln!(
+                f,
+                "{:.1} ms of convolutions a step, against a median step of {:.1} ms; the two \
+                 streams of an inference pass run side by side, so their calls overlap",
+                total as f64 / 1e3 / steps,
+                self.batch as f64 * 1e3 / self.pairs_per_s
             )?;
         }
         write!(
@@ -179,26 +215,47 @@ pub fn peak_rss_mb() -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
-/// Rates of timed steps, in the order they ran, and the page faults taken while they ran.
+/// Rates of timed steps, in the order they ran, the page faults taken while they ran, and
+/// where profiled, the convolutions they ran.
 pub struct Timed {
     pub rates: Vec<f64>,
     pub faults: Option<PageFaults>,
+    pub convolutions: Vec<tune::Calls>,
 }
 
-/// Times `step` (which handles `items` items) `steps` times after one warm-up.
-fn time(steps: usize, items: usize, mut step: impl FnMut() -> Result<()>) -> Result<Timed> {
+/// Times `step` (which handles `items` items) `steps` times after one warm-up, counting the
+/// convolutions of the timed steps where `profile` asks.
+fn time(
+    steps: usize,
+    items: usize,
+    profile: bool,
+    mut step: impl FnMut() -> Result<()>,
+) -> Result<Timed> {
     step()?;
     let before = PageFaults::now();
-    let mut rates = Vec::with_capacity(steps);
-    for _ in 0..steps.max(1) {
-        let start = Instant::now();
-        step()?;
-        rates.push(items as f64 / start.elapsed().as_secs_f64());
-    }
+    let mut timed_steps = || -> Result<Vec<f64>> {
+        let mut rates = Vec::with_capacity(steps);
+        for _ in 0..steps.max(1) {
+            let start = Instant::now();
+            step()?;
+            rates.push(items as f64 / start.elapsed().as_secs_f64());
+        }
+        Ok(rates)
+    };
+    let (rates, convolutions) = if profile {
+        let (rates, calls) = tune::profiled(timed_steps);
+        (rates?, calls)
+    } else {
+        (timed_steps()?, Vec::new())
+    };
     let faults = PageFaults::now()
         .zip(before)
         .map(|(after, before)| after.since(before));
-    Ok(Timed { rates, faults })
+    Ok(Timed {
+        rates,
+        faults,
+        convolutions,
+    })
 }
 
 /// `data` pointed at a fresh synthetic Washington-layout set under `dir`, with crops of
@@ -233,8 +290,12 @@ pub fn run(
     batch: usize,
     steps: usize,
     classes: usize,
+    profile: bool,
 ) -> Result<Report> {
     let batch = batch.max(1);
+    if profile {
+        check_profile(config, mode)?;
+    }
     let size = config.model.image_size;
     let mut served = None;
     let mut tuned = Vec::new();
@@ -247,10 +308,11 @@ pub fn run(
             let timed = Timed {
                 rates,
                 faults: None,
+                convolutions: Vec::new(),
             };
             (timed, Some(g))
         }
-        Mode::Infer => infer(config, batch, steps, classes)?,
+        Mode::Infer => infer(config, batch, steps, classes, profile)?,
         Mode::Tune => {
             if config.backend != BackendKind::Flex {
                 anyhow::bail!(
@@ -262,14 +324,14 @@ pub fn run(
             // inference pass the convolutions only inference runs (the projection blocks'
             // fused form); then inference is timed on what was tuned.
             tune::set_policy(Policy::Retune);
-            time_steps(config, batch, 1, classes, false)?;
+            time_steps(config, batch, 1, classes, false, false)?;
             // Tuned afresh the two streams run one after the other (`backend::side_by_side`),
             // so one pass times them all; a shape met inside another convolution while it is
             // timed runs untimed (`tune::choose`), so inference passes go on until one times
             // nothing new.
             let mut known = tune::tuned().len();
             for _ in 0..4 {
-                infer(config, batch, 1, classes)?;
+                infer(config, batch, 1, classes, false)?;
                 let now = tune::tuned().len();
                 if now == known {
                     break;
@@ -278,11 +340,11 @@ pub fn run(
             }
             tune::set_policy(Policy::On);
             tuned = tune::tuned();
-            infer(config, batch, steps, classes)?
+            infer(config, batch, steps, classes, profile)?
         }
         Mode::Train | Mode::TrainFrozen => {
             let frozen = mode == Mode::TrainFrozen;
-            let timed = time_steps(config, batch, steps, classes, frozen)?;
+            let timed = time_steps(config, batch, steps, classes, frozen, profile)?;
             // Backward costs about twice the forward; frozen backbones need no backward.
             let network = NetworkConfig::for_modality(&config.model, Modality::Rgbd, classes);
             let total = network.forward_flops();
@@ -299,7 +361,7 @@ pub fn run(
         Mode::Preprocess => {
             let dir = tempfile_dir()?;
             let (data, crops) = synthetic_data(config, &dir, batch)?;
-            let timed = time(steps, crops, || {
+            let timed = time(steps, crops, false, || {
                 let _ = std::fs::remove_dir_all(&data.processed);
                 preprocess::run(&data, size, Options::default()).map(|_| ())
             })?;
@@ -321,7 +383,7 @@ pub fn run(
             };
             let device = backend::device(config.backend);
             let mut epoch = 0;
-            let timed = time(steps, indices.len(), || {
+            let timed = time(steps, indices.len(), false, || {
                 epoch += 1;
                 for b in Loader::new(&set, &indices, &options, epoch, &device) {
                     b?;
@@ -355,7 +417,30 @@ pub fn run(
         peak_rss_mb: peak_rss_mb(),
         serve: served,
         tuned,
+        convolutions: timed.convolutions,
     })
+}
+
+/// Refuses `--profile` where the timed steps run no convolution of flex's kernels.
+fn check_profile(config: &Config, mode: Mode) -> Result<()> {
+    if !matches!(
+        mode,
+        Mode::Infer | Mode::Tune | Mode::Train | Mode::TrainFrozen
+    ) {
+        anyhow::bail!(
+            "bench --profile counts the convolutions of --mode infer, tune, train and \
+             train-frozen; --mode {} runs none",
+            clap::ValueEnum::to_possible_value(&mode)
+                .map_or_else(String::new, |v| v.get_name().to_owned())
+        );
+    }
+    if config.backend != BackendKind::Flex {
+        anyhow::bail!(
+            "bench --profile counts the flex kernels' convolutions; backend {} runs none of them",
+            config.backend.name()
+        );
+    }
+    Ok(())
 }
 
 /// Forward passes in eval mode on random inputs, and their paper-FLOP rate.
@@ -364,12 +449,13 @@ fn infer(
     batch: usize,
     steps: usize,
     classes: usize,
+    profile: bool,
 ) -> Result<(Timed, Option<f64>)> {
     let device = backend::device(config.backend);
     let network_config = NetworkConfig::new(config.model.clone(), classes);
     let network = network_config.init(&device)?;
     let [rgb, normals] = random_images(batch, config.model.image_size, &device);
-    let timed = time(steps, batch, || {
+    let timed = time(steps, batch, profile, || {
         let logits = network.forward(rgb.clone(), normals.clone());
         // Reading the result back waits for the device.
         logits.into_data();
@@ -381,13 +467,14 @@ fn infer(
 
 /// Pairs/s of `steps` training steps of the configured fusion network on random inputs, after
 /// one warm-up step: the real step `train` takes (`frozen`: backbones frozen), over the
-/// configured training devices.
+/// configured training devices; `profile` counts the convolutions of the timed steps.
 pub fn time_steps(
     config: &Config,
     batch: usize,
     steps: usize,
     classes: usize,
     frozen: bool,
+    profile: bool,
 ) -> Result<Timed> {
     let devices = backend::autodiff_devices(&config.training_devices());
     let device = devices[0].clone();
@@ -409,7 +496,7 @@ pub fn time_steps(
     let mut stepper = Stepper::new(&config.train, devices);
     // A step takes the model and gives back the updated one.
     let mut model = Some(model);
-    time(steps, batch, || {
+    time(steps, batch, profile, || {
         let current = model.take().expect("each step gives the model back");
         let (updated, _, _) = stepper.step(current, &batch_data, config.train.learning_rate)?;
         model = Some(updated);

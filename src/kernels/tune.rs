@@ -468,6 +468,84 @@ static TUNER: OnceLock<Mutex<Tuner>> = OnceLock::new();
 /// Winograd runs of the forward and of the input gradient.
 static WINOGRAD_RUNS: [AtomicUsize; 2] = [AtomicUsize::new(0), AtomicUsize::new(0)];
 
+/// The calls counted by [`profiled`], one element per pass, shape, streams and plan (a few
+/// dozen for the network, so a search is as quick as a hash).
+static PROFILE: Mutex<Vec<Calls>> = Mutex::new(Vec::new());
+
+/// One pass, shape and plan's calls in a [`profiled`] stretch of work.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Calls {
+    pub pass: Pass,
+    pub shape: Geometry,
+    /// See [`Entry::streams`]: 2 for a stream of an inference pass, whose calls run beside the
+    /// other stream's, so that two calls' wall times overlap.
+    pub streams: usize,
+    pub plan: Plan,
+    pub calls: u64,
+    /// The calls' wall times, summed, in microseconds.
+    pub micros: u64,
+}
+
+fn profile() -> std::sync::MutexGuard<'static, Vec<Calls>> {
+    PROFILE
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// `f`'s result, and the convolutions it ran on plans already chosen (those the tuner timed
+/// while it ran are its own), each with its calls and their summed wall time, the longest
+/// first: where a pass's time goes, in its place in the network rather than alone as in
+/// `cargo bench --bench conv`. One profile at a time: concurrent ones share their counts.
+pub fn profiled<T>(f: impl FnOnce() -> T) -> (T, Vec<Calls>) {
+    profile().clear();
+    let context = CONTEXT.with(Cell::get);
+    let out = within(
+        Context {
+            profiled: true,
+            ..context
+        },
+        f,
+    );
+    let mut calls = std::mem::take(&mut *profile());
+    calls.sort_by_key(|c| std::cmp::Reverse(c.micros));
+    (out, calls)
+}
+
+/// `run(plan)`, counted where the calling thread is [`profiled`].
+fn counted(
+    pass: Pass,
+    g: &Geometry,
+    context: Context,
+    plan: Plan,
+    run: impl FnOnce(Plan) -> Vec<f32>,
+) -> Vec<f32> {
+    if !context.profiled {
+        return run(plan);
+    }
+    let started = Instant::now();
+    let output = run(plan);
+    let micros = started.elapsed().as_micros() as u64;
+    let mut profile = profile();
+    let same = |c: &&mut Calls| {
+        c.pass == pass && c.shape == *g && c.streams == context.streams && c.plan == plan
+    };
+    match profile.iter_mut().find(same) {
+        Some(c) => {
+            c.calls += 1;
+            c.micros += micros;
+        }
+        None => profile.push(Calls {
+            pass,
+            shape: *g,
+            streams: context.streams,
+            plan,
+            calls: 1,
+            micros,
+        }),
+    }
+    output
+}
+
 /// What the convolutions called from a thread run under.
 #[derive(Debug, Clone, Copy)]
 struct Context {
@@ -475,6 +553,8 @@ struct Context {
     policy: Option<Policy>,
     /// See [`Entry::streams`].
     streams: usize,
+    /// Whether its calls are counted for [`profiled`].
+    profiled: bool,
 }
 
 thread_local! {
@@ -482,6 +562,7 @@ thread_local! {
         Cell::new(Context {
             policy: None,
             streams: 1,
+            profiled: false,
         })
     };
 }
@@ -698,12 +779,12 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
     let context = CONTEXT.with(Cell::get);
     let policy = policy();
     match policy {
-        Policy::Off => return run(default),
+        Policy::Off => return counted(pass, g, context, default, run),
         Policy::Winograd(form) => {
             let winograd = candidates(pass, g, machine, threads())
                 .into_iter()
                 .find(|p| matches!(p, Plan::Winograd(t) if t.form == form));
-            return run(winograd.unwrap_or(default));
+            return counted(pass, g, context, winograd.unwrap_or(default), run);
         }
         Policy::On | Policy::Retune => {}
     }
@@ -746,7 +827,7 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
         break (decided, cached);
     };
     if let Some(plan) = decided {
-        return run(plan);
+        return counted(pass, g, context, plan, run);
     }
     let started = Instant::now();
     let timing = Timing;
@@ -1337,6 +1418,57 @@ mod tests {
             Policy::from_env(Some("fast"))
                 .unwrap_err()
                 .contains("\"fast\"")
+        );
+    }
+
+    #[test]
+    fn a_profile_counts_the_calls_it_ran_on_every_thread_and_only_those() {
+        let (alone, beside_it) = (
+            Geometry::square(1, 4, 6, 5, [3, 1, 1]),
+            Geometry::square(1, 5, 6, 4, [1, 1, 0]),
+        );
+        let run = |g: &Geometry| {
+            choose(Pass::Forward, g, |_| {
+                std::thread::sleep(Duration::from_millis(2));
+                vec![1.0]
+            })
+        };
+        // Not profiled: not counted.
+        run(&alone);
+        let (output, calls) = profiled(|| {
+            with_policy(Policy::Off, || {
+                run(&alone);
+                run(&alone);
+                // A stream on another of the pool's threads, as an inference pass runs one.
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(2)
+                    .build()
+                    .unwrap();
+                let streams = (beside(|| run(&alone)), beside(|| run(&beside_it)));
+                pool.install(|| rayon::join(streams.0, streams.1))
+            })
+        });
+        assert_eq!(output, (vec![1.0], vec![1.0]));
+        run(&alone);
+        let default = |g: &Geometry| Plan::default_for(Pass::Forward, g, Machine::current());
+        let of = |g: &Geometry, streams: usize| {
+            calls
+                .iter()
+                .find(|c| c.shape == *g && c.streams == streams)
+                .unwrap_or_else(|| panic!("{g:?} in {streams} streams is missing from {calls:?}"))
+        };
+        assert_eq!(calls.len(), 3, "{calls:?}");
+        for (g, streams, count) in [(alone, 1, 2), (alone, 2, 1), (beside_it, 2, 1)] {
+            let c = of(&g, streams);
+            assert_eq!(
+                (c.pass, c.plan, c.calls),
+                (Pass::Forward, default(&g), count)
+            );
+            assert!(c.micros >= 2_000 * count, "{c:?}");
+        }
+        assert!(
+            calls.windows(2).all(|w| w[0].micros >= w[1].micros),
+            "the longest first: {calls:?}"
         );
     }
 

@@ -13,6 +13,7 @@ use super::TrainConfig;
 use super::rmsprop::RmsProp;
 use crate::data::loader::Batch;
 use crate::inference::int_values;
+use crate::kernels::tune;
 use crate::model::{Modality, Network, RcFusion, SingleStream};
 
 /// Rescales each column (one output unit's incoming weights) to norm at most `max`.
@@ -265,12 +266,13 @@ impl Stepper {
                 .into_iter()
                 .map(|(replica, part)| {
                     let loss = self.loss.clone();
-                    scope.spawn(move || {
+                    // Under the caller's convolution policy and profile.
+                    scope.spawn(tune::carried(move || {
                         let weight = part.indices.len() as f64 / total;
                         let (grads, value, right) =
                             shard_gradients(&loss, &replica, &part, weight)?;
                         Ok((grads.to_device(main, &replica), value, right))
-                    })
+                    }))
                 })
                 .collect();
             workers

@@ -23,6 +23,10 @@ pub struct BenchArgs {
     /// Class count of the benchmarked network.
     #[arg(long, default_value_t = 51)]
     classes: usize,
+    /// Also time each convolution of the timed steps: its pass, shape and plan, its calls
+    /// and their summed wall time (infer, tune, train and train-frozen on flex).
+    #[arg(long)]
+    profile: bool,
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
@@ -30,7 +34,14 @@ pub struct BenchArgs {
 
 pub fn exec(args: BenchArgs) -> Result<()> {
     let config = Config::load(&args.config)?;
-    let report = bench::run(&config, args.mode, args.batch, args.steps, args.classes)?;
+    let report = bench::run(
+        &config,
+        args.mode,
+        args.batch,
+        args.steps,
+        args.classes,
+        args.profile,
+    )?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
