@@ -469,8 +469,9 @@ static TUNER: OnceLock<Mutex<Tuner>> = OnceLock::new();
 static WINOGRAD_RUNS: [AtomicUsize; 2] = [AtomicUsize::new(0), AtomicUsize::new(0)];
 
 /// The calls counted by [`profiled`], one element per pass, shape, streams and plan (a few
-/// dozen for the network, so a search is as quick as a hash).
-static PROFILE: Mutex<Vec<Calls>> = Mutex::new(Vec::new());
+/// dozen for the network, so a search is as quick as a hash), with their wall times summed
+/// whole: microseconds truncated call by call would undercount the short ones.
+static PROFILE: Mutex<Vec<(Calls, Duration)>> = Mutex::new(Vec::new());
 
 /// One pass, shape and plan's calls in a [`profiled`] stretch of work.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -486,7 +487,7 @@ pub struct Calls {
     pub micros: u64,
 }
 
-fn profile() -> std::sync::MutexGuard<'static, Vec<Calls>> {
+fn profile() -> std::sync::MutexGuard<'static, Vec<(Calls, Duration)>> {
     PROFILE
         .lock()
         .unwrap_or_else(|poisoned| poisoned.into_inner())
@@ -506,7 +507,13 @@ pub fn profiled<T>(f: impl FnOnce() -> T) -> (T, Vec<Calls>) {
         },
         f,
     );
-    let mut calls = std::mem::take(&mut *profile());
+    let mut calls: Vec<Calls> = std::mem::take(&mut *profile())
+        .into_iter()
+        .map(|(calls, time)| Calls {
+            micros: time.as_micros() as u64,
+            ..calls
+        })
+        .collect();
     calls.sort_by_key(|c| std::cmp::Reverse(c.micros));
     (out, calls)
 }
@@ -524,24 +531,27 @@ fn counted(
     }
     let started = Instant::now();
     let output = run(plan);
-    let micros = started.elapsed().as_micros() as u64;
+    let elapsed = started.elapsed();
     let mut profile = profile();
-    let same = |c: &&mut Calls| {
+    let same = |(c, _): &&mut (Calls, Duration)| {
         c.pass == pass && c.shape == *g && c.streams == context.streams && c.plan == plan
     };
     match profile.iter_mut().find(same) {
-        Some(c) => {
+        Some((c, time)) => {
             c.calls += 1;
-            c.micros += micros;
+            *time += elapsed;
         }
-        None => profile.push(Calls {
-            pass,
-            shape: *g,
-            streams: context.streams,
-            plan,
-            calls: 1,
-            micros,
-        }),
+        None => profile.push((
+            Calls {
+                pass,
+                shape: *g,
+                streams: context.streams,
+                plan,
+                calls: 1,
+                micros: 0,
+            },
+            elapsed,
+        )),
     }
     output
 }
