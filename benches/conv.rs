@@ -116,7 +116,10 @@ fn rates(
 type Layer = (&'static str, usize, usize, usize, usize, usize, usize, bool);
 
 fn main() {
-    // As `rcfusion` runs: freed buffers are reused, not returned and faulted in again.
+    // As `rcfusion` runs: the heap in huge pages where the kernel gives them only on request
+    // (without, the projections' weights streamed up to 21% slower on a Zen 3), and freed
+    // buffers reused, not returned and faulted in again.
+    rcfusion::backend::heap_in_huge_pages();
     rcfusion::backend::keep_freed_memory();
     let batch = std::env::var("BATCH")
         .ok()

@@ -513,11 +513,9 @@ fn timing_check(config: &Config, network: &NetworkConfig, dataset: Option<&Datas
     let start = Instant::now();
     let timed = bench::time_steps(
         config,
-        batch,
-        1,
         network.num_classes,
         config.train.freeze_backbones,
-        false,
+        bench::Timing::once(batch),
     );
     match (timed, pairs) {
         (Ok(timed), Some((n, what))) => {

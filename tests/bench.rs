@@ -71,6 +71,7 @@ fn bench_reports_every_mode_as_json() {
         }
         assert!(v.get("tuned").is_none(), "{v}");
         assert!(v.get("convolutions").is_none(), "{v}");
+        assert!(v.get("streams_ms").is_none(), "{v}");
     }
 }
 
@@ -91,7 +92,7 @@ fn bench_profile_counts_every_convolution_of_the_timed_steps() {
             "longest first: {v}"
         );
         assert!(micros.iter().all(|&m| m > 0), "{v}");
-        convolutions
+        (convolutions, v)
     };
     let calls = |convolutions: &[serde_json::Value], pass: &str| -> u64 {
         convolutions
@@ -102,21 +103,32 @@ fn bench_profile_counts_every_convolution_of_the_timed_steps() {
     };
     // An inference pass: per stream ResNet-18's 20 convolutions and the nine projection
     // blocks' two each, the two streams side by side.
-    let infer = profile("infer");
+    let (infer, report) = profile("infer");
     assert_eq!(calls(&infer, "forward"), steps * 2 * (20 + 2 * 9));
     assert!(
         infer
             .iter()
             .all(|c| c["streams"] == 2 && c["plan"]["algorithm"].is_string())
     );
+    // When each stream of each timed pass ended: within its step, which also reads the
+    // logits back.
+    let ends = report["streams_ms"].as_array().unwrap();
+    assert_eq!(ends.len() as u64, steps, "{report}");
+    for (pass, rate) in ends.iter().zip(report["step_rates"].as_array().unwrap()) {
+        let step_ms = 2.0 * 1e3 / rate.as_f64().unwrap();
+        let [rgb, depth] = [0, 1].map(|s| pass[s].as_f64().unwrap());
+        assert!(rgb > 0.0 && depth > 0.0, "{report}");
+        assert!(rgb.max(depth) <= step_ms * (1.0 + 1e-9), "{report}");
+    }
     // A training step, the streams one after the other: only the backbones' convolutions,
     // since its projection blocks take their matrix form, each forward, back to its input
     // (but not to the images) and to its weight.
-    let train = profile("train");
+    let (train, report) = profile("train");
     assert_eq!(calls(&train, "forward"), steps * 2 * 20);
     assert_eq!(calls(&train, "input-grad"), steps * 2 * 19);
     assert_eq!(calls(&train, "weight-grad"), steps * 2 * 20);
     assert!(train.iter().all(|c| c["streams"] == 1));
+    assert!(report.get("streams_ms").is_none(), "{report}");
     // Modes that run no convolution refuse it.
     let out = common::command()
         .args(["bench", "--config", config, "--mode", "load", "--profile"])

@@ -4,6 +4,8 @@
 
 pub mod extension;
 
+use std::time::Instant;
+
 use anyhow::{Result, bail};
 use burn::tensor::Device;
 #[cfg(feature = "wgpu")]
@@ -245,8 +247,23 @@ pub fn on_worker_thread<R: Send>(work: impl FnOnce() -> R + Send) -> R {
 /// way ([`tune::beside`]).
 ///
 /// Only for passes that update no state, as for [`on_worker_thread`]; both carry the
-/// caller's [`tune::with_policy`] to the threads they run on.
+/// caller's [`tune::with_policy`] to the threads they run on. Under [`tune::profiled`], the
+/// time each ended is kept ([`tune::streams_ended`]).
 pub fn side_by_side<A: Send, B: Send>(
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    if !tune::profiling() {
+        return streams_side_by_side(a, b);
+    }
+    let start = Instant::now();
+    let ((a, a_end), (b, b_end)) =
+        streams_side_by_side(|| (a(), start.elapsed()), || (b(), start.elapsed()));
+    tune::streams_ended([a_end, b_end]);
+    (a, b)
+}
+
+fn streams_side_by_side<A: Send, B: Send>(
     a: impl FnOnce() -> A + Send,
     b: impl FnOnce() -> B + Send,
 ) -> (A, B) {
@@ -309,6 +326,8 @@ pub(crate) fn seed_for_test(device: &Device, seed: u64) -> std::sync::MutexGuard
 
 #[cfg(test)]
 mod tests {
+    use std::time::Duration;
+
     use super::*;
 
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -351,6 +370,21 @@ mod tests {
             )
         });
         assert_eq!(outer, inner);
+    }
+
+    #[test]
+    fn a_profiled_pass_records_when_each_stream_ended_and_others_record_nothing() {
+        let pause = |ms| move || std::thread::sleep(Duration::from_millis(ms));
+        // Unprofiled, as every pass outside `bench --profile` runs.
+        side_by_side(pause(1), pause(1));
+        let ((), profile) = tune::profiled(|| {
+            side_by_side(pause(60), pause(5));
+        });
+        let ends = profile.stream_ends;
+        assert_eq!(ends.len(), 1, "{ends:?}");
+        let [first, second] = ends[0];
+        assert!(first >= Duration::from_millis(60), "{ends:?}");
+        assert!(second >= Duration::from_millis(5), "{ends:?}");
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! `rcfusion bench`: the real code paths, timed after warm-up.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
@@ -78,6 +78,11 @@ pub struct Report {
     /// summed wall time, the longest first.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub convolutions: Vec<tune::Calls>,
+    /// `--profile` of `--mode infer` or `tune`: when the RGB and the depth stream of each
+    /// timed pass ended, in ms from the pass's start (they run side by side, and the pair
+    /// waits for the later one).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub streams_ms: Vec<[f64; 2]>,
 }
 
 /// Minor (the page was in memory: a fresh or copied mapping) and major (read from disk)
@@ -162,6 +167,27 @@ impl std::fmt::Display for Report {
                 self.batch as f64 * 1e3 / self.pairs_per_s
             )?;
         }
+        if !self.streams_ms.is_empty() {
+            let of =
+                |f: fn(&[f64; 2]) -> f64| -> Vec<f64> { self.streams_ms.iter().map(f).collect() };
+            let lags = of(|[rgb, depth]| (rgb - depth).abs());
+            let rgb_last = self
+                .streams_ms
+                .iter()
+                .filter(|[rgb, depth]| rgb > depth)
+                .count();
+            writeln!(
+                f,
+                "streams of a timed pass: RGB ended at a median {:.1} ms, depth at {:.1}; the \
+                 later one {:.1} ms after the other (median; at most {:.1}), RGB the later in \
+                 {rgb_last} of {}",
+                median(&of(|[rgb, _]| *rgb)),
+                median(&of(|[_, depth]| *depth)),
+                median(&lags),
+                lags.iter().copied().fold(0.0, f64::max),
+                self.streams_ms.len()
+            )?;
+        }
         write!(
             f,
             "{:?} on {}, batch {}: {:.2} {unit} (median of {}; min {:.2}, max {:.2}, spread {:.0}%){}, \
@@ -215,12 +241,34 @@ pub fn peak_rss_mb() -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
+/// What a timing runs: `steps` timed steps at `batch` after one warm-up, their convolutions
+/// counted where `profile` asks.
+#[derive(Debug, Clone, Copy)]
+pub struct Timing {
+    pub batch: usize,
+    pub steps: usize,
+    pub profile: bool,
+}
+
+impl Timing {
+    /// One unprofiled step: a pass that only has to reach every shape, or a rough rate.
+    pub fn once(batch: usize) -> Self {
+        Self {
+            batch,
+            steps: 1,
+            profile: false,
+        }
+    }
+}
+
 /// Rates of timed steps, in the order they ran, the page faults taken while they ran, and
-/// where profiled, the convolutions they ran.
+/// where profiled, the convolutions they ran and when the streams of each pass ended.
+#[derive(Default)]
 pub struct Timed {
     pub rates: Vec<f64>,
     pub faults: Option<PageFaults>,
     pub convolutions: Vec<tune::Calls>,
+    pub stream_ends: Vec<[Duration; 2]>,
 }
 
 /// Times `step` (which handles `items` items) `steps` times after one warm-up, counting the
@@ -242,11 +290,11 @@ fn time(
         }
         Ok(rates)
     };
-    let (rates, convolutions) = if profile {
-        let (rates, calls) = tune::profiled(timed_steps);
-        (rates?, calls)
+    let (rates, convolutions, stream_ends) = if profile {
+        let (rates, profile) = tune::profiled(timed_steps);
+        (rates?, profile.calls, profile.stream_ends)
     } else {
-        (timed_steps()?, Vec::new())
+        (timed_steps()?, Vec::new(), Vec::new())
     };
     let faults = PageFaults::now()
         .zip(before)
@@ -255,6 +303,7 @@ fn time(
         rates,
         faults,
         convolutions,
+        stream_ends,
     })
 }
 
@@ -297,6 +346,11 @@ pub fn run(
         check_profile(config, mode)?;
     }
     let size = config.model.image_size;
+    let timing = Timing {
+        batch,
+        steps,
+        profile,
+    };
     let mut served = None;
     let mut tuned = Vec::new();
     let (timed, gflops) = match mode {
@@ -307,12 +361,11 @@ pub fn run(
             let g = flops * median(&rates) / 1e9;
             let timed = Timed {
                 rates,
-                faults: None,
-                convolutions: Vec::new(),
+                ..Timed::default()
             };
             (timed, Some(g))
         }
-        Mode::Infer => infer(config, batch, steps, classes, profile)?,
+        Mode::Infer => infer(config, classes, timing)?,
         Mode::Tune => {
             if config.backend != BackendKind::Flex {
                 anyhow::bail!(
@@ -324,14 +377,14 @@ pub fn run(
             // inference pass the convolutions only inference runs (the projection blocks'
             // fused form); then inference is timed on what was tuned.
             tune::set_policy(Policy::Retune);
-            time_steps(config, batch, 1, classes, false, false)?;
+            time_steps(config, classes, false, Timing::once(batch))?;
             // Tuned afresh the two streams run one after the other (`backend::side_by_side`),
             // so one pass times them all; a shape met inside another convolution while it is
             // timed runs untimed (`tune::choose`), so inference passes go on until one times
             // nothing new.
             let mut known = tune::tuned().len();
             for _ in 0..4 {
-                infer(config, batch, 1, classes, false)?;
+                infer(config, classes, Timing::once(batch))?;
                 let now = tune::tuned().len();
                 if now == known {
                     break;
@@ -340,11 +393,11 @@ pub fn run(
             }
             tune::set_policy(Policy::On);
             tuned = tune::tuned();
-            infer(config, batch, steps, classes, profile)?
+            infer(config, classes, timing)?
         }
         Mode::Train | Mode::TrainFrozen => {
             let frozen = mode == Mode::TrainFrozen;
-            let timed = time_steps(config, batch, steps, classes, frozen, profile)?;
+            let timed = time_steps(config, classes, frozen, timing)?;
             // Backward costs about twice the forward; frozen backbones need no backward.
             let network = NetworkConfig::for_modality(&config.model, Modality::Rgbd, classes);
             let total = network.forward_flops();
@@ -418,6 +471,11 @@ pub fn run(
         serve: served,
         tuned,
         convolutions: timed.convolutions,
+        streams_ms: timed
+            .stream_ends
+            .iter()
+            .map(|ends| ends.map(|end| end.as_secs_f64() * 1e3))
+            .collect(),
     })
 }
 
@@ -444,13 +502,12 @@ fn check_profile(config: &Config, mode: Mode) -> Result<()> {
 }
 
 /// Forward passes in eval mode on random inputs, and their paper-FLOP rate.
-fn infer(
-    config: &Config,
-    batch: usize,
-    steps: usize,
-    classes: usize,
-    profile: bool,
-) -> Result<(Timed, Option<f64>)> {
+fn infer(config: &Config, classes: usize, timing: Timing) -> Result<(Timed, Option<f64>)> {
+    let Timing {
+        batch,
+        steps,
+        profile,
+    } = timing;
     let device = backend::device(config.backend);
     let network_config = NetworkConfig::new(config.model.clone(), classes);
     let network = network_config.init(&device)?;
@@ -465,17 +522,15 @@ fn infer(
     Ok((timed, Some(g)))
 }
 
-/// Pairs/s of `steps` training steps of the configured fusion network on random inputs, after
-/// one warm-up step: the real step `train` takes (`frozen`: backbones frozen), over the
-/// configured training devices; `profile` counts the convolutions of the timed steps.
-pub fn time_steps(
-    config: &Config,
-    batch: usize,
-    steps: usize,
-    classes: usize,
-    frozen: bool,
-    profile: bool,
-) -> Result<Timed> {
+/// Pairs/s of `timing`'s training steps of the configured fusion network on random inputs:
+/// the real step `train` takes (`frozen`: backbones frozen), over the configured training
+/// devices.
+pub fn time_steps(config: &Config, classes: usize, frozen: bool, timing: Timing) -> Result<Timed> {
+    let Timing {
+        batch,
+        steps,
+        profile,
+    } = timing;
     let devices = backend::autodiff_devices(&config.training_devices());
     let device = devices[0].clone();
     let network = NetworkConfig::for_modality(&config.model, Modality::Rgbd, classes);

@@ -22,12 +22,12 @@
 //! A missing, stale or corrupt cache, or one tuned on another CPU, falls back to the defaults
 //! with a warning and is rewritten by the next tuning; it is never an error.
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Mutex, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
@@ -468,10 +468,29 @@ static TUNER: OnceLock<Mutex<Tuner>> = OnceLock::new();
 /// Winograd runs of the forward and of the input gradient.
 static WINOGRAD_RUNS: [AtomicUsize; 2] = [AtomicUsize::new(0), AtomicUsize::new(0)];
 
-/// The calls counted by [`profiled`], one element per pass, shape, streams and plan (a few
-/// dozen for the network, so a search is as quick as a hash), with their wall times summed
-/// whole: microseconds truncated call by call would undercount the short ones.
-static PROFILE: Mutex<Vec<(Calls, Duration)>> = Mutex::new(Vec::new());
+/// What one [`profiled`] stretch of work has run so far. The calls are one element per pass,
+/// shape, streams and plan (a few dozen for the network, so a search is as quick as a hash),
+/// with their wall times summed whole: microseconds truncated call by call would undercount
+/// the short ones.
+#[derive(Default)]
+struct Recording {
+    calls: Vec<(Calls, Duration)>,
+    stream_ends: Vec<[Duration; 2]>,
+}
+
+/// A [`profiled`] stretch's recording, shared by every thread its work runs on.
+type Recorder = Arc<Mutex<Recording>>;
+
+/// What a [`profiled`] stretch of work ran.
+#[derive(Debug, Default)]
+pub struct Profile {
+    /// The convolutions it ran on plans already chosen (those the tuner timed while it ran are
+    /// its own), the longest first.
+    pub calls: Vec<Calls>,
+    /// For each pass of two streams side by side ([`streams_ended`]), when its first and its
+    /// second stream ended, from the pass's start.
+    pub stream_ends: Vec<[Duration; 2]>,
+}
 
 /// One pass, shape and plan's calls in a [`profiled`] stretch of work.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -487,27 +506,28 @@ pub struct Calls {
     pub micros: u64,
 }
 
-fn profile() -> std::sync::MutexGuard<'static, Vec<(Calls, Duration)>> {
-    PROFILE
+fn recording(recorder: &Recorder) -> std::sync::MutexGuard<'_, Recording> {
+    recorder
         .lock()
         .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// `f`'s result, and the convolutions it ran on plans already chosen (those the tuner timed
-/// while it ran are its own), each with its calls and their summed wall time, the longest
-/// first: where a pass's time goes, in its place in the network rather than alone as in
-/// `cargo bench --bench conv`. One profile at a time: concurrent ones share their counts.
-pub fn profiled<T>(f: impl FnOnce() -> T) -> (T, Vec<Calls>) {
-    profile().clear();
-    let context = CONTEXT.with(Cell::get);
+/// `f`'s result, and what it ran: each convolution with its calls and their summed wall time,
+/// and when the streams of its side-by-side passes ended. That is where a pass's time goes, in
+/// its place in the network rather than alone as in `cargo bench --bench conv`. The recording
+/// follows the work onto the threads it is [`carried`] to; a profile inside `f` keeps what
+/// runs under it to itself, and profiles on other threads are each their own.
+pub fn profiled<T>(f: impl FnOnce() -> T) -> (T, Profile) {
+    let recorder = Recorder::default();
     let out = within(
         Context {
-            profiled: true,
-            ..context
+            profile: Some(recorder.clone()),
+            ..context()
         },
         f,
     );
-    let mut calls: Vec<Calls> = std::mem::take(&mut *profile())
+    let Recording { calls, stream_ends } = std::mem::take(&mut *recording(&recorder));
+    let mut calls: Vec<Calls> = calls
         .into_iter()
         .map(|(calls, time)| Calls {
             micros: time.as_micros() as u64,
@@ -515,33 +535,48 @@ pub fn profiled<T>(f: impl FnOnce() -> T) -> (T, Vec<Calls>) {
         })
         .collect();
     calls.sort_by_key(|c| std::cmp::Reverse(c.micros));
-    (out, calls)
+    (out, Profile { calls, stream_ends })
+}
+
+/// Whether the calling thread runs under [`profiled`] (also the streams' threads of a profiled
+/// pass, which carry its context).
+pub fn profiling() -> bool {
+    CONTEXT.with(|c| c.borrow().profile.is_some())
+}
+
+/// Keeps, for the calling thread's [`profiled`] stretch if any, when the two streams of a pass
+/// run side by side ended, from the pass's start: a pair waits for the later one, and a thread
+/// slowed by the host shows as one stream ending well after the other.
+pub fn streams_ended(ends: [Duration; 2]) {
+    if let Some(recorder) = &context().profile {
+        recording(recorder).stream_ends.push(ends);
+    }
 }
 
 /// `run(plan)`, counted where the calling thread is [`profiled`].
 fn counted(
     pass: Pass,
     g: &Geometry,
-    context: Context,
+    context: &Context,
     plan: Plan,
     run: impl FnOnce(Plan) -> Vec<f32>,
 ) -> Vec<f32> {
-    if !context.profiled {
+    let Some(recorder) = &context.profile else {
         return run(plan);
-    }
+    };
     let started = Instant::now();
     let output = run(plan);
     let elapsed = started.elapsed();
-    let mut profile = profile();
+    let mut recording = recording(recorder);
     let same = |(c, _): &&mut (Calls, Duration)| {
         c.pass == pass && c.shape == *g && c.streams == context.streams && c.plan == plan
     };
-    match profile.iter_mut().find(same) {
+    match recording.calls.iter_mut().find(same) {
         Some((c, time)) => {
             c.calls += 1;
             *time += elapsed;
         }
-        None => profile.push((
+        None => recording.calls.push((
             Calls {
                 pass,
                 shape: *g,
@@ -557,35 +592,42 @@ fn counted(
 }
 
 /// What the convolutions called from a thread run under.
-#[derive(Debug, Clone, Copy)]
+#[derive(Clone)]
 struct Context {
     /// A policy over the process's.
     policy: Option<Policy>,
     /// See [`Entry::streams`].
     streams: usize,
-    /// Whether its calls are counted for [`profiled`].
-    profiled: bool,
+    /// Where its calls are counted, under [`profiled`].
+    profile: Option<Recorder>,
 }
 
 thread_local! {
-    static CONTEXT: Cell<Context> = const {
-        Cell::new(Context {
+    static CONTEXT: RefCell<Context> = const {
+        RefCell::new(Context {
             policy: None,
             streams: 1,
-            profiled: false,
+            profile: None,
         })
     };
 }
 
+/// The calling thread's context.
+fn context() -> Context {
+    CONTEXT.with(|c| c.borrow().clone())
+}
+
 /// Runs `f` under `context`, the thread's own restored after it, returned or unwound.
 fn within<T>(context: Context, f: impl FnOnce() -> T) -> T {
-    struct Restore(Context);
+    struct Restore(Option<Context>);
     impl Drop for Restore {
         fn drop(&mut self) {
-            CONTEXT.with(|c| c.set(self.0));
+            if let Some(own) = self.0.take() {
+                CONTEXT.with(|c| c.replace(own));
+            }
         }
     }
-    let _restore = Restore(CONTEXT.with(|c| c.replace(context)));
+    let _restore = Restore(Some(CONTEXT.with(|c| c.replace(context))));
     f()
 }
 
@@ -699,7 +741,7 @@ pub fn set_policy(policy: Policy) {
 /// The policy of the convolutions called from this thread: its own ([`with_policy`]), else
 /// the process's ([`set_policy`]).
 fn policy() -> Policy {
-    let own = CONTEXT.with(Cell::get).policy;
+    let own = CONTEXT.with(|c| c.borrow().policy);
     own.unwrap_or_else(|| lock().policy)
 }
 
@@ -710,11 +752,10 @@ pub fn retuning() -> bool {
 
 /// Runs `f` with the convolutions called from this thread under `policy`.
 pub fn with_policy<T>(policy: Policy, f: impl FnOnce() -> T) -> T {
-    let context = CONTEXT.with(Cell::get);
     within(
         Context {
             policy: Some(policy),
-            ..context
+            ..context()
         },
         f,
     )
@@ -723,14 +764,14 @@ pub fn with_policy<T>(policy: Policy, f: impl FnOnce() -> T) -> T {
 /// `f`, to be run on another thread under this one's policy ([`with_policy`]) and streams
 /// (the work a forward pass hands to rayon's threads).
 pub fn carried<T>(f: impl FnOnce() -> T + Send) -> impl FnOnce() -> T + Send {
-    let context = CONTEXT.with(Cell::get);
+    let context = context();
     move || within(context, f)
 }
 
 /// [`carried`], for work that runs beside one other of its kind (one of the two streams of an
 /// inference pass): its convolutions use the plans timed among twice this thread's streams.
 pub fn beside<T>(f: impl FnOnce() -> T + Send) -> impl FnOnce() -> T + Send {
-    let context = CONTEXT.with(Cell::get);
+    let context = context();
     let streams = 2 * context.streams;
     move || within(Context { streams, ..context }, f)
 }
@@ -786,15 +827,15 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
     };
     let machine = Machine::current();
     let default = Plan::default_for(pass, g, machine);
-    let context = CONTEXT.with(Cell::get);
+    let context = context();
     let policy = policy();
     match policy {
-        Policy::Off => return counted(pass, g, context, default, run),
+        Policy::Off => return counted(pass, g, &context, default, run),
         Policy::Winograd(form) => {
             let winograd = candidates(pass, g, machine, threads())
                 .into_iter()
                 .find(|p| matches!(p, Plan::Winograd(t) if t.form == form));
-            return counted(pass, g, context, winograd.unwrap_or(default), run);
+            return counted(pass, g, &context, winograd.unwrap_or(default), run);
         }
         Policy::On | Policy::Retune => {}
     }
@@ -837,7 +878,7 @@ pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -
         break (decided, cached);
     };
     if let Some(plan) = decided {
-        return counted(pass, g, context, plan, run);
+        return counted(pass, g, &context, plan, run);
     }
     let started = Instant::now();
     let timing = Timing;
@@ -1445,7 +1486,7 @@ mod tests {
         };
         // Not profiled: not counted.
         run(&alone);
-        let (output, calls) = profiled(|| {
+        let (output, Profile { calls, stream_ends }) = profiled(|| {
             with_policy(Policy::Off, || {
                 run(&alone);
                 run(&alone);
@@ -1480,6 +1521,57 @@ mod tests {
             calls.windows(2).all(|w| w[0].micros >= w[1].micros),
             "the longest first: {calls:?}"
         );
+        assert!(stream_ends.is_empty(), "no pass reported its streams");
+    }
+
+    #[test]
+    fn profiles_at_once_and_within_one_another_each_keep_their_own() {
+        let (outer_shape, inner_shape, other_shape) = (
+            Geometry::square(1, 3, 5, 2, [1, 1, 0]),
+            Geometry::square(1, 2, 5, 3, [1, 1, 0]),
+            Geometry::square(1, 2, 3, 3, [1, 1, 0]),
+        );
+        let run = |g: &Geometry| with_policy(Policy::Off, || choose(Pass::Forward, g, |_| vec![]));
+        let shapes = |profile: &Profile| -> Vec<(Geometry, u64)> {
+            profile.calls.iter().map(|c| (c.shape, c.calls)).collect()
+        };
+        let ((inner, other), outer) = profiled(|| {
+            run(&outer_shape);
+            // Another thread's profile, running while this one does.
+            let other = std::thread::scope(|s| {
+                s.spawn(|| {
+                    profiled(|| {
+                        run(&other_shape);
+                        streams_ended([Duration::from_millis(3), Duration::from_millis(4)]);
+                    })
+                    .1
+                })
+                .join()
+                .unwrap()
+            });
+            let ((), inner) = profiled(|| {
+                run(&inner_shape);
+                run(&inner_shape);
+            });
+            streams_ended([Duration::from_millis(1), Duration::from_millis(2)]);
+            run(&outer_shape);
+            (inner, other)
+        });
+        assert_eq!(shapes(&outer), [(outer_shape, 2)]);
+        assert_eq!(
+            outer.stream_ends,
+            [[Duration::from_millis(1), Duration::from_millis(2)]]
+        );
+        assert_eq!(shapes(&inner), [(inner_shape, 2)]);
+        assert!(inner.stream_ends.is_empty());
+        assert_eq!(shapes(&other), [(other_shape, 1)]);
+        assert_eq!(
+            other.stream_ends,
+            [[Duration::from_millis(3), Duration::from_millis(4)]]
+        );
+        // Outside every profile, nothing is kept.
+        streams_ended([Duration::ZERO; 2]);
+        assert!(!profiling());
     }
 
     /// Held by the tests that time: the process's policy stays off, so the flag that one

@@ -24,7 +24,8 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 51)]
     classes: usize,
     /// Also time each convolution of the timed steps: its pass, shape and plan, its calls
-    /// and their summed wall time (infer, tune, train and train-frozen on flex).
+    /// and their summed wall time (infer, tune, train and train-frozen on flex); for
+    /// inference, also when each of the two streams of every timed pass ended.
     #[arg(long)]
     profile: bool,
     /// Print one JSON object.
