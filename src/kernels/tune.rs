@@ -1569,9 +1569,15 @@ mod tests {
             other.stream_ends,
             [[Duration::from_millis(3), Duration::from_millis(4)]]
         );
-        // Outside every profile, nothing is kept.
-        streams_ended([Duration::ZERO; 2]);
+        // Outside every profile, nothing is kept, for the next profile or any other.
         assert!(!profiling());
+        streams_ended([Duration::ZERO; 2]);
+        run(&outer_shape);
+        let ((), next) = profiled(|| ());
+        assert!(
+            next.calls.is_empty() && next.stream_ends.is_empty(),
+            "{next:?}"
+        );
     }
 
     /// Held by the tests that time: the process's policy stays off, so the flag that one
