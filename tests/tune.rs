@@ -8,6 +8,7 @@ use std::path::Path;
 use std::process::Output;
 
 use rcfusion::kernels::machine::Machine;
+use rcfusion::kernels::tune;
 
 const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/synthetic.toml");
 
@@ -33,7 +34,7 @@ fn stderr(out: &Output) -> String {
 fn entries(cache: &Path) -> Vec<serde_json::Value> {
     let text = std::fs::read(cache.join("conv-plans.json")).unwrap();
     let file: serde_json::Value = serde_json::from_slice(&text).unwrap();
-    assert_eq!(file["format"], 6);
+    assert_eq!(file["format"], tune::FORMAT);
     file["entries"].as_array().unwrap().clone()
 }
 
@@ -143,7 +144,7 @@ fn tuning_off_runs_the_defaults_and_writes_nothing() {
 #[test]
 fn corrupt_stale_and_foreign_caches_fall_back_with_a_warning() {
     let foreign = serde_json::json!({
-        "format": 6,
+        "format": tune::FORMAT,
         "entries": [{
             "cpu": "Some Other CPU", "threads": 64, "pass": "forward", "streams": 1,
             "shape": {"batch": 2, "channels": 64, "height": 16, "width": 16, "out_channels": 64,

@@ -248,14 +248,12 @@ pub fn on_worker_thread<R: Send>(work: impl FnOnce() -> R + Send) -> R {
 ///
 /// Only for passes that update no state, as for [`on_worker_thread`]; both carry the
 /// caller's [`tune::with_policy`] to the threads they run on. Under [`tune::profiled`], the
-/// time each ended is kept ([`tune::streams_ended`]).
+/// time each ended is kept ([`tune::streams_ended`]); two clock reads are nothing against a
+/// pass of tens of milliseconds, so they are taken whether or not a profile keeps them.
 pub fn side_by_side<A: Send, B: Send>(
     a: impl FnOnce() -> A + Send,
     b: impl FnOnce() -> B + Send,
 ) -> (A, B) {
-    if !tune::profiling() {
-        return streams_side_by_side(a, b);
-    }
     let start = Instant::now();
     let ((a, a_end), (b, b_end)) =
         streams_side_by_side(|| (a(), start.elapsed()), || (b(), start.elapsed()));

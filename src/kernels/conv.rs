@@ -450,7 +450,7 @@ impl<'a> View<'a> {
     }
 
     /// The transpose of [`View::rows`]: columns `col_stride` apart, rows contiguous.
-    fn columns(data: &'a [f32], col_stride: usize) -> Self {
+    pub(super) fn columns(data: &'a [f32], col_stride: usize) -> Self {
         Self {
             data,
             row_stride: 1,
@@ -1033,13 +1033,14 @@ pub fn weight_grad(x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
     tune::choose(Pass::WeightGrad, g, |plan| weight_grad_by(plan, x, dy, g))
 }
 
-/// [`weight_grad`] by a given plan. Winograd, dot products and direct convolutions compute no
-/// weight gradient ([`Plan::fits`] says so, and the tuner offers none of them), so those plans
-/// run im2col's default cut.
+/// [`weight_grad`] by a given plan. Dot products and direct convolutions compute no weight
+/// gradient ([`Plan::fits`] says so, and the tuner offers neither), so those plans run
+/// im2col's default cut.
 pub fn weight_grad_by(plan: Plan, x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
     let cuts = match plan {
         Plan::Im2col(cuts) => cuts,
-        Plan::Winograd(_) | Plan::Dots(_) | Plan::Direct(_) => {
+        Plan::Winograd(tiling) => return winograd::weight_grad(x, dy, g, tiling),
+        Plan::Dots(_) | Plan::Direct(_) => {
             Im2col::default_for(Pass::WeightGrad, g, Machine::current())
         }
     };

@@ -30,6 +30,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
+use anyhow::Context as _;
 use serde::{Deserialize, Serialize};
 
 use super::conv::{Geometry, Im2col};
@@ -45,6 +46,13 @@ pub enum Pass {
     Forward,
     InputGrad,
     WeightGrad,
+}
+
+impl Pass {
+    /// 0, 1 and 2, in the order above.
+    fn index(self) -> usize {
+        self as usize
+    }
 }
 
 /// How one convolution runs.
@@ -87,7 +95,7 @@ impl Plan {
             Plan::Im2col(cuts) => cuts.fits(pass, g),
             Plan::Winograd(tiling) => {
                 let pass_ok = match tiling.product {
-                    Product::Gemm => pass != Pass::WeightGrad,
+                    Product::Gemm => true,
                     // As `candidates` offers it: its packed transform is kept with an
                     // inference weight.
                     Product::AlongChannels => pass == Pass::Forward,
@@ -229,7 +237,7 @@ pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine, threads: usize) -
             }
         }
     }
-    if pass != Pass::WeightGrad && winograd::eligible(g) {
+    if winograd::eligible(g) {
         // A chunk's transformed input and products (ξ × (channels + out_channels) × tiles
         // floats, ξ the form's 16 or 36 positions) about the size of L2, and twice and four
         // times that (wider products).
@@ -340,8 +348,8 @@ struct CacheFile {
 /// Bumped whenever a plan's meaning or the set of candidates changes, so an older file is
 /// not read as this one and its shapes are timed again against the new candidates
 /// (format 2: dot products; 3: direct convolutions; 4: Winograd F(4×4, 3×3); 5: streams;
-/// 6: Winograd products along output channels).
-const FORMAT: u32 = 6;
+/// 6: Winograd products along output channels; 7: Winograd weight gradients).
+pub const FORMAT: u32 = 7;
 const FILE_NAME: &str = "conv-plans.json";
 
 /// Pass, shape and [`Entry::streams`].
@@ -412,8 +420,21 @@ fn read_file(path: &Path) -> Result<Option<CacheFile>, String> {
 }
 
 /// Writes `entry` into the cache file, keeping every other entry it holds (other machines'
-/// among them) and dropping an unreadable file's contents.
+/// among them) and dropping an unreadable file's contents. Processes sharing the file (two
+/// trainings tuning at once) take turns through a lock beside it: each reads the file, adds
+/// its entry and renames the new file into place, and unlocked, one would rename over an
+/// entry the other had just added.
 pub fn store(path: &Path, entry: &Entry) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let mut lock_path = path.as_os_str().to_owned();
+    lock_path.push(".lock");
+    let lock = std::fs::File::create(&lock_path)
+        .with_context(|| format!("cannot open {}", Path::new(&lock_path).display()))?;
+    // Released when `lock` is closed, returned or unwound.
+    lock.lock()
+        .with_context(|| format!("cannot lock {}", Path::new(&lock_path).display()))?;
     let mut entries = match read_file(path) {
         Ok(Some(file)) => file.entries,
         _ => Vec::new(),
@@ -421,9 +442,6 @@ pub fn store(path: &Path, entry: &Entry) -> anyhow::Result<()> {
     entries
         .retain(|e| !(e.cpu == entry.cpu && e.threads == entry.threads && e.key() == entry.key()));
     entries.push(entry.clone());
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
     let file = CacheFile {
         format: FORMAT,
         entries,
@@ -465,8 +483,8 @@ struct Tuner {
 }
 
 static TUNER: OnceLock<Mutex<Tuner>> = OnceLock::new();
-/// Winograd runs of the forward and of the input gradient.
-static WINOGRAD_RUNS: [AtomicUsize; 2] = [AtomicUsize::new(0), AtomicUsize::new(0)];
+/// Winograd runs of the forward, the input gradient and the weight gradient.
+static WINOGRAD_RUNS: [AtomicUsize; 3] = [const { AtomicUsize::new(0) }; 3];
 
 /// What one [`profiled`] stretch of work has run so far. The calls are one element per pass,
 /// shape, streams and plan (a few dozen for the network, so a search is as quick as a hash),
@@ -536,12 +554,6 @@ pub fn profiled<T>(f: impl FnOnce() -> T) -> (T, Profile) {
         .collect();
     calls.sort_by_key(|c| std::cmp::Reverse(c.micros));
     (out, Profile { calls, stream_ends })
-}
-
-/// Whether the calling thread runs under [`profiled`] (also the streams' threads of a profiled
-/// pass, which carry its context).
-pub fn profiling() -> bool {
-    CONTEXT.with(|c| c.borrow().profile.is_some())
 }
 
 /// Keeps, for the calling thread's [`profiled`] stretch if any, when the two streams of a pass
@@ -804,11 +816,7 @@ pub fn tuned() -> Vec<Entry> {
 
 /// How many convolutions' `pass` has run as Winograd in this process.
 pub fn winograd_runs(pass: Pass) -> usize {
-    match pass {
-        Pass::Forward => WINOGRAD_RUNS[0].load(Ordering::Relaxed),
-        Pass::InputGrad => WINOGRAD_RUNS[1].load(Ordering::Relaxed),
-        Pass::WeightGrad => 0,
-    }
+    WINOGRAD_RUNS[pass.index()].load(Ordering::Relaxed)
 }
 
 fn threads() -> usize {
@@ -820,8 +828,7 @@ fn threads() -> usize {
 pub fn choose(pass: Pass, g: &Geometry, run: impl Fn(Plan) -> Vec<f32> + Sync) -> Vec<f32> {
     let run = |plan: Plan| {
         if matches!(plan, Plan::Winograd(_)) {
-            let counter = &WINOGRAD_RUNS[usize::from(pass != Pass::Forward)];
-            counter.fetch_add(1, Ordering::Relaxed);
+            WINOGRAD_RUNS[pass.index()].fetch_add(1, Ordering::Relaxed);
         }
         run(plan)
     };
@@ -1135,6 +1142,30 @@ mod tests {
         assert_eq!(load(&path, "B", 2).0.len(), 1);
     }
 
+    /// Writers storing at once each keep their entries: without the lock, one writer's rename
+    /// drops what another added since it read the file (and two threads of one process share
+    /// a temporary name).
+    #[test]
+    fn writers_storing_at_once_lose_no_entry() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("conv-plans.json");
+        let (writers, each) = (4, 12);
+        std::thread::scope(|s| {
+            for w in 0..writers {
+                let path = &path;
+                s.spawn(move || {
+                    for i in 0..each {
+                        let g = shape(1 + w * each + i);
+                        store(path, &entry("cpu", 2, Pass::Forward, g, WINOGRAD)).unwrap();
+                    }
+                });
+            }
+        });
+        let (plans, warnings) = load(&path, "cpu", 2);
+        assert!(warnings.is_empty(), "{warnings:?}");
+        assert_eq!(plans.len(), writers * each);
+    }
+
     #[test]
     fn a_cache_from_another_cpu_or_thread_count_warns_and_gives_no_plans() {
         let dir = tempfile::tempdir().unwrap();
@@ -1199,11 +1230,9 @@ mod tests {
             out_blocks: 1,
         });
         store(&path, &entry("cpu", 2, Pass::Forward, strided, WINOGRAD)).unwrap();
-        store(
-            &path,
-            &entry("cpu", 2, Pass::WeightGrad, shape(4), WINOGRAD),
-        )
-        .unwrap();
+        // Dot products compute the forward pass only.
+        let dots = Plan::Dots(Dots { rows: 4 });
+        store(&path, &entry("cpu", 2, Pass::WeightGrad, shape(4), dots)).unwrap();
         store(&path, &entry("cpu", 2, Pass::InputGrad, shape(4), zero)).unwrap();
         // Products along output channels are a forward plan only.
         let along = |pass| {
@@ -1243,7 +1272,7 @@ mod tests {
                 assert_eq!(plans[0], Plan::default_for(pass, &g, &machine));
                 assert!(plans.iter().all(|p| p.fits(pass, &g)));
                 let winograd = plans.iter().any(|p| matches!(p, Plan::Winograd(_)));
-                let eligible = pass != Pass::WeightGrad && g.stride == [1, 1];
+                let eligible = g.stride == [1, 1];
                 assert_eq!(winograd, eligible, "{pass:?} {g:?}");
                 let along = plans
                     .iter()
@@ -1570,7 +1599,6 @@ mod tests {
             [[Duration::from_millis(3), Duration::from_millis(4)]]
         );
         // Outside every profile, nothing is kept, for the next profile or any other.
-        assert!(!profiling());
         streams_ended([Duration::ZERO; 2]);
         run(&outer_shape);
         let ((), next) = profiled(|| ());

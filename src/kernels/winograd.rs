@@ -17,7 +17,10 @@
 //! 14²); kept packed with the weight, it streams from memory once a call.
 //!
 //! The input gradient of a 3×3 stride-1 convolution is itself one (the weight transposed and
-//! turned by 180°, the padding `2 - p`), so it runs here too.
+//! turned by 180°, the padding `2 - p`), so it runs here too. The weight gradient runs on the
+//! same tiles ([`weight_grad`]): the forward's transformed input, the output gradient through
+//! the adjoint of the output transform, and at each position one matrix product over the
+//! tiles, `(m + 2)²` products instead of `9m²` again.
 
 use std::ops::Range;
 use std::sync::Arc;
@@ -131,6 +134,12 @@ trait Transforms {
 
     /// `dst = row r of Aᵀ m`, where `m` holds the `A` rows `m[0..A]`.
     fn output_row(r: usize, m: &[&[f32]; MAX_SIDE], dst: &mut [f32]);
+
+    /// `Aᵀ` (`M × A`) as numbers, the matrix [`Transforms::output_row`] applies. The weight
+    /// gradient applies its adjoint (`A e Aᵀ`) from these, one loop for both forms: that
+    /// transform is a small part of the pass beside its products, so it is not written out
+    /// row by row as the forward's transforms are.
+    const AT: &'static [[f32; MAX_SIDE]];
 }
 
 // `dst[t] = f(a[t], b[t], …)` for two to five rows, written out as zipped iterators: the
@@ -190,6 +199,11 @@ impl Transforms for F2x2 {
         }
     }
 
+    const AT: &'static [[f32; MAX_SIDE]] = &[
+        [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, -1.0, -1.0, 0.0, 0.0],
+    ];
+
     #[inline(always)]
     fn output_row(r: usize, m: &[&[f32]; MAX_SIDE], dst: &mut [f32]) {
         match r {
@@ -231,6 +245,13 @@ impl Transforms for F4x4 {
             _ => unreachable!("F(4×4, 3×3) tiles have 6 rows"),
         }
     }
+
+    const AT: &'static [[f32; MAX_SIDE]] = &[
+        [1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+        [0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
+        [0.0, 1.0, 1.0, 4.0, 4.0, 0.0],
+        [0.0, 1.0, -1.0, 8.0, -8.0, 1.0],
+    ];
 
     #[inline(always)]
     fn output_row(r: usize, m: &[&[f32]; MAX_SIDE], dst: &mut [f32]) {
@@ -497,6 +518,90 @@ fn transform_output_portable<F: Transforms>(
     }
 }
 
+/// `dst = Σ_r at[r][i] · rows[r]` over the `M` rows of a block: row or column `i` of `A e`.
+#[inline(always)]
+fn adjoint_row(at: &[[f32; MAX_SIDE]], i: usize, rows: &[Vec<f32>], dst: &mut [f32]) {
+    dst.fill(0.0);
+    for (coefficients, row) in at.iter().zip(rows) {
+        let c = coefficients[i];
+        if c != 0.0 {
+            for (d, &r) in dst.iter_mut().zip(row) {
+                *d += c * r;
+            }
+        }
+    }
+}
+
+/// Scratch rows for one output channel and tile row of the output gradient's transform.
+struct GradScratch {
+    /// The tile row's `m` rows of the output gradient, zero past the output's last column.
+    block: Vec<Vec<f32>>,
+    /// `A` down those rows.
+    down: Vec<Vec<f32>>,
+    /// A row of `down` split by column phase, as in [`InputScratch`].
+    phases: Vec<Vec<f32>>,
+}
+
+impl GradScratch {
+    fn new(form: Form, cols: usize) -> Self {
+        let m = form.block();
+        Self {
+            block: vec![vec![0.0; m * cols]; m],
+            down: vec![vec![0.0; m * cols]; m + 2],
+            phases: vec![vec![0.0; cols]; m],
+        }
+    }
+}
+
+/// Writes `E = A e Aᵀ` of the chunk's tiles into `e` (`[ξ][output channel][tile in chunk]`),
+/// `e` each tile's `m × m` block of the output gradient `dy`, zero past the output: the
+/// adjoint of the output transform, applied down the rows and then across, as the input
+/// transform is.
+#[inline(always)]
+fn transform_grad_portable<F: Transforms>(
+    dy: &[f32],
+    g: &Geometry,
+    tiles: Tiles,
+    chunk: &Chunk,
+    e: &mut [f32],
+    scratch: &mut GradScratch,
+) {
+    let (m, side) = (F::M, F::A);
+    let cols = tiles.cols;
+    let chunk_tiles = chunk.images * chunk.rows.len() * cols;
+    let (out_h, out_w) = (g.out_height(), g.out_width());
+    let o_count = g.out_channels;
+    for o in 0..o_count {
+        for (il, image) in (chunk.image..chunk.image + chunk.images).enumerate() {
+            let plane = &dy[(image * o_count + o) * out_h * out_w..][..out_h * out_w];
+            for ty in chunk.rows.clone() {
+                let t0 = (il * chunk.rows.len() + ty - chunk.rows.start) * cols;
+                for (r, row) in scratch.block.iter_mut().enumerate() {
+                    match Some(m * ty + r).filter(|&oh| oh < out_h) {
+                        // The columns past `out_w` are never written, so stay zero.
+                        Some(oh) => row[..out_w].copy_from_slice(&plane[oh * out_w..][..out_w]),
+                        None => row.fill(0.0),
+                    }
+                }
+                for (i, down) in scratch.down.iter_mut().enumerate() {
+                    adjoint_row(F::AT, i, &scratch.block, down);
+                }
+                for (i, down) in scratch.down.iter().enumerate() {
+                    for (p, phase) in scratch.phases.iter_mut().enumerate() {
+                        for (dst, group) in phase.iter_mut().zip(down.chunks_exact(m)) {
+                            *dst = group[p];
+                        }
+                    }
+                    for j in 0..side {
+                        let at = ((i * side + j) * o_count + o) * chunk_tiles + t0;
+                        adjoint_row(F::AT, j, &scratch.phases, &mut e[at..at + cols]);
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// A thread's working memory, kept from call to call: a chunk's transformed input and
 /// products are megabytes, and zeroing them afresh for every chunk took a sixth of layer 1's
 /// time.
@@ -515,82 +620,61 @@ thread_local! {
 // took a third of layer 1's time, so where the CPU has AVX-512, or AVX2 and FMA, they run
 // compiled for it.
 
-/// Copies of `$portable`, each compiled with its `$features` enabled: the same loops on wider
-/// vectors.
+/// `$dispatch(isa, args…)`: `$portable` compiled for `isa` (AVX-512, or AVX2 with FMA), the same
+/// loops on wider vectors, or as it is where the CPU has neither.
 macro_rules! compiled_for {
-    ($portable:ident $args:tt as $($name:ident $features:literal),+) => {
-        $(compiled_for!(@one $name $features $portable $args);)+
-    };
-    (@one $name:ident $features:literal $portable:ident ($($arg:ident: $ty:ty),*)) => {
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = $features)]
-        fn $name<F: Transforms>($($arg: $ty),*) {
-            $portable::<F>($($arg),*)
+    ($(#[$doc:meta])* $dispatch:ident = $portable:ident ($($arg:ident: $ty:ty),*)) => {
+        $(#[$doc])*
+        #[allow(clippy::too_many_arguments)]
+        fn $dispatch<F: Transforms>(isa: Isa, $($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f")]
+            fn avx512<F: Transforms>($($arg: $ty),*) {
+                $portable::<F>($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            fn avx2<F: Transforms>($($arg: $ty),*) {
+                $portable::<F>($($arg),*)
+            }
+            match isa {
+                // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the
+                // function is the portable one compiled for it
+                // (`the_transforms_match_on_every_isa`,
+                // `weight_gradients_match_on_every_isa_and_thread_count`).
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx512 => unsafe { avx512::<F>($($arg),*) },
+                // SAFETY: as for AVX-512.
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx2 => unsafe { avx2::<F>($($arg),*) },
+                _ => $portable::<F>($($arg),*),
+            }
         }
     };
 }
 
-compiled_for!(transform_input_portable(
-    x: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, block: Range<usize>, v: &mut [f32],
-    scratch: &mut InputScratch
-) as transform_input_avx512 "avx512f", transform_input_avx2 "avx2,fma");
-compiled_for!(transform_output_portable(
-    products: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, outputs: Range<usize>,
-    out: Shared, epilogue: Option<&Epilogue>
-) as transform_output_avx512 "avx512f", transform_output_avx2 "avx2,fma");
-
-#[allow(clippy::too_many_arguments)]
-fn transform_input<F: Transforms>(
-    isa: Isa,
-    x: &[f32],
-    g: &Geometry,
-    tiles: Tiles,
-    chunk: &Chunk,
-    block: Range<usize>,
-    v: &mut [f32],
-    scratch: &mut InputScratch,
-) {
-    match isa {
-        // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the function is
-        // the portable one compiled for it (`the_transforms_match_on_every_isa`).
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe {
-            transform_input_avx512::<F>(x, g, tiles, chunk, block, v, scratch)
-        },
-        // SAFETY: as for AVX-512.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { transform_input_avx2::<F>(x, g, tiles, chunk, block, v, scratch) },
-        _ => transform_input_portable::<F>(x, g, tiles, chunk, block, v, scratch),
-    }
-}
-
-/// [`transform_output_portable`] compiled for `isa`, for the output channels `outputs`,
-/// whose products `products` holds (`[ξ][o - outputs.start][tile in chunk]`).
-#[allow(clippy::too_many_arguments)]
-fn transform_output<F: Transforms>(
-    isa: Isa,
-    products: &[f32],
-    g: &Geometry,
-    tiles: Tiles,
-    chunk: &Chunk,
-    outputs: Range<usize>,
-    out: Shared,
-    epilogue: Option<&Epilogue>,
-) {
-    match isa {
-        // SAFETY: as for `transform_input`.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe {
-            transform_output_avx512::<F>(products, g, tiles, chunk, outputs, out, epilogue)
-        },
-        // SAFETY: as for `transform_input`.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe {
-            transform_output_avx2::<F>(products, g, tiles, chunk, outputs, out, epilogue)
-        },
-        _ => transform_output_portable::<F>(products, g, tiles, chunk, outputs, out, epilogue),
-    }
-}
+compiled_for!(
+    /// [`transform_input_portable`] compiled for `isa`.
+    transform_input = transform_input_portable(
+        x: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, block: Range<usize>,
+        v: &mut [f32], scratch: &mut InputScratch
+    )
+);
+compiled_for!(
+    /// [`transform_output_portable`] compiled for `isa`, for the output channels `outputs`,
+    /// whose products `products` holds (`[ξ][o - outputs.start][tile in chunk]`).
+    transform_output = transform_output_portable(
+        products: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, outputs: Range<usize>,
+        out: Shared, epilogue: Option<&Epilogue>
+    )
+);
+compiled_for!(
+    /// [`transform_grad_portable`] compiled for `isa`.
+    transform_grad = transform_grad_portable(
+        dy: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, e: &mut [f32],
+        scratch: &mut GradScratch
+    )
+);
 
 /// `y = conv(x, w)` for a 3×3 stride-1 geometry, then `epilogue`. The weight's transform is
 /// kept with its packs where the caller keeps them (inference's weights do not change), and
@@ -880,6 +964,122 @@ pub fn input_grad(dy: &[f32], w: &[f32], g: &Geometry, tiling: Tiling) -> Vec<f3
     forward(dy, Weight::of(&turned), &transposed, None, tiling)
 }
 
+/// The gradient of the loss with respect to the weight of a 3×3 stride-1 convolution,
+/// `[out_channels, channels, 3, 3]`. Each tile's block of outputs is `Aᵀ (U ⊙ V) A`, linear
+/// in `U = G g Gᵀ`, so the gradient is `Gᵀ (Σ_t E_t ⊙ V_t) G` over the tiles `t`, with `V_t`
+/// the forward's transformed input and `E_t = A e_t Aᵀ` the block `e_t` of the output's
+/// gradient; at each position ξ, the sum over a chunk's tiles is one matrix product
+/// `E[ξ] · V[ξ]ᵀ` (`[out_channels, tiles] · [tiles, channels]`), taken by the matrix library
+/// whatever `tiling.product` says.
+pub fn weight_grad(x: &[f32], dy: &[f32], g: &Geometry, tiling: Tiling) -> Vec<f32> {
+    let isa = Isa::best();
+    match tiling.form {
+        Form::F2x2 => weight_grad_in::<F2x2>(isa, x, dy, g, tiling),
+        Form::F4x4 => weight_grad_in::<F4x4>(isa, x, dy, g, tiling),
+    }
+}
+
+/// [`weight_grad`] in the form `F`, with the transforms compiled for `isa`, which the CPU has.
+fn weight_grad_in<F: Transforms>(
+    isa: Isa,
+    x: &[f32],
+    dy: &[f32],
+    g: &Geometry,
+    tiling: Tiling,
+) -> Vec<f32> {
+    assert!(eligible(g), "Winograd needs a 3×3 stride-1 convolution");
+    check_input(g, x);
+    check_output(g, dy);
+    let xi_count = F::A * F::A;
+    let (o_count, c_count) = (g.out_channels, g.channels);
+    let tiles = Tiles::of(g, F::M);
+    let threads = rayon::current_num_threads();
+    let chunking = chunking(g.batch, tiles.rows, tiles.cols, tiling.tiles, threads);
+    let chunks = all_chunks(&chunking);
+    let blocks: Vec<Range<usize>> =
+        even_split(c_count, c_count.div_ceil(tiling.channels.max(1))).collect();
+    // One sum per thread over consecutive chunks, added in a fixed order: the result does not
+    // depend on scheduling.
+    let per_group = chunks.len().div_ceil(threads).max(1);
+    let partials: Vec<Vec<f32>> = chunks
+        .par_chunks(per_group)
+        .map(|group| {
+            let mut sums = vec![0.0f32; xi_count * o_count * c_count];
+            let mut grad_rows = GradScratch::new(F::FORM, tiles.cols);
+            let (mut v, mut e, mut input_rows) = (Vec::new(), Vec::new(), None);
+            for chunk in group {
+                let chunk_tiles = chunk.images * chunk.rows.len() * tiles.cols;
+                let e = grow(&mut e, xi_count * o_count * chunk_tiles);
+                transform_grad::<F>(isa, dy, g, tiles, chunk, e, &mut grad_rows);
+                let rows = InputScratch::for_shape(&mut input_rows, tiling.form, g, tiles.cols);
+                for block in &blocks {
+                    let v = grow(&mut v, xi_count * block.len() * chunk_tiles);
+                    transform_input::<F>(isa, x, g, tiles, chunk, block.clone(), v, rows);
+                    for xi in 0..xi_count {
+                        let lhs = View::rows(&e[xi * o_count * chunk_tiles..], chunk_tiles);
+                        let rhs = View::columns(&v[xi * block.len() * chunk_tiles..], chunk_tiles);
+                        let dst = &mut sums[xi * o_count * c_count + block.start..];
+                        let dims = (o_count, block.len(), chunk_tiles);
+                        matmul(dims, dst, c_count, true, lhs, rhs);
+                    }
+                }
+            }
+            sums
+        })
+        .collect();
+    let mut partials = partials.into_iter();
+    let mut sums = partials
+        .next()
+        .unwrap_or_else(|| vec![0.0; xi_count * o_count * c_count]);
+    for p in partials {
+        sums.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
+    }
+    transform_weight_grad::<F>(&sums, o_count * c_count)
+}
+
+/// `dw[f] = Gᵀ S[f] G` (3 × 3) for each of the `n` filters `f`, from `sums` (`[ξ][f]`),
+/// [`LANES`] filters at a time so that each step is one vector over them.
+fn transform_weight_grad<F: Transforms>(sums: &[f32], n: usize) -> Vec<f32> {
+    let side = F::A;
+    let mut dw = vec![0.0f32; n * 9];
+    dw.par_chunks_mut(9 * LANES)
+        .enumerate()
+        .for_each(|(lane_block, dw)| {
+            let start = lane_block * LANES;
+            let len = dw.len() / 9;
+            let at = |xi: usize| -> Across {
+                let mut a = Across::default();
+                a[..len].copy_from_slice(&sums[xi * n + start..][..len]);
+                a
+            };
+            // right[i][l] = Σ_j S[i][j] G[j][l]
+            let mut right = [[Across::default(); 3]; MAX_SIDE];
+            for (i, row) in right.iter_mut().enumerate().take(side) {
+                let s: [Across; MAX_SIDE] = std::array::from_fn(|j| {
+                    if j < side {
+                        at(i * side + j)
+                    } else {
+                        Across::default()
+                    }
+                });
+                for (l, dst) in row.iter_mut().enumerate() {
+                    *dst = std::array::from_fn(|f| (0..side).map(|j| F::G[j][l] * s[j][f]).sum());
+                }
+            }
+            for k in 0..3 {
+                for l in 0..3 {
+                    let value: Across = std::array::from_fn(|f| {
+                        (0..side).map(|i| F::G[i][k] * right[i][l][f]).sum()
+                    });
+                    for (filter, &v) in value[..len].iter().enumerate() {
+                        dw[filter * 9 + k * 3 + l] = v;
+                    }
+                }
+            }
+        });
+    dw
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -939,7 +1139,7 @@ mod tests {
             let x = values(g.batch * g.input_len(), 11);
             let w = values(g.out_channels * g.patch_len(), 12);
             let dy = values(g.batch * g.out_channels * g.positions(), 13);
-            let [y, dx, _] = reference(&x, &w, &dy, &g);
+            let [y, dx, dw] = reference(&x, &w, &dy, &g);
             let maps = Maps::new(&g);
             for tiling in tilings(&g) {
                 for (e, expected) in maps.cases(&g, &y) {
@@ -948,6 +1148,8 @@ mod tests {
                 }
                 let got = input_grad(&dy, &w, &g, tiling);
                 close(&got, &dx, &format!("dx {g:?}, {tiling:?}"));
+                let got = weight_grad(&x, &dy, &g, tiling);
+                close(&got, &dw, &format!("dw {g:?}, {tiling:?}"));
             }
         }
     }
@@ -1019,6 +1221,68 @@ mod tests {
             close(&got, &y, &format!("y, {tiling:?} kept"));
         }
         assert_eq!(packs.len(), (0, Form::ALL.len(), Form::ALL.len()));
+    }
+
+    /// The weight gradient sums over a pool's threads in a fixed order, so any number of
+    /// threads gives it, and on each ISA its transforms give what the portable ones give.
+    #[test]
+    fn weight_gradients_match_on_every_isa_and_thread_count() {
+        for g in geometries().into_iter().take(3) {
+            let x = values(g.batch * g.input_len(), 24);
+            let dy = values(g.batch * g.out_channels * g.positions(), 25);
+            for form in Form::ALL {
+                let tiling = Tiling {
+                    form,
+                    tiles: 3,
+                    channels: 2,
+                    product: Product::Gemm,
+                };
+                let on = |isa| match form {
+                    Form::F2x2 => weight_grad_in::<F2x2>(isa, &x, &dy, &g, tiling),
+                    Form::F4x4 => weight_grad_in::<F4x4>(isa, &x, &dy, &g, tiling),
+                };
+                let portable = on(Isa::Portable);
+                for isa in Isa::available() {
+                    close(&on(isa), &portable, &format!("{isa:?} {g:?}, {tiling:?}"));
+                }
+                for threads in [1, 3] {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    let got = pool.install(|| on(Isa::Portable));
+                    close(
+                        &got,
+                        &portable,
+                        &format!("{threads} threads {g:?}, {tiling:?}"),
+                    );
+                }
+            }
+        }
+    }
+
+    /// `Aᵀ` as numbers is the matrix the output transform applies.
+    #[test]
+    fn each_forms_output_matrix_is_its_output_transform() {
+        fn check<F: Transforms>() {
+            for i in 0..F::A {
+                // Row i of an `A × 1` matrix of rows: the unit vector e_i.
+                let rows: Vec<Vec<f32>> = (0..F::A).map(|k| vec![f32::from(k == i)]).collect();
+                for r in 0..F::M {
+                    let mut dst = [0.0f32];
+                    F::output_row(r, &sides(&rows), &mut dst);
+                    assert_eq!(dst[0], F::AT[r][i], "{}: Aᵀ[{r}][{i}]", F::FORM);
+                }
+            }
+            assert_eq!(F::AT.len(), F::M);
+            assert!(
+                F::AT
+                    .iter()
+                    .all(|row| row[F::A..].iter().all(|&c| c == 0.0))
+            );
+        }
+        check::<F2x2>();
+        check::<F4x4>();
     }
 
     #[test]
