@@ -1083,14 +1083,18 @@ fn weight_grad_with(x: &[f32], dy: &[f32], g: &Geometry, cuts: Im2col) -> Vec<f3
             dw
         })
         .collect();
+    sum_in_order(partials, g.out_channels * k)
+}
+
+/// The element-wise sum of `partials` (each `len` long), added first to last so that the
+/// result does not depend on which thread made which.
+pub(super) fn sum_in_order(partials: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
     let mut partials = partials.into_iter();
-    let mut dw = partials
-        .next()
-        .unwrap_or_else(|| vec![0.0; g.out_channels * k]);
+    let mut sum = partials.next().unwrap_or_else(|| vec![0.0; len]);
     for p in partials {
-        dw.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
+        sum.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
     }
-    dw
+    sum
 }
 
 #[cfg(test)]

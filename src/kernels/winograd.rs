@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use super::conv::{
     Chunk, Epilogue, Geometry, Shared, View, Weight, all_chunks, check_epilogue, check_input,
-    check_output, check_weight, chunking, even_split, grow, matmul, unwritten,
+    check_output, check_weight, chunking, even_split, grow, matmul, sum_in_order, unwritten,
 };
 use super::direct::Packed;
 #[cfg(target_arch = "x86_64")]
@@ -1027,13 +1027,7 @@ fn weight_grad_in<F: Transforms>(
             sums
         })
         .collect();
-    let mut partials = partials.into_iter();
-    let mut sums = partials
-        .next()
-        .unwrap_or_else(|| vec![0.0; xi_count * o_count * c_count]);
-    for p in partials {
-        sums.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
-    }
+    let sums = sum_in_order(partials, xi_count * o_count * c_count);
     transform_weight_grad::<F>(&sums, o_count * c_count)
 }
 
