@@ -19,6 +19,9 @@
 //! packed runs over every copy before it is timed, so that its rate is the network's after
 //! its first pass.
 
+#[path = "../src/bin/rcfusion/heap.rs"]
+mod heap;
+
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
@@ -26,10 +29,12 @@ use std::time::Instant;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Distribution, Tensor};
-use rcfusion::kernels::conv::{self, Geometry, Im2col, Packs, Weight};
+use rcfusion::kernels::geometry::Geometry;
 use rcfusion::kernels::machine::Machine;
-use rcfusion::kernels::tune::{self, Pass, Plan};
-use rcfusion::kernels::winograd::Form;
+use rcfusion::kernels::packing::{Packs, Weight};
+use rcfusion::kernels::plan::{Form, Im2col, Pass, Plan};
+use rcfusion::kernels::select;
+use rcfusion::kernels::tune;
 
 /// The fastest of `RUNS` timed calls (default 3) after a first untimed one.
 fn best_of(mut f: impl FnMut()) -> f64 {
@@ -76,7 +81,7 @@ fn rates(
         streams as f64 * flops / seconds / 1e9
     };
     let timed: Vec<(Plan, f64)> =
-        tune::candidates(pass, g, machine, tune::threads_per_stream(streams))
+        select::candidates(pass, g, machine, tune::threads_per_stream(streams))
             .into_iter()
             .map(|plan| (plan, rate(plan)))
             .collect();
@@ -116,11 +121,11 @@ fn rates(
 type Layer = (&'static str, usize, usize, usize, usize, usize, usize, bool);
 
 fn main() {
-    // As `rcfusion` runs: the heap in huge pages where the kernel gives them only on request
-    // (without, the projections' weights streamed up to 21% slower on a Zen 3), and freed
-    // buffers reused, not returned and faulted in again.
-    rcfusion::backend::heap_in_huge_pages();
-    rcfusion::backend::keep_freed_memory();
+    // As `rcfusion` runs: the heap in huge pages where the kernel gives them only on request,
+    // and freed buffers reused, not returned and faulted in again; timed otherwise, the
+    // projections' weights would stream at another pace than in the binary.
+    heap::heap_in_huge_pages();
+    heap::keep_freed_memory();
     let batch = std::env::var("BATCH")
         .ok()
         .and_then(|b| b.parse().ok())
@@ -186,7 +191,7 @@ fn main() {
         let weights: Vec<Vec<f32>> = (0..copies).map(|_| ws.clone()).collect();
         let packs: Vec<Arc<Packs>> = (0..copies).map(|_| Arc::default()).collect();
         let turn = AtomicUsize::new(0);
-        let dy = conv::forward_by(
+        let dy = select::forward_by(
             Plan::default_for(Pass::Forward, &g, machine),
             &xs,
             Weight::of(&ws),
@@ -208,7 +213,7 @@ fn main() {
                         values: &weights[copy],
                         kept: Some(&kept),
                     };
-                    drop(conv::forward_by(plan, &xs, weight, &g, None))
+                    drop(select::forward_by(plan, &xs, weight, &g, None))
                 },
             ),
         )];
@@ -216,13 +221,13 @@ fn main() {
             passes.push((
                 Pass::InputGrad,
                 rates(Pass::InputGrad, &g, flops, (streams, 0), |plan| {
-                    drop(conv::input_grad_by(plan, &dy, &ws, &g))
+                    drop(select::input_grad_by(plan, &dy, &ws, &g))
                 }),
             ));
             passes.push((
                 Pass::WeightGrad,
                 rates(Pass::WeightGrad, &g, flops, (streams, 0), |plan| {
-                    drop(conv::weight_grad_by(plan, &xs, &dy, &g))
+                    drop(select::weight_grad_by(plan, &xs, &dy, &g))
                 }),
             ));
         }

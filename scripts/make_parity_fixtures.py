@@ -7,7 +7,7 @@ pillow:
     python3 scripts/make_parity_fixtures.py
 
 The model (`scripts/rcfusion_torch.py`) is written from the paper's equations on top of
-torchvision's ResNet-18, with the state-dict names the README documents. Its weights are not
+torchvision's ResNet-18, with the state-dict names docs/network.md documents. Its weights are not
 stored: every tensor is filled by a counter-based generator (splitmix64 of the tensor's index and
 the element's index) that the Rust tests reimplement, so both sides build bit-identical weights
 from `parity.json`'s manifest

@@ -8,16 +8,15 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use burn::module::Module;
 use serde::Serialize;
 
 use crate::backend::{self, BackendKind, DeviceSpec};
-use crate::bench;
 use crate::config::Config;
 use crate::data::DataFormat;
-use crate::data::dataset::{self, Dataset};
-use crate::data::loader::{ProcessedSet, Subset};
-use crate::data::preprocess::Settings;
+use crate::data::dataset::Dataset;
+use crate::data::processed::{self, ProcessedSet, Settings, Subset};
+use crate::data::reader;
+use crate::model::checkpoint;
 use crate::model::import::{self, TORCHVISION_RESNET18};
 use crate::model::resnet::ResNet18;
 use crate::model::{Modality, NetworkConfig};
@@ -127,7 +126,7 @@ fn classes(config: &Config, dataset: Option<&Dataset>) -> usize {
 /// `dataset`: what the reader finds; `skips`: what `preprocess` would skip and why.
 fn dataset_checks(config: &Config, checks: &mut Vec<Check>) -> Option<Dataset> {
     let data = &config.data;
-    let set = match dataset::read(data) {
+    let set = match reader::read(data) {
         Ok(set) => set,
         Err(e) => {
             checks.push(check("dataset", Status::Fail, format!("{e:#}")));
@@ -294,7 +293,7 @@ fn weights_file(path: &Path) -> Result<String> {
 /// `processed`: missing, stale (other settings, or other pairs than the dataset's) or current.
 fn processed_check(config: &Config, dataset: Option<&Dataset>) -> Check {
     let dir = &config.data.processed;
-    if !dir.join("manifest.json").is_file() {
+    if !processed::exists(dir) {
         return check(
             "processed",
             Status::Warning,
@@ -384,26 +383,18 @@ fn output_check(config: &Config, network: &NetworkConfig, dataset: Option<&Datas
     if let Err(e) = probe() {
         return check("output", Status::Fail, format!("{e:#}"));
     }
-    // Per stage and split: the best checkpoint, the last epoch's and its optimizer state
-    // (the squared averages, and the momentum buffers where momentum is on).
-    let params = |modality| -> usize {
-        let device = backend::device(BackendKind::Flex);
-        NetworkConfig::for_modality(&network.model, modality, network.num_classes)
-            .init(&device)
-            .map_or(0, |n| match n {
-                crate::model::Network::Fusion(net) => net.num_params(),
-                crate::model::Network::Single { net, .. } => net.num_params(),
-            })
-    };
-    let optimizer_copies = if config.train.momentum > 0.0 { 2 } else { 1 };
-    let stage_bytes: usize = config
+    let stage_bytes: u64 = config
         .train
         .stages
         .iter()
-        .map(|s| params(s.modality()) * 4 * (2 + optimizer_copies))
+        .map(|s| {
+            let network =
+                NetworkConfig::for_modality(&network.model, s.modality(), network.num_classes);
+            checkpoint::stage_bytes(&network, config.train.optimizer_state_copies())
+        })
         .sum();
     let splits = dataset.map_or(WASHINGTON_EVAL[3], |d| d.trials.len().max(1));
-    let needed = (stage_bytes * splits) as u64;
+    let needed = stage_bytes * splits as u64;
     let gb = |b: u64| b as f64 / 1e9;
     match free_bytes(existing) {
         Some(free) if free < needed => check(
@@ -511,15 +502,21 @@ fn timing_check(config: &Config, network: &NetworkConfig, dataset: Option<&Datas
             )
         }));
     let start = Instant::now();
-    let timed = bench::time_steps(
-        config,
+    let rate = train::synthetic_steps(
+        &config.training(),
         network.num_classes,
         config.train.freeze_backbones,
-        bench::Timing::once(batch),
-    );
-    match (timed, pairs) {
-        (Ok(timed), Some((n, what))) => {
-            let rate = timed.rates[0];
+        batch,
+    )
+    .and_then(|mut step| {
+        // The first step warms up; the second is timed.
+        step()?;
+        let started = Instant::now();
+        step()?;
+        Ok(batch as f64 / started.elapsed().as_secs_f64())
+    });
+    match (rate, pairs) {
+        (Ok(rate), Some((n, what))) => {
             let seconds = n as f64 / rate;
             check(
                 "epoch",
@@ -532,12 +529,11 @@ fn timing_check(config: &Config, network: &NetworkConfig, dataset: Option<&Datas
                 ),
             )
         }
-        (Ok(timed), None) => check(
+        (Ok(rate), None) => check(
             "epoch",
             Status::Warning,
             format!(
-                "{:.2} pairs/s at batch {batch}; without a dataset the epoch cannot be sized",
-                timed.rates[0]
+                "{rate:.2} pairs/s at batch {batch}; without a dataset the epoch cannot be sized"
             ),
         ),
         (Err(e), _) => check(

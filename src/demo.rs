@@ -6,9 +6,10 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 use crate::config::Config;
-use crate::data::dataset::{self, DepthSource};
-use crate::data::loader::{ProcessedSet, Subset};
+use crate::data::dataset::DepthSource;
 use crate::data::preprocess;
+use crate::data::processed::{ProcessedSet, Subset};
+use crate::data::reader;
 use crate::data::synth::{SynthSpec, generate};
 use crate::predict::{DepthInput, Pair, Predictor};
 use crate::runs::{RunDir, Stage};
@@ -57,7 +58,7 @@ fn predict_first_test_pair(config: &Config) -> Result<()> {
         .first()
         .context("split 1 of the synthetic set has no test pair")?;
     let sample = &set.samples[first];
-    let raw = dataset::read(&config.data)?;
+    let raw = reader::read(&config.data)?;
     let crops = raw
         .samples
         .iter()

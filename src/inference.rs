@@ -4,7 +4,8 @@
 use anyhow::Result;
 use burn::tensor::{Device, Int, Tensor};
 
-use crate::data::loader::{Loader, LoaderOptions, ProcessedSet};
+use crate::data::loader::{Loader, LoaderOptions};
+use crate::data::processed::ProcessedSet;
 use crate::model::Network;
 
 /// An integer tensor's values, read back to the host.

@@ -15,7 +15,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
 use crate::atomic;
-use crate::data::loader::Validation;
+use crate::data::processed::Validation;
 use crate::model::Modality;
 
 /// One training stage.
@@ -269,5 +269,42 @@ impl RunDir {
 impl Drop for SplitLock {
     fn drop(&mut self) {
         let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Parses `1-10`, `3` or `1,4,7`.
+pub fn parse_splits(text: &str) -> Result<Vec<u32>> {
+    let mut out = Vec::new();
+    for part in text.split(',') {
+        let part = part.trim();
+        let bad = || anyhow::anyhow!("cannot read split list {text:?} (expected 1-10, 3 or 1,4,7)");
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b): (u32, u32) = (
+                    a.trim().parse().map_err(|_| bad())?,
+                    b.trim().parse().map_err(|_| bad())?,
+                );
+                if a == 0 || b < a {
+                    return Err(bad());
+                }
+                out.extend(a..=b);
+            }
+            None => out.push(part.parse().ok().filter(|&n| n > 0).ok_or_else(bad)?),
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_lists_parse_and_bad_ones_are_refused() {
+        assert_eq!(parse_splits("1-3").unwrap(), vec![1, 2, 3]);
+        assert_eq!(parse_splits("2, 5").unwrap(), vec![2, 5]);
+        for bad in ["0", "3-1", "a", "1-", ""] {
+            assert!(parse_splits(bad).is_err(), "{bad}");
+        }
     }
 }

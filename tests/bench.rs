@@ -1,6 +1,6 @@
 //! `rcfusion bench` runs the real paths and reports in the documented JSON shape.
 
-mod common;
+use crate::common;
 
 fn bench(mode: &str) -> serde_json::Value {
     bench_with(

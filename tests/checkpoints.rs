@@ -1,7 +1,7 @@
 //! A checkpoint that is truncated, corrupted, of another network or of another class list is
 //! refused by `eval` and `predict`, saying which, and never answers.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -1,6 +1,6 @@
 //! `rcfusion predict` and `rcfusion import` as a user runs them.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Output;

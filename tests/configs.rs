@@ -1,6 +1,6 @@
 //! Every shipped config parses.
 
-mod common;
+use crate::common;
 
 use rcfusion::config::Config;
 

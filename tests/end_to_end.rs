@@ -1,7 +1,7 @@
 //! The whole job through the binary on a small synthetic set: synth, preprocess, train all
 //! stages, eval, predict — and the errors a user meets on the way.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Output;

@@ -1,12 +1,12 @@
 //! `rcfusion export` against real runtimes: the ONNX model passes `onnx.checker` (full check)
 //! and ONNX Runtime's probabilities equal `rcfusion predict --json`'s, and the safetensors
-//! state dict holds the README's names in PyTorch's layout and imports back bit for bit. The
+//! state dict holds docs/network.md's names in PyTorch's layout and imports back bit for bit. The
 //! networks are the parity fixtures' (GRU, fc and res5-only fusion, RGB-only; 224² and 64²).
 //!
 //! ONNX Runtime and `onnx` come from PyPI into `target/test-data/venv` (`.ci/run` installs
 //! them; `RCFUSION_PYTHON` names another interpreter). In CI a missing runtime is a failure.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -2,7 +2,7 @@
 //! checkpoint is written, between stages, between splits) and a disk that fills up. After
 //! each, `--resume` finds complete checkpoints only and ends where an uninterrupted run ends.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

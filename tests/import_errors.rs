@@ -1,6 +1,6 @@
 //! Weight files that do not fit the model are errors that list every offending tensor.
 
-mod common;
+use crate::common;
 
 use rcfusion::backend;
 use rcfusion::backend::BackendKind;

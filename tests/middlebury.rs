@@ -5,7 +5,7 @@
 //! Depth from disparity with the scene's calibration at this scale: f = 994.978 px,
 //! baseline 193.001 mm, doffs 31.086 px, principal point (311.193, 254.877).
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 

@@ -6,7 +6,7 @@
 //! r, z, n with h' = (1 − z) ⊙ h + z ⊙ n: so the paper's z is ONNX's 1 − z, which is σ of the
 //! negated pre-activation. The mapping below reorders the gate blocks and negates the z block.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -1,7 +1,7 @@
 //! Numerical parity with PyTorch: the fixtures of `scripts/make_parity_fixtures.py` imported
 //! through the real import path must give PyTorch's outputs.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 
@@ -11,8 +11,8 @@ use common::{Case, flat2, flat3, max_abs_diff, max_rel_diff};
 use rcfusion::backend;
 use rcfusion::backend::BackendKind;
 use rcfusion::data::image::{batch, normalised_chw, read_rgb};
-use rcfusion::kernels::tune::{self, Pass, Policy};
-use rcfusion::kernels::winograd::Form;
+use rcfusion::kernels::plan::{Form, Pass};
+use rcfusion::kernels::tune::{self, Policy};
 use rcfusion::model::Network;
 use rcfusion::predict::import_network;
 

@@ -1,7 +1,7 @@
 //! `rcfusion synth` + `rcfusion preprocess`: the processed set, resumability, determinism, and
 //! every kind of bad input.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Output;

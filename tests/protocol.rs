@@ -3,7 +3,7 @@
 //! their name, `check` explains a config check by check, validation can be chosen, and splits
 //! train side by side into one folder while a split is never trained twice at once.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

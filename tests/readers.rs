@@ -3,8 +3,8 @@
 use std::path::Path;
 
 use rcfusion::config::Config;
-use rcfusion::data::loader::{ProcessedSet, Subset};
 use rcfusion::data::preprocess::{self, Options};
+use rcfusion::data::processed::{ProcessedSet, Subset};
 use rcfusion::data::synth::{SynthSpec, generate};
 
 fn write_config(dir: &Path, data: &str) -> Config {

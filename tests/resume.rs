@@ -1,7 +1,7 @@
 //! A training run killed mid-way and resumed ends where an uninterrupted run ends (with
 //! multi-start and gradient clipping on), and a resume refuses a changed model.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

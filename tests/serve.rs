@@ -1,7 +1,7 @@
 //! `rcfusion serve` driven as a robot's client would: the real binary over real TCP with an
 //! HTTP client, and `--stdio` through pipes.
 
-mod common;
+use crate::common;
 
 use std::io::{BufRead, BufReader, Write};
 use std::net::SocketAddr;

@@ -2,7 +2,7 @@
 //! of a command fills it within its budget, later runs reuse it, and a missing, corrupt, stale
 //! or foreign cache falls back to the default plans with a warning, never an error.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Output;

@@ -2,7 +2,7 @@
 //! Vulkan driver is installed (Debian's `mesa-vulkan-drivers` provides a CPU one, which
 //! `.ci/run` installs).
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

@@ -146,91 +146,11 @@ pub fn of(spec: DeviceSpec) -> Device {
     }
 }
 
-/// Keeps freed memory in the heap for the next allocation. Tensors of tens to hundreds of
-/// megabytes are allocated and freed many times a step; glibc serves those above its mmap
-/// threshold with fresh mappings and returns them to the kernel when freed, so every step would
-/// fault their pages in again. Raising the threshold and never trimming the heap costs a few
-/// percent of peak memory (docs/performance.md has the figures).
-///
-/// Every thread allocates from that one heap: the forward pass runs on rayon's threads
-/// ([`on_worker_thread`]), and a thread's own glibc arena (heaps of at most 64 MB) maps larger
-/// blocks afresh whatever the threshold, which took batch-32 inference from 53 thousand page
-/// faults to 630 thousand. Call it before any thread starts.
-pub fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt takes plain integers and only changes allocator parameters; glibc
-    // serialises it against allocations, so calling it at any time is sound.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
-        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
-        libc::mallopt(libc::M_ARENA_MAX, 1);
-    }
-}
-
-/// The glibc tunable (2.35 on) that, at 1, has malloc mark its heap for transparent huge pages.
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-const HUGE_PAGE_TUNABLE: &str = "glibc.malloc.hugetlb";
-
-/// Runs this program again with its heap in transparent huge pages, where the kernel gives
-/// them only to memory marked for them (`madvise` in /sys/kernel/mm/transparent_hugepage/
-/// enabled) and the caller's GLIBC_TUNABLES does not choose otherwise: the weights (over
-/// 400 MB, most of them read once a pass from memory) then cost one TLB entry every 2 MB,
-/// not every 4 KB. On a Zen 3 this took inference at batch 1 from 13.6–14.0 to 14.0–14.2
-/// pairs/s and its page faults from 3,300 to 10 a run, training at batch 32 +2 %, for 2–14 MB
-/// more peak memory (docs/performance.md). glibc reads its tunables only as a program starts,
-/// hence the `exec`; where it fails (no /proc/self/exe, a sandbox), the program goes on with
-/// the pages it has. Call it first, before any thread starts.
-pub fn heap_in_huge_pages() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        use std::os::unix::process::CommandExt;
-        let mode = std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled");
-        // Tunables that are not UTF-8 are the caller's to keep as they are.
-        let tunables = match std::env::var("GLIBC_TUNABLES") {
-            Ok(tunables) => Some(tunables),
-            Err(std::env::VarError::NotPresent) => None,
-            Err(std::env::VarError::NotUnicode(_)) => return,
-        };
-        let Some(tunables) =
-            tunables_for_huge_pages(tunables.as_deref(), &mode.unwrap_or_default())
-        else {
-            return;
-        };
-        let (Ok(program), mut args) = (std::env::current_exe(), std::env::args_os()) else {
-            return;
-        };
-        let mut again = std::process::Command::new(program);
-        if let Some(name) = args.next() {
-            again.arg0(name);
-        }
-        // Returns only where the program could not be run again.
-        let _ = again.args(args).env("GLIBC_TUNABLES", tunables).exec();
-    }
-}
-
-/// The GLIBC_TUNABLES to run again with for a heap in huge pages, given the current ones and
-/// the kernel's transparent-huge-page mode (the text of its `enabled` file, the mode in
-/// brackets); `None` where running again would change nothing: huge pages always or never
-/// given, or the tunable already chosen.
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn tunables_for_huge_pages(tunables: Option<&str>, mode: &str) -> Option<String> {
-    let named = |t: &str| t.split('=').next() == Some(HUGE_PAGE_TUNABLE);
-    let chosen = tunables.is_some_and(|t| t.split(':').any(named));
-    if chosen || !mode.contains("[madvise]") {
-        return None;
-    }
-    Some(match tunables {
-        Some(t) if !t.is_empty() => format!("{t}:{HUGE_PAGE_TUNABLE}=1"),
-        _ => format!("{HUGE_PAGE_TUNABLE}=1"),
-    })
-}
-
 /// Runs `work` on a thread of rayon's pool (where the caller is already one, in place).
 /// A forward pass starts a few hundred parallel loops; started from a thread outside the pool,
-/// each is handed to the workers while the caller sleeps until it ends, and those hand-offs
-/// cost up to 7 % of a batch-1 pair's time on a 2-core Xeon. From a worker, the caller takes part
-/// in each loop instead (docs/performance.md).
+/// each is handed to the workers while the caller sleeps until it ends, and at batch 1 those
+/// hand-offs are a share of the pair's time worth saving. From a worker, the caller takes part
+/// in each loop instead (docs/performance.md, "The thread a forward pass runs on").
 ///
 /// Only for passes that update no state: burn keeps a batch norm's running statistics per
 /// thread and averages the threads' latest updates, so training steps that ran on whichever
@@ -266,10 +186,9 @@ fn streams_side_by_side<A: Send, B: Send>(
     b: impl FnOnce() -> B + Send,
 ) -> (A, B) {
     // Tuned afresh, the two run one after the other, each still timed as beside the other:
-    // side by side, one stream went on through its own layers on the same cores while the
-    // other's thread timed a shape, and the candidates were timed against whatever it ran
-    // meanwhile (layer 1's F(4×4) at 3.6–3.8 ms for two calls at once, against 2.0 in
-    // `cargo bench --bench conv`, so that im2col was kept; docs/performance.md).
+    // side by side, one stream would go on through its own layers on the same cores while the
+    // other's thread timed a shape, and the candidates would be timed against whatever it ran
+    // meanwhile (docs/performance.md, "Plans timed as the streams run").
     if tune::retuning() {
         let a = tune::beside(a)();
         return (a, tune::beside(b)());
@@ -327,32 +246,6 @@ mod tests {
     use std::time::Duration;
 
     use super::*;
-
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    #[test]
-    fn the_heap_is_given_huge_pages_only_where_that_changes_something() {
-        let madvise = "always [madvise] never\n";
-        let tunables = |t, mode| tunables_for_huge_pages(t, mode);
-        assert_eq!(
-            tunables(None, madvise).as_deref(),
-            Some("glibc.malloc.hugetlb=1")
-        );
-        assert_eq!(
-            tunables(Some(""), madvise).as_deref(),
-            Some("glibc.malloc.hugetlb=1")
-        );
-        // The caller's own tunables are kept, and its choice of this one stands.
-        assert_eq!(
-            tunables(Some("glibc.malloc.arena_max=2"), madvise).as_deref(),
-            Some("glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1")
-        );
-        assert_eq!(tunables(Some("glibc.malloc.hugetlb=0"), madvise), None);
-        assert_eq!(tunables(Some("a=1:glibc.malloc.hugetlb=2"), madvise), None);
-        // Huge pages for all memory, for none, or no such file: nothing to ask for.
-        assert_eq!(tunables(None, "[always] madvise never"), None);
-        assert_eq!(tunables(None, "always madvise [never]"), None);
-        assert_eq!(tunables(None, ""), None);
-    }
 
     #[test]
     fn work_runs_on_a_pool_thread_from_outside_the_pool_and_within_it() {

@@ -3,19 +3,22 @@
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use burn::tensor::{Device, Distribution, Tensor, TensorData};
+
 use serde::Serialize;
 
 use crate::backend::{self, BackendKind, DeviceSpec};
 use crate::config::Config;
-use crate::data::loader::{Augment, Batch, Loader, LoaderOptions, ProcessedSet, Subset};
+use crate::data::augment::Augment;
+use crate::data::loader::{Loader, LoaderOptions};
 use crate::data::preprocess::{self, Options};
+use crate::data::processed::{ProcessedSet, Subset};
 use crate::data::synth::{SynthSpec, generate};
 use crate::data::{DataConfig, DataFormat};
-use crate::kernels::conv::Geometry;
-use crate::kernels::tune::{self, Policy};
-use crate::model::{Modality, Network, NetworkConfig};
-use crate::train::{Stepper, Trainable};
+use crate::kernels::geometry::Geometry;
+use crate::kernels::plan::{Pass, Plan};
+use crate::kernels::tune;
+use crate::model::{Modality, NetworkConfig, random_inputs};
+use crate::train;
 
 mod serve;
 
@@ -118,17 +121,17 @@ impl PageFaults {
 /// `figures`.
 fn write_convolution(
     f: &mut std::fmt::Formatter<'_>,
-    pass: tune::Pass,
+    pass: Pass,
     streams: usize,
     shape: &Geometry,
-    plan: &tune::Plan,
+    plan: &Plan,
     figures: &str,
 ) -> std::fmt::Result {
     let pass = match streams {
         1 => format!("{pass:?}"),
         n => format!("{pass:?} ({n} streams)"),
     };
-    let (shape, plan) = (tune::describe(shape), plan.to_string());
+    let (shape, plan) = (shape.to_string(), plan.to_string());
     writeln!(f, "{pass:<21} {shape:<36} {plan:<42} {figures}")
 }
 
@@ -373,42 +376,17 @@ pub fn run(
                     config.backend.name()
                 );
             }
-            // One training step reaches the three passes of every convolution it runs, and one
-            // inference pass the convolutions only inference runs (the projection blocks'
-            // fused form); then inference is timed on what was tuned.
-            tune::set_policy(Policy::Retune);
-            time_steps(config, classes, false, Timing::once(batch))?;
-            // Tuned afresh the two streams run one after the other (`backend::side_by_side`),
-            // so one pass times them all; a shape met inside another convolution while it is
-            // timed runs untimed (`tune::choose`), so inference passes go on until one times
-            // nothing new.
-            let mut known = tune::tuned().len();
-            for _ in 0..4 {
-                infer(config, classes, Timing::once(batch))?;
-                let now = tune::tuned().len();
-                if now == known {
-                    break;
-                }
-                known = now;
-            }
-            tune::set_policy(Policy::On);
-            tuned = tune::tuned();
+            tuned = tune::tune_every_shape(
+                || time_steps(config, classes, false, Timing::once(batch)).map(drop),
+                || infer(config, classes, Timing::once(batch)).map(drop),
+            )?;
             infer(config, classes, timing)?
         }
         Mode::Train | Mode::TrainFrozen => {
             let frozen = mode == Mode::TrainFrozen;
             let timed = time_steps(config, classes, frozen, timing)?;
-            // Backward costs about twice the forward; frozen backbones need no backward.
             let network = NetworkConfig::for_modality(&config.model, Modality::Rgbd, classes);
-            let total = network.forward_flops();
-            let single = NetworkConfig::for_modality(&config.model, Modality::Rgb, classes);
-            let backbones = 2.0 * single.forward_flops();
-            let per_pair = if frozen {
-                backbones + 3.0 * (total - backbones)
-            } else {
-                3.0 * total
-            };
-            let g = per_pair * median(&timed.rates) / 1e9;
+            let g = network.training_flops(frozen) * median(&timed.rates) / 1e9;
             (timed, Some(g))
         }
         Mode::Preprocess => {
@@ -511,7 +489,7 @@ fn infer(config: &Config, classes: usize, timing: Timing) -> Result<(Timed, Opti
     let device = backend::device(config.backend);
     let network_config = NetworkConfig::new(config.model.clone(), classes);
     let network = network_config.init(&device)?;
-    let [rgb, normals] = random_images(batch, config.model.image_size, &device);
+    let [rgb, normals] = random_inputs(batch, config.model.image_size, &device);
     let timed = time(steps, batch, profile, || {
         let logits = network.forward(rgb.clone(), normals.clone());
         // Reading the result back waits for the device.
@@ -522,52 +500,16 @@ fn infer(config: &Config, classes: usize, timing: Timing) -> Result<(Timed, Opti
     Ok((timed, Some(g)))
 }
 
-/// Pairs/s of `timing`'s training steps of the configured fusion network on random inputs:
-/// the real step `train` takes (`frozen`: backbones frozen), over the configured training
-/// devices.
-pub fn time_steps(config: &Config, classes: usize, frozen: bool, timing: Timing) -> Result<Timed> {
+/// Pairs/s of `timing`'s training steps of the configured fusion network on random inputs
+/// (`frozen`: backbones frozen), the step `train` takes, over the configured training devices.
+fn time_steps(config: &Config, classes: usize, frozen: bool, timing: Timing) -> Result<Timed> {
     let Timing {
         batch,
         steps,
         profile,
     } = timing;
-    let devices = backend::autodiff_devices(&config.training_devices());
-    let device = devices[0].clone();
-    let network = NetworkConfig::for_modality(&config.model, Modality::Rgbd, classes);
-    let Network::Fusion(mut model) = network.init(&device)? else {
-        unreachable!("an rgbd config builds a fusion network")
-    };
-    if frozen {
-        model = model.freeze_backbones();
-    }
-    let [rgb, normals] = random_images(batch, config.model.image_size, &device);
-    let labels: Vec<i64> = (0..batch as i64).map(|i| i % classes as i64).collect();
-    let batch_data = Batch {
-        rgb,
-        normals,
-        labels: Tensor::from_data(TensorData::new(labels, [batch]), &device),
-        indices: (0..batch).collect(),
-    };
-    let mut stepper = Stepper::new(&config.train, devices);
-    // A step takes the model and gives back the updated one.
-    let mut model = Some(model);
-    time(steps, batch, profile, || {
-        let current = model.take().expect("each step gives the model back");
-        let (updated, _, _) = stepper.step(current, &batch_data, config.train.learning_rate)?;
-        model = Some(updated);
-        Ok(())
-    })
-}
-
-/// Two `[batch, 3, size, size]` standard-normal images: a batch of RGB and normal inputs.
-fn random_images(batch: usize, size: usize, device: &Device) -> [Tensor<4>; 2] {
-    [(); 2].map(|_| {
-        Tensor::<4>::random(
-            [batch, 3, size, size],
-            Distribution::Normal(0.0, 1.0),
-            device,
-        )
-    })
+    let step = train::synthetic_steps(&config.training(), classes, frozen, batch)?;
+    time(steps, batch, profile, step)
 }
 
 /// A fresh scratch folder under the system temp dir.

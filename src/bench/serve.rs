@@ -12,7 +12,7 @@ use serde::Serialize;
 use super::median;
 use crate::backend;
 use crate::config::Config;
-use crate::data::preprocess::Settings;
+use crate::data::processed::Settings;
 use crate::model::NetworkConfig;
 use crate::model::checkpoint::CheckpointInfo;
 use crate::predict::{Predictor, PreparedPair};

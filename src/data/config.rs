@@ -6,9 +6,8 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
+use super::augment::Augment;
 use super::depth::{DepthEncoding, Intrinsics};
-use super::lists::{ListDepth, ListGroup, OcidLayout};
-use super::loader::Augment;
 
 /// Which reader understands the dataset on disk.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -32,6 +31,54 @@ pub enum Square {
     Pad,
     /// Stretch to a square (the authors' code).
     Stretch,
+}
+
+/// `[data.ocid]`: where the OCID crops keep what, relative to `root` (defaults: the authors'
+/// distribution).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OcidLayout {
+    pub train_list: PathBuf,
+    pub test_list: PathBuf,
+    pub train_root: PathBuf,
+    pub test_root: PathBuf,
+    pub rgb_dir: String,
+    pub normals_dir: String,
+}
+
+impl Default for OcidLayout {
+    fn default() -> Self {
+        Self {
+            train_list: "split_files_and_labels/arid20_clean_sync_instances.txt".into(),
+            test_list: "split_files_and_labels/arid10_clean_sync_instances.txt".into(),
+            train_root: "ARID20_crops".into(),
+            test_root: "ARID10_crops".into(),
+            rgb_dir: "squared_rgb".into(),
+            normals_dir: "surfnorm++".into(),
+        }
+    }
+}
+
+/// What the depth column of a generic list holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ListDepth {
+    /// 16-bit millimetres, encoded by `depth_encoding`.
+    #[default]
+    Raw,
+    /// An already encoded 3-channel image.
+    Encoded,
+}
+
+/// What the fourth column of a generic list holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ListGroup {
+    /// `train` or `test`: one fixed split.
+    #[default]
+    Split,
+    /// An instance id; trials come from the `splits` file (testinstance_ids format).
+    Instance,
 }
 
 /// `[data]`: where the dataset is and how it becomes training-ready image pairs.

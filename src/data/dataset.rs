@@ -5,9 +5,6 @@ use std::path::{Component, Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
-use super::config::{DataConfig, DataFormat};
-use super::{lists, wrgbd};
-
 /// Where a sample's depth image comes from.
 #[derive(Debug, Clone, PartialEq)]
 pub enum DepthSource {
@@ -86,15 +83,6 @@ pub struct Dataset {
     pub trials: Vec<Trial>,
     /// Complete pairs found before `every_nth` kept every n-th of them.
     pub found: usize,
-}
-
-/// Reads the dataset `data` describes.
-pub fn read(data: &DataConfig) -> Result<Dataset> {
-    match data.format {
-        DataFormat::Wrgbd => wrgbd::read(data),
-        DataFormat::Ocid => lists::read_ocid(data),
-        DataFormat::List => lists::read_list(data),
-    }
 }
 
 /// Reads a class list: one name per line, in class-index order.

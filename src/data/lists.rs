@@ -2,64 +2,15 @@
 //! generic CSV/TSV list (JHUIT-50 or any private dataset).
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result, bail};
-use serde::{Deserialize, Serialize};
 
-use super::config::DataConfig;
+use super::config::{DataConfig, ListDepth, ListGroup};
 use super::dataset::{
     Dataset, DepthSource, Location, RawSample, Skip, Trial, id_from_path, inside,
 };
-use super::wrgbd::read_trials;
-
-/// `[data.ocid]`: where the OCID crops keep what, relative to `root` (defaults: the authors'
-/// distribution).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct OcidLayout {
-    pub train_list: PathBuf,
-    pub test_list: PathBuf,
-    pub train_root: PathBuf,
-    pub test_root: PathBuf,
-    pub rgb_dir: String,
-    pub normals_dir: String,
-}
-
-impl Default for OcidLayout {
-    fn default() -> Self {
-        Self {
-            train_list: "split_files_and_labels/arid20_clean_sync_instances.txt".into(),
-            test_list: "split_files_and_labels/arid10_clean_sync_instances.txt".into(),
-            train_root: "ARID20_crops".into(),
-            test_root: "ARID10_crops".into(),
-            rgb_dir: "squared_rgb".into(),
-            normals_dir: "surfnorm++".into(),
-        }
-    }
-}
-
-/// What the depth column of a generic list holds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ListDepth {
-    /// 16-bit millimetres, encoded by `depth_encoding`.
-    #[default]
-    Raw,
-    /// An already encoded 3-channel image.
-    Encoded,
-}
-
-/// What the fourth column of a generic list holds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ListGroup {
-    /// `train` or `test`: one fixed split.
-    #[default]
-    Split,
-    /// An instance id; trials come from the `splits` file (testinstance_ids format).
-    Instance,
-}
+use super::trials::read_trials;
 
 fn read_text(path: &Path, what: &str) -> Result<String> {
     std::fs::read_to_string(path).with_context(|| format!("cannot read {what} {}", path.display()))

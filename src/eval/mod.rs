@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use crate::atomic;
 use crate::backend::{self, BackendKind};
-use crate::data::loader::{ProcessedSet, Subset, Validation};
+use crate::data::processed::{ProcessedSet, Subset, Validation};
 use crate::inference::{Inference, infer};
 use crate::model::checkpoint;
 use crate::runs::{RunDir, Stage, read_metrics, recorded_validation};
@@ -140,29 +140,6 @@ pub struct EvalReport {
     /// How the evaluated checkpoints were selected, as their training states record it: each
     /// `[train] validation` setting that occurs (`none`: the last epoch, no model selection).
     pub validation: BTreeSet<&'static str>,
-}
-
-/// Parses `1-10`, `3` or `1,4,7`.
-pub fn parse_splits(text: &str) -> Result<Vec<u32>> {
-    let mut out = Vec::new();
-    for part in text.split(',') {
-        let part = part.trim();
-        let bad = || anyhow::anyhow!("cannot read split list {text:?} (expected 1-10, 3 or 1,4,7)");
-        match part.split_once('-') {
-            Some((a, b)) => {
-                let (a, b): (u32, u32) = (
-                    a.trim().parse().map_err(|_| bad())?,
-                    b.trim().parse().map_err(|_| bad())?,
-                );
-                if a == 0 || b < a {
-                    return Err(bad());
-                }
-                out.extend(a..=b);
-            }
-            None => out.push(part.parse().ok().filter(|&n| n > 0).ok_or_else(bad)?),
-        }
-    }
-    Ok(out)
 }
 
 /// What `eval` reads of the configuration.
@@ -479,15 +456,6 @@ pub fn table(report: &EvalReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn split_lists_parse_and_bad_ones_are_refused() {
-        assert_eq!(parse_splits("1-3").unwrap(), vec![1, 2, 3]);
-        assert_eq!(parse_splits("2, 5").unwrap(), vec![2, 5]);
-        for bad in ["0", "3-1", "a", "1-", ""] {
-            assert!(parse_splits(bad).is_err(), "{bad}");
-        }
-    }
 
     #[test]
     fn per_class_accuracy_and_most_confused_read_the_matrix_by_rows() {

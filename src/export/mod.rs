@@ -19,7 +19,7 @@ use crate::model::checkpoint::CheckpointInfo;
 pub enum Format {
     /// An ONNX model (opset 17) with the preprocessing's normalisation inside.
     Onnx,
-    /// A PyTorch state dict with the README's names, for `scripts/rcfusion_torch.py`.
+    /// A PyTorch state dict with docs/network.md's names, for `scripts/rcfusion_torch.py`.
     Safetensors,
 }
 

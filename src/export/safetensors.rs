@@ -1,4 +1,4 @@
-//! The network as a PyTorch state dict in safetensors, with the README's names (`rgb.*`,
+//! The network as a PyTorch state dict in safetensors, with docs/network.md's names (`rgb.*`,
 //! `depth.*`, `proj_rgb.{l}.*`, `gru.*`, `classifier.*`, `fc.*`, `backbone.*`) and PyTorch's
 //! layouts, so that `scripts/rcfusion_torch.py` loads it with `load_state_dict` (strict) and
 //! `rcfusion import` reads it back into the same network.

@@ -19,67 +19,45 @@
 //! each position's input broadcast to the vectors, from the same planes. Only the outputs that
 //! exist are computed, which suits the small deep maps. The weight is read packed 16 output
 //! channels to a vector ([`Packed`]), which a caller that keeps a weight's
-//! [`Packs`](super::conv::Packs) from call to call (inference's, whose weights do not change)
+//! [`Packs`] from call to call (inference's, whose weights do not change)
 //! packs once, as ONNX Runtime reorders its weights once, when a session is made.
 
 use std::ops::Range;
 use std::sync::Arc;
 
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
-use super::conv::{
-    Epilogue, Geometry, Shared, Weight, check_epilogue, check_input, check_weight, empty_product,
-    even_split, grow, unwritten, valid_range, write_mapped,
-};
-#[cfg(target_arch = "x86_64")]
-use super::lanes::{Avx2, Avx512};
-use super::lanes::{Isa, LANES, Lanes, Portable};
+use super::chunking::even_split;
+use super::geometry::{Geometry, valid_range};
+use super::isa::{Isa, Kernel, Registers};
+use super::lanes::{LANES, Lanes};
 use super::machine::Machine;
-
-/// How the work is cut: register tiles of `rows` output channels × `vectors` vectors of
-/// positions (or, along output channels, `rows` positions × `vectors` vectors of output
-/// channels), and `channels` input channels multiplied per pass over an image's outputs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub struct Direct {
-    pub rows: usize,
-    pub vectors: usize,
-    pub channels: usize,
-    /// What a vector's 16 lanes hold (plans cached before there was a choice hold positions).
-    #[serde(default)]
-    pub along: Along,
-}
-
-/// What the lanes of a tile's vectors run along.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Along {
-    /// 16 neighbouring positions, each weight element broadcast to them.
-    #[default]
-    Positions,
-    /// 16 output channels, each input element broadcast to them.
-    Channels,
-}
+use super::output::{
+    Epilogue, Shared, check_epilogue, empty_product, grow, write_mapped, written_by,
+};
+#[cfg(doc)]
+use super::packing::Packs;
+use super::packing::{Packed, Weight};
+use super::plan::{Along, Direct, Pass};
 
 /// The register tiles (rows × vectors) of AVX-512 (and the baseline), each 24 accumulators;
 /// the fewer the vectors, the less a small map's last tile computes past its end.
 const WIDE_TILES: [(usize, usize); 3] = [(12, 2), (8, 3), (6, 4)];
 
 /// AVX2's: 6 accumulators (12 of its 16 registers), with a vector of inputs and a broadcast
-/// weight beside them. 3 × 2 and 2 × 3 need one and three registers more, and their spilled
-/// sums made them the slower in every shape the tuner timed on a Zen 3 (docs/performance.md).
+/// weight beside them. 3 × 2 and 2 × 3 need one and three registers more, and spill their
+/// sums (docs/performance.md, "Vector instructions").
 const NARROW_TILES: [(usize, usize); 1] = [(6, 1)];
 
 /// Tiles one row shorter than a cut's, for the positions along output channels to be spread
 /// evenly over tiles that each keep the adders busy.
 const SHORTER_TILES: [(usize, usize); 1] = [(5, 1)];
 
-/// The register tiles that suit this CPU's registers, for the tuner to offer.
-pub fn tiles() -> &'static [(usize, usize)] {
-    if Isa::best().holds_wide_tiles() {
-        &WIDE_TILES
-    } else {
-        &NARROW_TILES
+/// The register tiles that suit `registers`, for the tuner to offer.
+pub fn tiles(registers: Registers) -> &'static [(usize, usize)] {
+    match registers {
+        Registers::Wide => &WIDE_TILES,
+        Registers::Narrow => &NARROW_TILES,
     }
 }
 
@@ -95,27 +73,60 @@ impl Direct {
         }
     }
 
-    /// Whether it reads the weight packed (its tiles run along output channels), which a
-    /// caller that keeps the weight's packs then packs once.
-    pub fn reads_packed_weight(&self) -> bool {
-        self.along == Along::Channels
-    }
-
-    /// Whether it is one of the tiles, of any CPU's: each runs on every CPU, the slower where
-    /// its sums do not fit the registers.
-    pub fn fits(&self) -> bool {
+    /// Whether it can run `pass`: a forward pass by one of the tiles, of any CPU's (each runs
+    /// on every CPU, the slower where its sums do not fit the registers).
+    pub fn fits(&self, pass: Pass) -> bool {
         let tile = (self.rows, self.vectors);
-        (WIDE_TILES.contains(&tile) || NARROW_TILES.contains(&tile)) && self.channels >= 1
+        let tile_ok = WIDE_TILES.contains(&tile) || NARROW_TILES.contains(&tile);
+        pass == Pass::Forward && tile_ok && self.channels >= 1
     }
-}
 
-/// Whether the default plan for `g`'s forward pass is a direct convolution: a strided kernel
-/// that is not a patchify (k×k stride k) projection, on a CPU with AVX-512. Measured with
-/// `cargo bench --bench conv` and the tuner on an AVX-512 Xeon, the direct plan beat im2col's
-/// default 1.2–4× on conv1 and the 1×1 and 3×3 stride-2 layers at batch 1 and 32; elsewhere
-/// the tuner decides.
-pub fn by_default(g: &Geometry) -> bool {
-    g.stride.iter().any(|&s| s > 1) && !g.is_patchify() && Isa::best() == Isa::Avx512
+    /// Whether the default plan for `g`'s pass is a direct convolution: the forward pass of a
+    /// strided kernel that is not a patchify (k×k stride k) projection, on a CPU with AVX-512,
+    /// where im2col would gather its matrix sample by sample; elsewhere the tuner decides.
+    pub fn is_default(pass: Pass, g: &Geometry, isa: Isa) -> bool {
+        let strided = g.stride.iter().any(|&s| s > 1) && !g.is_patchify();
+        pass == Pass::Forward && strided && isa.is_avx512()
+    }
+
+    /// The cuts offered the tuner for a forward pass: each of the CPU's register tiles, with
+    /// blocks of input channels whose reads for a tile fill half of L1, and with them all in
+    /// one block; along output channels, with blocks whose packed weight fills a quarter of L2,
+    /// and all in one, except for a k×k stride-k projection: its packed weight (up to 51 MB)
+    /// comes from memory at each call in the network but stays in L3 while the tuner times it,
+    /// which would make it look faster than the dot products that run it faster in the
+    /// network.
+    pub fn candidates(
+        pass: Pass,
+        g: &Geometry,
+        machine: &Machine,
+        registers: Registers,
+    ) -> Vec<Self> {
+        if pass != Pass::Forward {
+            return Vec::new();
+        }
+        let along_channels = !g.is_patchify();
+        let mut cuts = Vec::new();
+        for &(rows, vectors) in tiles(registers) {
+            let l1 = block_channels(g, vectors, machine.l1d_bytes / 2);
+            let l2 = packed_block_channels(g, vectors, machine.l2_bytes / 4);
+            let blocks = [(Along::Positions, l1), (Along::Channels, l2)];
+            let blocks = blocks
+                .into_iter()
+                .filter(|b| along_channels || b.0 != Along::Channels);
+            for (along, block) in blocks {
+                for channels in [block, g.channels] {
+                    cuts.push(Self {
+                        rows,
+                        vectors,
+                        channels,
+                        along,
+                    });
+                }
+            }
+        }
+        cuts
+    }
 }
 
 /// Input channels a block, in near-equal blocks, such that what a tile of `vectors` vectors
@@ -150,8 +161,8 @@ struct Layout {
     /// Plane rows and columns.
     height: usize,
     width: usize,
-    /// The output's columns and positions, worked out once (each a division by the stride,
-    /// which per tile and channel took 3 % of conv1's time).
+    /// The output's columns and positions, worked out once: each is a division by the stride,
+    /// too dear to repeat per tile and channel.
     out_width: usize,
     positions: usize,
     /// For each im2col row (input channel, kernel row, kernel column): where its tap reads
@@ -259,10 +270,13 @@ pub fn forward(
     cut: Direct,
 ) -> Vec<f32> {
     let w = weight.values;
-    check_input(g, x);
-    check_weight(g, w);
+    g.check_input(x);
+    g.check_weight(w);
     check_epilogue(g, &epilogue);
-    assert!(cut.fits(), "{cut:?} is not a direct-convolution tile");
+    assert!(
+        cut.fits(Pass::Forward),
+        "{cut:?} is not a direct-convolution tile"
+    );
     if let Some(y) = empty_product(g, &epilogue) {
         return y;
     }
@@ -299,7 +313,7 @@ pub fn forward(
     };
     // The weight packed, where the tiles run along output channels: kept with the weight
     // where the caller keeps it, else packed for this call.
-    let packed = cut.reads_packed_weight().then(|| match weight.kept {
+    let packed = (cut.along == Along::Channels).then(|| match weight.kept {
         Some(packs) => packs().along_channels(w, g, cut.vectors),
         None => Arc::new(Packed::new(w, g, cut.vectors)),
     });
@@ -307,49 +321,53 @@ pub fn forward(
     // Taken, not borrowed: a thread waiting on the tasks below may run another call's.
     let mut planes = PLANES.take();
     grow(&mut planes, per_fill * image_len + slack);
-    // SAFETY: every output is written before the function returns: the tasks cover each
-    // image's output channels and tiles once, and a tile's last block writes each of its
-    // positions that exist (the earlier blocks' sums are kept in the task's scratch);
-    // `direct_convolutions_match_the_definition` sees a NaN wherever one is missed.
-    let mut y = unsafe { unwritten(g.batch * g.out_channels * g.positions()) };
-    let out = Shared::new(&mut y);
-    for first in (0..g.batch).step_by(per_fill) {
-        let images = first..(first + per_fill).min(g.batch);
-        layout.fill(x, g, images.clone(), &mut planes);
-        let planes = &planes[..];
-        let tasks: Vec<Task> = images
-            .flat_map(|image| {
-                let layout = &layout;
-                let epilogue = epilogue.as_ref();
-                (0..g.out_channels).step_by(band_rows).flat_map(move |o| {
-                    even_split(tiles, spans).map(move |tiles| Task {
-                        planes: &planes[(image - first) * image_len..],
-                        w,
-                        packed,
-                        g,
-                        layout,
-                        cut,
-                        image,
-                        outputs: o..(o + band_rows).min(g.out_channels),
-                        tiles,
-                        epilogue,
-                        l2_floats,
+    let isa = Isa::best();
+    let fill = |out: Shared| {
+        for first in (0..g.batch).step_by(per_fill) {
+            let images = first..(first + per_fill).min(g.batch);
+            layout.fill(x, g, images.clone(), &mut planes);
+            let planes = &planes[..];
+            let tasks: Vec<Task> = images
+                .flat_map(|image| {
+                    let layout = &layout;
+                    let epilogue = epilogue.as_ref();
+                    (0..g.out_channels).step_by(band_rows).flat_map(move |o| {
+                        even_split(tiles, spans).map(move |tiles| Task {
+                            planes: &planes[(image - first) * image_len..],
+                            w,
+                            packed,
+                            g,
+                            layout,
+                            cut,
+                            image,
+                            outputs: o..(o + band_rows).min(g.out_channels),
+                            tiles,
+                            epilogue,
+                            l2_floats,
+                        })
                     })
                 })
-            })
-            .collect();
-        tasks
-            .par_iter()
-            .for_each_init(Scratch::default, |scratch, task| task.run(out, scratch));
-    }
+                .collect();
+            tasks
+                .par_iter()
+                .for_each_init(Scratch::default, |scratch, task| {
+                    task.run(isa, out, scratch)
+                });
+        }
+    };
+    // SAFETY: every output is written: the tasks cover each image's output channels and
+    // tiles once, and a tile's last block writes each of its positions that exist (the earlier
+    // blocks' sums are kept in the task's scratch); `direct_convolutions_match_the_definition`
+    // sees a NaN wherever one is missed.
+    let y = unsafe { written_by(g.output_len(), fill) };
     PLANES.set(planes);
     y
 }
 
 thread_local! {
     /// The calling thread's phase planes, kept from call to call: the fill writes every
-    /// element that a kept output reads, so the buffer needs no zeroing (zeroing, of the
-    /// planes and the output, took 4–6 % of conv1's and layer 1's time at batch 1).
+    /// element that a kept output reads, so the buffer needs no zeroing, which would be a pass
+    /// over megabytes on every call.
     static PLANES: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
@@ -375,36 +393,14 @@ struct Task<'a> {
 }
 
 impl Task<'_> {
-    /// Writes the task's outputs into `y`, which no other task writes those elements of.
-    fn run(&self, y: Shared, scratch: &mut Scratch) {
-        self.run_on(Isa::best(), y, scratch)
-    }
-
-    /// [`Task::run`] on `isa`'s kernels, which the CPU has.
-    fn run_on(&self, isa: Isa, y: Shared, scratch: &mut Scratch) {
-        match isa {
-            // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the
-            // function is the portable driver over that ISA's kernels
-            // (`the_portable_kernels_match_the_cpus_own` runs each).
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { self.run_avx512(y, scratch) },
-            // SAFETY: as for AVX-512.
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { self.run_avx2(y, scratch) },
-            _ => self.run_by::<Portable>(y, scratch),
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    fn run_avx512(&self, y: Shared, scratch: &mut Scratch) {
-        self.run_by::<Avx512>(y, scratch)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn run_avx2(&self, y: Shared, scratch: &mut Scratch) {
-        self.run_by::<Avx2>(y, scratch)
+    /// Writes the task's outputs into `y`, which no other task writes those elements of, on
+    /// `isa`'s kernels.
+    fn run(&self, isa: Isa, y: Shared, scratch: &mut Scratch) {
+        isa.run(RunTask {
+            task: self,
+            y,
+            scratch,
+        })
     }
 
     /// Block by block of input channels and group by group of weight rows (sized to stay in
@@ -412,7 +408,7 @@ impl Task<'_> {
     /// of the group in turn; along output channels, each block of the group's packed weight
     /// multiplied by every tile of positions in turn.
     #[inline(always)]
-    fn run_by<L: Lanes>(&self, y: Shared, scratch: &mut Scratch) {
+    fn run_by<L: Lanes>(&self, lanes: L, y: Shared, scratch: &mut Scratch) {
         let taps = self.g.kernel[0] * self.g.kernel[1];
         let blocks = self.g.channels.div_ceil(self.cut.channels);
         // Along output channels the sums are kept for whole blocks of output channels.
@@ -448,8 +444,8 @@ impl Task<'_> {
             for group in self.outputs.clone().step_by(per_group) {
                 let group = group..(group + per_group).min(self.outputs.end);
                 match self.cut.along {
-                    Along::Positions => self.group::<L>(group, &pass, y, scratch),
-                    Along::Channels => self.group_along_channels::<L>(group, &pass, y, scratch),
+                    Along::Positions => self.group(lanes, group, &pass, y, scratch),
+                    Along::Channels => self.group_along_channels(lanes, group, &pass, y, scratch),
                 }
             }
         }
@@ -458,7 +454,14 @@ impl Task<'_> {
     /// The tiles of output channels `group` along the task's positions, over the block's input
     /// channels.
     #[inline(always)]
-    fn group<L: Lanes>(&self, group: Range<usize>, pass: &Block, y: Shared, scratch: &mut Scratch) {
+    fn group<L: Lanes>(
+        &self,
+        lanes: L,
+        group: Range<usize>,
+        pass: &Block,
+        y: Shared,
+        scratch: &mut Scratch,
+    ) {
         let step = LANES * self.cut.vectors;
         for tile in self.tiles.clone() {
             let q = tile * step;
@@ -476,7 +479,7 @@ impl Task<'_> {
                     planes,
                     packed: &[],
                 };
-                self.dispatch::<L>(rows, at, pass, y, scratch);
+                self.dispatch(lanes, rows, at, pass, y, scratch);
                 o += rows;
             }
         }
@@ -487,6 +490,7 @@ impl Task<'_> {
     #[inline(always)]
     fn group_along_channels<L: Lanes>(
         &self,
+        lanes: L,
         group: Range<usize>,
         pass: &Block,
         y: Shared,
@@ -523,7 +527,7 @@ impl Task<'_> {
                     planes: self.planes,
                     packed: w,
                 };
-                self.dispatch::<L>(rows, at, pass, y, scratch);
+                self.dispatch(lanes, rows, at, pass, y, scratch);
                 (p, tile) = (p + rows, tile + 1);
             }
         }
@@ -531,25 +535,33 @@ impl Task<'_> {
 
     /// The tile of `rows` (at most the cut's) and the cut's vectors at `at`.
     #[inline(always)]
-    fn dispatch<L: Lanes>(&self, rows: usize, at: Tile, pass: &Block, y: Shared, s: &mut [f32]) {
+    fn dispatch<L: Lanes>(
+        &self,
+        l: L,
+        rows: usize,
+        at: Tile,
+        pass: &Block,
+        y: Shared,
+        s: &mut [f32],
+    ) {
         match (rows, self.cut.vectors) {
-            (12, 2) => self.tile::<L, 12, 2>(at, pass, y, s),
-            (8, 3) => self.tile::<L, 8, 3>(at, pass, y, s),
-            (6, 4) => self.tile::<L, 6, 4>(at, pass, y, s),
-            (6, 1) => self.tile::<L, 6, 1>(at, pass, y, s),
-            (5, 1) => self.tile::<L, 5, 1>(at, pass, y, s),
-            (4, 1) => self.tile::<L, 4, 1>(at, pass, y, s),
-            (4, 2) => self.tile::<L, 4, 2>(at, pass, y, s),
-            (4, 3) => self.tile::<L, 4, 3>(at, pass, y, s),
-            (4, _) => self.tile::<L, 4, 4>(at, pass, y, s),
-            (2, 1) => self.tile::<L, 2, 1>(at, pass, y, s),
-            (2, 2) => self.tile::<L, 2, 2>(at, pass, y, s),
-            (2, 3) => self.tile::<L, 2, 3>(at, pass, y, s),
-            (2, _) => self.tile::<L, 2, 4>(at, pass, y, s),
-            (_, 1) => self.tile::<L, 1, 1>(at, pass, y, s),
-            (_, 2) => self.tile::<L, 1, 2>(at, pass, y, s),
-            (_, 3) => self.tile::<L, 1, 3>(at, pass, y, s),
-            (_, _) => self.tile::<L, 1, 4>(at, pass, y, s),
+            (12, 2) => self.tile::<L, 12, 2>(l, at, pass, y, s),
+            (8, 3) => self.tile::<L, 8, 3>(l, at, pass, y, s),
+            (6, 4) => self.tile::<L, 6, 4>(l, at, pass, y, s),
+            (6, 1) => self.tile::<L, 6, 1>(l, at, pass, y, s),
+            (5, 1) => self.tile::<L, 5, 1>(l, at, pass, y, s),
+            (4, 1) => self.tile::<L, 4, 1>(l, at, pass, y, s),
+            (4, 2) => self.tile::<L, 4, 2>(l, at, pass, y, s),
+            (4, 3) => self.tile::<L, 4, 3>(l, at, pass, y, s),
+            (4, _) => self.tile::<L, 4, 4>(l, at, pass, y, s),
+            (2, 1) => self.tile::<L, 2, 1>(l, at, pass, y, s),
+            (2, 2) => self.tile::<L, 2, 2>(l, at, pass, y, s),
+            (2, 3) => self.tile::<L, 2, 3>(l, at, pass, y, s),
+            (2, _) => self.tile::<L, 2, 4>(l, at, pass, y, s),
+            (_, 1) => self.tile::<L, 1, 1>(l, at, pass, y, s),
+            (_, 2) => self.tile::<L, 1, 2>(l, at, pass, y, s),
+            (_, 3) => self.tile::<L, 1, 3>(l, at, pass, y, s),
+            (_, _) => self.tile::<L, 1, 4>(l, at, pass, y, s),
         }
     }
 
@@ -560,6 +572,7 @@ impl Task<'_> {
     #[inline(always)]
     fn tile<L: Lanes, const R: usize, const V: usize>(
         &self,
+        lanes: L,
         at: Tile,
         pass: &Block,
         y: Shared,
@@ -573,7 +586,7 @@ impl Task<'_> {
                     std::array::from_fn(|r| &self.w[(at.o + r) * patch..][pass.k.clone()]);
                 // SAFETY: every row offset is at most `farthest`, and `group` checked that the
                 // planes hold `farthest + 16 · V` floats from `at.q` on.
-                let mut values = unsafe { L::gathers::<R, V>(w, at.planes, rows) };
+                let mut values = unsafe { lanes.gathers::<R, V>(w, at.planes, rows) };
                 for (r, values) in values.iter_mut().enumerate() {
                     self.emit(at.o + r, at.q, values.as_flattened_mut(), pass, y, sums);
                 }
@@ -602,8 +615,9 @@ impl Task<'_> {
                 // SAFETY: every row offset is at most `farthest`, every position's number at
                 // most the last output's, and `group_along_channels` checked that the planes
                 // hold their sum.
-                let values =
-                    unsafe { L::broadcast_inputs::<R, V>(at.packed, at.planes, rows, q, earlier) };
+                let values = unsafe {
+                    lanes.broadcast_inputs::<R, V>(at.packed, at.planes, rows, q, earlier)
+                };
                 if let Some(kept) = kept
                     && !pass.last
                 {
@@ -669,6 +683,22 @@ impl Task<'_> {
     }
 }
 
+/// [`Task::run_by`], for [`Isa::run`].
+struct RunTask<'a, 't> {
+    task: &'a Task<'t>,
+    y: Shared<'a>,
+    scratch: &'a mut Scratch,
+}
+
+impl Kernel for RunTask<'_, '_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<L: Lanes>(self, lanes: L) {
+        self.task.run_by(lanes, self.y, self.scratch)
+    }
+}
+
 /// The rows of the next tile: the cut's where `left` has them, else the most of 4, 2 and 1.
 fn tile_rows(rows: usize, left: usize) -> usize {
     match left {
@@ -676,71 +706,6 @@ fn tile_rows(rows: usize, left: usize) -> usize {
         4.. => 4,
         2.. => 2,
         _ => 1,
-    }
-}
-
-/// A weight packed for the tiles along `vectors` vectors of output channels: block by block
-/// of `16 · vectors` output channels, for each im2col row, the block's weights of it, zeros
-/// past the last output channel.
-pub struct Packed {
-    vectors: usize,
-    patch: usize,
-    out_channels: usize,
-    values: Vec<[f32; LANES]>,
-}
-
-impl Packed {
-    /// `w` (`[out_channels, patch]`, as `g` has it) packed for tiles of `vectors` vectors.
-    pub fn new(w: &[f32], g: &Geometry, vectors: usize) -> Self {
-        check_weight(g, w);
-        let patch = g.patch_len();
-        let block = LANES * vectors;
-        let mut values = vec![[0.0; LANES]; g.out_channels.div_ceil(block) * patch * vectors];
-        values
-            .par_chunks_mut((patch * vectors).max(1))
-            .enumerate()
-            .for_each(|(b, packed)| {
-                for v in 0..vectors {
-                    let first = b * block + v * LANES;
-                    // A vector's rows side by side, read element by element into its lanes.
-                    let rows: [&[f32]; LANES] = std::array::from_fn(|lane| {
-                        let o = first + lane;
-                        if o < g.out_channels {
-                            &w[o * patch..][..patch]
-                        } else {
-                            &[]
-                        }
-                    });
-                    let dst = packed[v..].iter_mut().step_by(vectors);
-                    dst.enumerate().for_each(|(e, d)| {
-                        *d = std::array::from_fn(|lane| rows[lane].get(e).copied().unwrap_or(0.0))
-                    });
-                }
-            });
-        Self {
-            vectors,
-            patch,
-            out_channels: g.out_channels,
-            values,
-        }
-    }
-
-    /// Whether it is `g`'s weight packed for tiles of `vectors` vectors.
-    pub(super) fn fits(&self, g: &Geometry, vectors: usize) -> bool {
-        (self.vectors, self.patch, self.out_channels) == (vectors, g.patch_len(), g.out_channels)
-    }
-
-    /// Im2col rows a block of output channels (the patch).
-    pub(super) fn patch_len(&self) -> usize {
-        self.patch
-    }
-
-    /// The im2col rows `k` of the block of output channels from `o` on (a multiple of the
-    /// block): `vectors` vectors a row.
-    pub(super) fn rows(&self, o: usize, k: Range<usize>) -> &[[f32; LANES]] {
-        let block = o / (LANES * self.vectors);
-        let at = (block * self.patch + k.start) * self.vectors;
-        &self.values[at..][..k.len() * self.vectors]
     }
 }
 
@@ -788,8 +753,8 @@ impl Block {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::conv::Packs;
-    use crate::kernels::conv::tests::{close, forward_matches_the_definition, values};
+    use crate::kernels::packing::Packs;
+    use crate::kernels::reference::{close, forward_matches_the_definition, values};
 
     fn g(
         batch: usize,
@@ -899,7 +864,7 @@ mod tests {
             } else {
                 vectors.len()
             };
-            assert_eq!(packs.len(), (expected, 0, 0), "{g:?}");
+            assert_eq!(packs.counts(), (expected, 0, 0), "{g:?}");
         }
     }
 
@@ -951,12 +916,14 @@ mod tests {
                 epilogue: None,
                 l2_floats: 64,
             };
-            let mut portable = vec![0.0; g.out_channels * g.positions()];
-            task.run_by::<Portable>(Shared::new(&mut portable), &mut Scratch::default());
+            let len = g.out_channels * g.positions();
+            // SAFETY: the task covers all of the image's outputs (all its output channels and
+            // tiles), so it writes every element.
+            let on =
+                |isa| unsafe { written_by(len, |y| task.run(isa, y, &mut Scratch::default())) };
+            let portable = on(Isa::Portable);
             for isa in Isa::available() {
-                let mut fast = vec![0.0; portable.len()];
-                task.run_on(isa, Shared::new(&mut fast), &mut Scratch::default());
-                close(&portable, &fast, &format!("{isa:?} {cut:?}"));
+                close(&portable, &on(isa), &format!("{isa:?} {cut:?}"));
             }
         }
     }

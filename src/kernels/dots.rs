@@ -11,22 +11,15 @@
 //! 16 columns, each weight element broadcast to them.
 
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
-use super::conv::{
-    Chunk, Epilogue, Geometry, Source, check_epilogue, check_input, check_weight, empty_product,
-    im2col, write_mapped,
-};
-#[cfg(target_arch = "x86_64")]
-use super::lanes::{Avx2, Avx512};
-use super::lanes::{Isa, LANES, Lanes, Portable};
+use super::chunking::Chunk;
+use super::geometry::Geometry;
+use super::im2col::{Source, im2col};
+use super::isa::{Isa, Kernel, Registers};
+use super::lanes::{LANES, Lanes};
 use super::machine::Machine;
-
-/// How the work is cut: `rows` output channels per task.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub struct Dots {
-    pub rows: usize,
-}
+use super::output::{Epilogue, check_epilogue, empty_product, write_mapped};
+use super::plan::{Dots, Pass};
 
 /// The most output columns (batch × positions) the plan is offered for. Beyond, a band of
 /// weight rows is reused by so many columns that packing it pays, and im2col's products win.
@@ -45,23 +38,36 @@ impl Dots {
         }
     }
 
-    pub fn fits(&self) -> bool {
-        self.rows >= 1
+    /// Whether it can run `pass` on `g`: dot products compute the forward pass only.
+    pub fn fits(&self, pass: Pass) -> bool {
+        pass == Pass::Forward && self.rows >= 1
+    }
+
+    /// Whether the default plan for `g`'s forward pass is dot products: few columns and a
+    /// weight larger than L2, which the network reads from memory once per call, and which
+    /// im2col would pack for a few columns; the tuner settles the backbone's such shapes.
+    pub fn is_default(pass: Pass, g: &Geometry, machine: &Machine) -> bool {
+        pass == Pass::Forward
+            && eligible(g)
+            && 4 * g.out_channels * g.patch_len() > machine.l2_bytes
+    }
+
+    /// The bands offered the tuner, for a forward pass with few columns: the default's, half
+    /// and twice as many output channels.
+    pub fn candidates(pass: Pass, g: &Geometry, threads: usize) -> Vec<Self> {
+        if pass != Pass::Forward || !eligible(g) {
+            return Vec::new();
+        }
+        let d = Self::default_for(g, threads);
+        [d.rows, d.rows / 2, d.rows * 2]
+            .map(|rows| Self { rows: rows.max(1) })
+            .to_vec()
     }
 }
 
 /// Whether `g`'s output has few enough columns for the plan to be offered.
 pub fn eligible(g: &Geometry) -> bool {
     g.batch * g.positions() <= MAX_COLUMNS
-}
-
-/// Whether the default plan for `g`'s forward pass is dot products: few columns and a weight
-/// larger than L2, which the network reads from memory once per call. Measured so (weights
-/// read cold, `BATCH=1 cargo bench --bench conv`), dot products beat im2col's default
-/// 1.4–3.8× on the projection blocks' such shapes; the tuner settles the backbone's (layer 4
-/// at batch 1 goes either way between runs).
-pub fn streams(g: &Geometry, machine: &Machine) -> bool {
-    eligible(g) && 4 * g.out_channels * g.patch_len() > machine.l2_bytes
 }
 
 /// `y = conv(x, w)`, then `epilogue`, by dot products: `[batch, out_channels, out_h, out_w]`.
@@ -72,8 +78,8 @@ pub fn forward(
     epilogue: Option<Epilogue>,
     cuts: Dots,
 ) -> Vec<f32> {
-    check_input(g, x);
-    check_weight(g, w);
+    g.check_input(x);
+    g.check_weight(w);
     check_epilogue(g, &epilogue);
     let (k, positions) = (g.patch_len(), g.positions());
     let columns = g.batch * positions;
@@ -81,6 +87,7 @@ pub fn forward(
         return y;
     }
     let patches = Patches::new(x, g);
+    let isa = Isa::best();
     // `[out_channels, columns]`, which is `y` itself for one image.
     let mut products = vec![0.0f32; g.out_channels * columns];
     let rows = cuts.rows.max(1);
@@ -89,7 +96,7 @@ pub fn forward(
         .zip(w.par_chunks(rows * k))
         .enumerate()
         .for_each(|(band, (out, w))| {
-            patches.multiply(w, k, out);
+            patches.multiply(isa, w, k, out);
             if g.batch == 1
                 && let Some(e) = &epilogue
             {
@@ -102,7 +109,7 @@ pub fn forward(
     if g.batch == 1 {
         return products;
     }
-    let mut y = vec![0.0f32; g.batch * g.out_channels * positions];
+    let mut y = vec![0.0f32; g.output_len()];
     y.par_chunks_mut(g.out_channels * positions)
         .enumerate()
         .for_each(|(image, planes)| {
@@ -184,47 +191,39 @@ impl Patches {
         Patches::Rows { data, columns }
     }
 
-    /// `out[r][n] = Σ_e w[r][e] · patch_n[e]` for a band of weight rows (`[rows, k]`).
-    fn multiply(&self, w: &[f32], k: usize, out: &mut [f32]) {
-        self.multiply_on(Isa::best(), w, k, out)
+    /// `out[r][n] = Σ_e w[r][e] · patch_n[e]` for a band of weight rows (`[rows, k]`), on
+    /// `isa`'s kernels.
+    fn multiply(&self, isa: Isa, w: &[f32], k: usize, out: &mut [f32]) {
+        isa.run(Multiply {
+            patches: self,
+            w,
+            k,
+            out,
+        })
     }
+}
 
-    /// [`Patches::multiply`] on `isa`'s kernels, which the CPU has.
-    fn multiply_on(&self, isa: Isa, w: &[f32], k: usize, out: &mut [f32]) {
-        match isa {
-            // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the
-            // function is the portable driver over that ISA's kernels
-            // (`the_portable_kernels_match_the_cpus_own` runs each).
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { self.multiply_avx512(w, k, out) },
-            // SAFETY: as for AVX-512.
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { self.multiply_avx2(w, k, out) },
-            _ => self.multiply_by::<Portable>(w, k, out),
-        }
-    }
+/// [`Patches::multiply`]'s loops, for [`Isa::run`].
+struct Multiply<'a> {
+    patches: &'a Patches,
+    w: &'a [f32],
+    k: usize,
+    out: &'a mut [f32],
+}
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    fn multiply_avx512(&self, w: &[f32], k: usize, out: &mut [f32]) {
-        self.multiply_by::<Avx512>(w, k, out)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn multiply_avx2(&self, w: &[f32], k: usize, out: &mut [f32]) {
-        self.multiply_by::<Avx2>(w, k, out)
-    }
+impl Kernel for Multiply<'_> {
+    type Output = ();
 
     #[inline(always)]
-    fn multiply_by<L: Lanes>(&self, w: &[f32], k: usize, out: &mut [f32]) {
-        match self {
-            Patches::Rows { data, columns } => along_patches::<L>(w, data, k, *columns, out),
+    fn run<L: Lanes>(self, lanes: L) {
+        let Multiply { patches, w, k, out } = self;
+        match patches {
+            Patches::Rows { data, columns } => along_patches(lanes, w, data, k, *columns, out),
             Patches::Columns {
                 data,
                 columns,
                 width,
-            } => along_columns::<L>(w, data, k, *columns, *width, out),
+            } => along_columns(lanes, w, data, k, *columns, *width, out),
         }
     }
 }
@@ -232,26 +231,32 @@ impl Patches {
 /// A register tile along the patches, weight rows × patches: 16 accumulators where 24 fit;
 /// where 6 do, four rows of one patch, or of two patches with each sum in one register
 /// ([`Lanes::dots`] on AVX2): each patch is then read from cache once every four weight
-/// rows, not two, and the 256@14² projection (four patches) ran at 46–50 GFLOP/s against
-/// 41–43 for two rows of two, beside the other stream on a Zen 3. One row of four patches,
-/// whose operands spill, ran it at 5–7.
-fn patch_tile(isa: Isa, columns: usize) -> (usize, usize) {
-    match (isa.holds_wide_tiles(), columns) {
-        (true, _) => (4, 4),
-        (false, 1) => (4, 1),
-        (false, _) => (4, 2),
+/// rows, not two. One row of four patches would spill its operands.
+fn patch_tile(registers: Registers, columns: usize) -> (usize, usize) {
+    match (registers, columns) {
+        (Registers::Wide, _) => (4, 4),
+        (Registers::Narrow, 1) => (4, 1),
+        (Registers::Narrow, _) => (4, 2),
     }
 }
 
 /// [`Patches::multiply`] over patch rows, in register tiles of up to [`patch_tile`] (each weight
 /// row read once from memory and from cache for the other patches).
 #[inline(always)]
-fn along_patches<L: Lanes>(w: &[f32], patches: &[f32], k: usize, columns: usize, out: &mut [f32]) {
+fn along_patches<L: Lanes>(
+    lanes: L,
+    w: &[f32],
+    patches: &[f32],
+    k: usize,
+    columns: usize,
+    out: &mut [f32],
+) {
     let rows = out.len() / columns;
-    let (tile_rows, tile_columns) = patch_tile(L::ISA, columns);
+    let (tile_rows, tile_columns) = patch_tile(L::REGISTERS, columns);
     for r in (0..rows).step_by(tile_rows) {
         for n in (0..columns).step_by(tile_columns) {
             let tile = Tile {
+                lanes,
                 w,
                 patches,
                 k,
@@ -259,16 +264,16 @@ fn along_patches<L: Lanes>(w: &[f32], patches: &[f32], k: usize, columns: usize,
                 column: n,
             };
             match (tile_rows.min(rows - r), tile_columns.min(columns - n)) {
-                (4, 4) => tile.write::<L, 4, 4>(out, columns),
-                (4, 3) => tile.write::<L, 4, 3>(out, columns),
-                (4, 2) => tile.write::<L, 4, 2>(out, columns),
-                (4, 1) => tile.write::<L, 4, 1>(out, columns),
-                (2, 2) => tile.write::<L, 2, 2>(out, columns),
-                (2, 1) => tile.write::<L, 2, 1>(out, columns),
-                (tile_rows, 4) => tile.rows_one_by_one::<L, 4>(tile_rows, out, columns),
-                (tile_rows, 3) => tile.rows_one_by_one::<L, 3>(tile_rows, out, columns),
-                (tile_rows, 2) => tile.rows_one_by_one::<L, 2>(tile_rows, out, columns),
-                (tile_rows, _) => tile.rows_one_by_one::<L, 1>(tile_rows, out, columns),
+                (4, 4) => tile.write::<4, 4>(out, columns),
+                (4, 3) => tile.write::<4, 3>(out, columns),
+                (4, 2) => tile.write::<4, 2>(out, columns),
+                (4, 1) => tile.write::<4, 1>(out, columns),
+                (2, 2) => tile.write::<2, 2>(out, columns),
+                (2, 1) => tile.write::<2, 1>(out, columns),
+                (tile_rows, 4) => tile.rows_one_by_one::<4>(tile_rows, out, columns),
+                (tile_rows, 3) => tile.rows_one_by_one::<3>(tile_rows, out, columns),
+                (tile_rows, 2) => tile.rows_one_by_one::<2>(tile_rows, out, columns),
+                (tile_rows, _) => tile.rows_one_by_one::<1>(tile_rows, out, columns),
             }
         }
     }
@@ -276,7 +281,8 @@ fn along_patches<L: Lanes>(w: &[f32], patches: &[f32], k: usize, columns: usize,
 
 /// A register tile of [`along_patches`]: weight rows from `row`, patches from `column`.
 #[derive(Clone, Copy)]
-struct Tile<'a> {
+struct Tile<'a, L> {
+    lanes: L,
     w: &'a [f32],
     patches: &'a [f32],
     k: usize,
@@ -284,13 +290,13 @@ struct Tile<'a> {
     column: usize,
 }
 
-impl Tile<'_> {
+impl<L: Lanes> Tile<'_, L> {
     #[inline(always)]
-    fn write<L: Lanes, const R: usize, const Q: usize>(&self, out: &mut [f32], columns: usize) {
+    fn write<const R: usize, const Q: usize>(&self, out: &mut [f32], columns: usize) {
         let w: [&[f32]; R] = std::array::from_fn(|r| &self.w[(self.row + r) * self.k..][..self.k]);
         let p: [&[f32]; Q] =
             std::array::from_fn(|q| &self.patches[(self.column + q) * self.k..][..self.k]);
-        let sums = L::dots(
+        let sums = self.lanes.dots(
             w.map(|row| row.as_chunks::<LANES>().0),
             p.map(|row| row.as_chunks::<LANES>().0),
         );
@@ -305,36 +311,31 @@ impl Tile<'_> {
 
     /// The last rows of a band that is not a whole number of tiles.
     #[inline(always)]
-    fn rows_one_by_one<L: Lanes, const Q: usize>(
-        &self,
-        rows: usize,
-        out: &mut [f32],
-        columns: usize,
-    ) {
+    fn rows_one_by_one<const Q: usize>(&self, rows: usize, out: &mut [f32], columns: usize) {
         for r in 0..rows {
             let tile = Tile {
                 row: self.row + r,
                 ..*self
             };
-            tile.write::<L, 1, Q>(out, columns);
+            tile.write::<1, Q>(out, columns);
         }
     }
 }
 
 /// Weight rows of a tile along `vectors` vectors of columns with `left` rows to go: as many as
 /// keep the ISA's accumulators busy, else the most of 8, 4, 2 and 1 that the rows left fill.
-/// AVX2's tiles of two and three vectors keep 4 and 3 vectors of sums: 3 × 2 and 2 × 3 (17 and
-/// 19 registers with their operands) spilled, and ran the 512@7² projection at batch 32 at
-/// 58–60 GFLOP/s against 67–77 (docs/performance.md).
-fn column_tile_rows(isa: Isa, vectors: usize, left: usize) -> usize {
-    let most = match (isa.holds_wide_tiles(), vectors) {
-        (true, 1) => 16,
-        (true, 2) => 12,
-        (true, 3) => 8,
-        (true, _) => 6,
-        (false, 1) => 6,
-        (false, 2) => 2,
-        (false, _) => 1,
+/// AVX2's tiles of two and three vectors keep 4 and 3 vectors of sums: 3 × 2 and 2 × 3 would
+/// take 17 and 19 registers with their operands, more than AVX2 has (docs/performance.md,
+/// "Vector instructions").
+fn column_tile_rows(registers: Registers, vectors: usize, left: usize) -> usize {
+    let most = match (registers, vectors) {
+        (Registers::Wide, 1) => 16,
+        (Registers::Wide, 2) => 12,
+        (Registers::Wide, 3) => 8,
+        (Registers::Wide, _) => 6,
+        (Registers::Narrow, 1) => 6,
+        (Registers::Narrow, 2) => 2,
+        (Registers::Narrow, _) => 1,
     };
     [most, 8, 4, 2]
         .into_iter()
@@ -346,6 +347,7 @@ fn column_tile_rows(isa: Isa, vectors: usize, left: usize) -> usize {
 /// [`column_tile_rows`] weight rows; each weight row is read once.
 #[inline(always)]
 fn along_columns<L: Lanes>(
+    lanes: L,
     w: &[f32],
     patches: &[f32],
     k: usize,
@@ -358,27 +360,27 @@ fn along_columns<L: Lanes>(
     let v = width / LANES;
     let mut r = 0;
     while r < rows {
-        let tile = (column_tile_rows(L::ISA, v, rows - r), v);
+        let tile = (column_tile_rows(L::REGISTERS, v, rows - r), v);
         r += match tile {
-            (16, 1) => broadcast::<L, 16, 1>(w, vectors, k, r, columns, out),
-            (8, 1) => broadcast::<L, 8, 1>(w, vectors, k, r, columns, out),
-            (6, 1) => broadcast::<L, 6, 1>(w, vectors, k, r, columns, out),
-            (4, 1) => broadcast::<L, 4, 1>(w, vectors, k, r, columns, out),
-            (2, 1) => broadcast::<L, 2, 1>(w, vectors, k, r, columns, out),
-            (_, 1) => broadcast::<L, 1, 1>(w, vectors, k, r, columns, out),
-            (12, 2) => broadcast::<L, 12, 2>(w, vectors, k, r, columns, out),
-            (8, 2) => broadcast::<L, 8, 2>(w, vectors, k, r, columns, out),
-            (4, 2) => broadcast::<L, 4, 2>(w, vectors, k, r, columns, out),
-            (2, 2) => broadcast::<L, 2, 2>(w, vectors, k, r, columns, out),
-            (_, 2) => broadcast::<L, 1, 2>(w, vectors, k, r, columns, out),
-            (8, 3) => broadcast::<L, 8, 3>(w, vectors, k, r, columns, out),
-            (4, 3) => broadcast::<L, 4, 3>(w, vectors, k, r, columns, out),
-            (2, 3) => broadcast::<L, 2, 3>(w, vectors, k, r, columns, out),
-            (_, 3) => broadcast::<L, 1, 3>(w, vectors, k, r, columns, out),
-            (6, _) => broadcast::<L, 6, 4>(w, vectors, k, r, columns, out),
-            (4, _) => broadcast::<L, 4, 4>(w, vectors, k, r, columns, out),
-            (2, _) => broadcast::<L, 2, 4>(w, vectors, k, r, columns, out),
-            (_, _) => broadcast::<L, 1, 4>(w, vectors, k, r, columns, out),
+            (16, 1) => broadcast::<L, 16, 1>(lanes, w, vectors, k, r, columns, out),
+            (8, 1) => broadcast::<L, 8, 1>(lanes, w, vectors, k, r, columns, out),
+            (6, 1) => broadcast::<L, 6, 1>(lanes, w, vectors, k, r, columns, out),
+            (4, 1) => broadcast::<L, 4, 1>(lanes, w, vectors, k, r, columns, out),
+            (2, 1) => broadcast::<L, 2, 1>(lanes, w, vectors, k, r, columns, out),
+            (_, 1) => broadcast::<L, 1, 1>(lanes, w, vectors, k, r, columns, out),
+            (12, 2) => broadcast::<L, 12, 2>(lanes, w, vectors, k, r, columns, out),
+            (8, 2) => broadcast::<L, 8, 2>(lanes, w, vectors, k, r, columns, out),
+            (4, 2) => broadcast::<L, 4, 2>(lanes, w, vectors, k, r, columns, out),
+            (2, 2) => broadcast::<L, 2, 2>(lanes, w, vectors, k, r, columns, out),
+            (_, 2) => broadcast::<L, 1, 2>(lanes, w, vectors, k, r, columns, out),
+            (8, 3) => broadcast::<L, 8, 3>(lanes, w, vectors, k, r, columns, out),
+            (4, 3) => broadcast::<L, 4, 3>(lanes, w, vectors, k, r, columns, out),
+            (2, 3) => broadcast::<L, 2, 3>(lanes, w, vectors, k, r, columns, out),
+            (_, 3) => broadcast::<L, 1, 3>(lanes, w, vectors, k, r, columns, out),
+            (6, _) => broadcast::<L, 6, 4>(lanes, w, vectors, k, r, columns, out),
+            (4, _) => broadcast::<L, 4, 4>(lanes, w, vectors, k, r, columns, out),
+            (2, _) => broadcast::<L, 2, 4>(lanes, w, vectors, k, r, columns, out),
+            (_, _) => broadcast::<L, 1, 4>(lanes, w, vectors, k, r, columns, out),
         };
     }
 }
@@ -386,6 +388,7 @@ fn along_columns<L: Lanes>(
 /// `R` weight rows from `row` times the `V` vectors of columns; returns `R`.
 #[inline(always)]
 fn broadcast<L: Lanes, const R: usize, const V: usize>(
+    lanes: L,
     w: &[f32],
     vectors: &[[f32; LANES]],
     k: usize,
@@ -394,7 +397,7 @@ fn broadcast<L: Lanes, const R: usize, const V: usize>(
     out: &mut [f32],
 ) -> usize {
     let w: [&[f32]; R] = std::array::from_fn(|r| &w[(row + r) * k..][..k]);
-    let sums = L::broadcasts::<R, V>(w, &vectors[..k * V]);
+    let sums = lanes.broadcasts::<R, V>(w, &vectors[..k * V]);
     for (r, sums) in sums.iter().enumerate() {
         let flat = sums.as_flattened();
         out[(row + r) * columns..][..columns].copy_from_slice(&flat[..columns]);
@@ -405,7 +408,7 @@ fn broadcast<L: Lanes, const R: usize, const V: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::conv::tests::{close, forward_matches_the_definition, values};
+    use crate::kernels::reference::{close, forward_matches_the_definition, values};
 
     fn g(
         batch: usize,
@@ -461,15 +464,15 @@ mod tests {
             rows
         };
         // 24 vectors of sums: 16 × 1, 12 × 2, 8 × 3, 6 × 4, then 8 (up to two vectors), 4, 2, 1.
-        assert_eq!(tiles(Isa::Avx512, 1, 47), [16, 16, 8, 4, 2, 1]);
-        assert_eq!(tiles(Isa::Avx512, 2, 23), [12, 8, 2, 1]);
-        assert_eq!(tiles(Isa::Avx512, 3, 15), [8, 4, 2, 1]);
-        assert_eq!(tiles(Isa::Avx512, 4, 11), [6, 4, 1]);
+        assert_eq!(tiles(Registers::Wide, 1, 47), [16, 16, 8, 4, 2, 1]);
+        assert_eq!(tiles(Registers::Wide, 2, 23), [12, 8, 2, 1]);
+        assert_eq!(tiles(Registers::Wide, 3, 15), [8, 4, 2, 1]);
+        assert_eq!(tiles(Registers::Wide, 4, 11), [6, 4, 1]);
         // At most 6 vectors of sums: 6 × 1, 2 × 2, 1 × 3, 1 × 4, then 4, 2, 1.
-        assert_eq!(tiles(Isa::Avx2, 1, 17), [6, 6, 4, 1]);
-        assert_eq!(tiles(Isa::Avx2, 2, 5), [2, 2, 1]);
-        assert_eq!(tiles(Isa::Avx2, 3, 3), [1, 1, 1]);
-        assert_eq!(tiles(Isa::Avx2, 4, 3), [1, 1, 1]);
+        assert_eq!(tiles(Registers::Narrow, 1, 17), [6, 6, 4, 1]);
+        assert_eq!(tiles(Registers::Narrow, 2, 5), [2, 2, 1]);
+        assert_eq!(tiles(Registers::Narrow, 3, 3), [1, 1, 1]);
+        assert_eq!(tiles(Registers::Narrow, 4, 3), [1, 1, 1]);
     }
 
     #[test]
@@ -488,10 +491,10 @@ mod tests {
             let patches = Patches::new(&x, &g);
             let outputs = g.out_channels * g.batch * g.positions();
             let mut portable = vec![0.0; outputs];
-            patches.multiply_by::<Portable>(&w, g.patch_len(), &mut portable);
+            patches.multiply(Isa::Portable, &w, g.patch_len(), &mut portable);
             for isa in Isa::available() {
                 let mut fast = vec![0.0; outputs];
-                patches.multiply_on(isa, &w, g.patch_len(), &mut fast);
+                patches.multiply(isa, &w, g.patch_len(), &mut fast);
                 close(&portable, &fast, &format!("{isa:?} {g:?}"));
             }
         }

@@ -1,89 +1,91 @@
 //! The inner loops of the convolutions that run on vector registers, written once over a
 //! vector of [`LANES`] floats and its few operations: [`Portable`] arrays that the compiler
-//! vectorises for the CPU the binary was built for, and [`Avx2`] and [`Avx512`] registers
-//! behind a run-time check ([`Isa::best`]).
+//! vectorises for the CPU the binary was built for, and [`Avx2`] and [`Avx512`] registers.
+//!
+//! Every operation takes its instruction set's token (`self`), which only detection makes: an
+//! AVX-512 operation cannot be called on a CPU that lacks AVX-512 ([`super::isa`] holds the
+//! token of the widest set the CPU has). The
+//! operations are `#[inline(always)]`, so that they are compiled into the
+//! `#[target_feature]` function [`Isa::run`](super::isa::Isa::run) wraps a kernel in.
+
+/// Proof that this CPU runs AVX-512F; see [`super::isa`].
+#[cfg(target_arch = "x86_64")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Avx512 {
+    _detected: (),
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Avx512 {
+    /// The token, where this CPU has AVX-512F (checked at run time).
+    pub fn try_new() -> Option<Self> {
+        std::arch::is_x86_feature_detected!("avx512f").then_some(Self { _detected: () })
+    }
+}
+
+/// Proof that this CPU runs AVX2 and FMA; see [`super::isa`].
+#[cfg(target_arch = "x86_64")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Avx2 {
+    _detected: (),
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Avx2 {
+    /// The token, where this CPU has AVX2 and FMA (checked at run time).
+    pub fn try_new() -> Option<Self> {
+        let detected = std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma");
+        detected.then_some(Self { _detected: () })
+    }
+}
+
+/// The instructions the binary was built for (the x86-64 baseline: 16 registers of 4 floats),
+/// which every CPU it runs on has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Portable;
+
+/// How many vectors of sums a register tile may keep: what decides the tile sizes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Registers {
+    /// 24 vectors of [`LANES`] floats, as 24 of AVX-512's 32 registers
+    /// hold them beside the operands. The baseline's 16 registers hold no such tile either way,
+    /// and it keeps these tiles.
+    Wide,
+    /// 6 such vectors (12 of AVX2's 16 registers), with a vector of inputs and a broadcast
+    /// weight beside them.
+    Narrow,
+}
 
 /// Lanes of a vector: one AVX-512 register, two AVX2 ones.
-pub(super) const LANES: usize = 16;
-
-/// The instructions a kernel's inner loops run on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Isa {
-    /// 32 registers of 16 floats and fused multiply-adds.
-    Avx512,
-    /// 16 registers of 8 floats and fused multiply-adds (AVX2 with FMA).
-    Avx2,
-    /// Whatever the binary was built for (the x86-64 baseline: 16 registers of 4 floats).
-    Portable,
-}
-
-impl Isa {
-    /// The widest this CPU runs.
-    pub(super) fn best() -> Self {
-        [Isa::Avx512, Isa::Avx2]
-            .into_iter()
-            .find(|isa| isa.runs())
-            .unwrap_or(Isa::Portable)
-    }
-
-    /// Every one this CPU runs, for the tests that check each against [`Isa::Portable`].
-    #[cfg(test)]
-    pub(super) fn available() -> Vec<Self> {
-        [Isa::Portable, Isa::Avx2, Isa::Avx512]
-            .into_iter()
-            .filter(|isa| isa.runs())
-            .collect()
-    }
-
-    /// Whether this CPU has the instructions, checked at run time.
-    fn runs(self) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        return match self {
-            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
-            Isa::Avx2 => {
-                std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-            }
-            Isa::Portable => true,
-        };
-        #[cfg(not(target_arch = "x86_64"))]
-        return self == Isa::Portable;
-    }
-
-    /// Whether a register tile's sums may take 24 vectors of [`LANES`] floats, as 24 of
-    /// AVX-512's 32 registers do, leaving the rest for the operands; AVX2's 16 hold 6 (12
-    /// registers). The baseline's 16 registers hold four such vectors, no tile either way,
-    /// and it keeps AVX-512's tiles.
-    pub(super) fn holds_wide_tiles(self) -> bool {
-        self != Isa::Avx2
-    }
-}
+pub const LANES: usize = 16;
 
 /// A vector of [`LANES`] floats, its operations, and the kernels over them.
-pub(super) trait Lanes {
+pub trait Lanes: Copy {
     type Vector: Copy;
-    /// Which [`Isa`] this is, for the tile sizes it can hold.
-    const ISA: Isa;
+    /// The vectors of sums a register tile may keep on these registers.
+    const REGISTERS: Registers;
 
-    fn zero() -> Self::Vector;
-    fn load(v: &[f32; LANES]) -> Self::Vector;
-    fn splat(x: f32) -> Self::Vector;
+    fn zero(self) -> Self::Vector;
+    fn load(self, v: &[f32; LANES]) -> Self::Vector;
+    fn splat(self, x: f32) -> Self::Vector;
     /// `a · b + c`, lane by lane.
-    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector;
-    fn sum(v: Self::Vector) -> f32;
-    fn lanes(v: Self::Vector) -> [f32; LANES];
+    fn mul_add(self, a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector;
+    fn sum(self, v: Self::Vector) -> f32;
+    fn lanes(self, v: Self::Vector) -> [f32; LANES];
 
     /// A tile's sums, out of the registers. By loops, not `array::map`: a tile's `map` was
     /// compiled apart, without the CPU's features, and called a store function for each
-    /// vector, which took a quarter of conv1's time along output channels.
+    /// vector.
     #[inline(always)]
     fn unload<const R: usize, const V: usize>(
+        self,
         acc: [[Self::Vector; V]; R],
     ) -> [[[f32; LANES]; V]; R] {
         let mut out = [[[0.0; LANES]; V]; R];
         for r in 0..R {
             for v in 0..V {
-                out[r][v] = Self::lanes(acc[r][v]);
+                out[r][v] = self.lanes(acc[r][v]);
             }
         }
         out
@@ -92,29 +94,31 @@ pub(super) trait Lanes {
     /// `[r][q] = Σ_i w[r][i] · p[q][i]`, each lane summing a sixteenth of the products.
     #[inline(always)]
     fn dots<const R: usize, const Q: usize>(
+        self,
         w: [&[[f32; LANES]]; R],
         p: [&[[f32; LANES]]; Q],
     ) -> [[f32; Q]; R] {
-        dots_in_vectors::<Self, R, Q>(w, p)
+        dots_in_vectors::<Self, R, Q>(self, w, p)
     }
 
     /// `[r][v] = Σ_e w[r][e] · p[e · V + v]`: a vector of columns per weight element.
     #[inline(always)]
     fn broadcasts<const R: usize, const V: usize>(
+        self,
         w: [&[f32]; R],
         p: &[[f32; LANES]],
     ) -> [[[f32; LANES]; V]; R] {
-        let mut acc = [[Self::zero(); V]; R];
+        let mut acc = [[self.zero(); V]; R];
         for (e, pv) in p.chunks_exact(V).enumerate() {
-            let pv: [_; V] = std::array::from_fn(|v| Self::load(&pv[v]));
+            let pv: [_; V] = std::array::from_fn(|v| self.load(&pv[v]));
             for r in 0..R {
-                let b = Self::splat(w[r][e]);
+                let b = self.splat(w[r][e]);
                 for v in 0..V {
-                    acc[r][v] = Self::mul_add(b, pv[v], acc[r][v]);
+                    acc[r][v] = self.mul_add(b, pv[v], acc[r][v]);
                 }
             }
         }
-        Self::unload(acc)
+        self.unload(acc)
     }
 
     /// `[r][v] = Σ_e w[e][r] · b[rows[e] + 16 v ..][..16]`: as [`Lanes::broadcasts`], with
@@ -125,30 +129,32 @@ pub(super) trait Lanes {
     /// Every `rows[e] + V · LANES` is at most `b.len()`.
     #[inline(always)]
     unsafe fn gathers<const R: usize, const V: usize>(
+        self,
         w: [&[f32]; R],
         b: &[f32],
         rows: &[usize],
     ) -> [[[f32; LANES]; V]; R] {
         // Cut to the same length, so that indexing them by `e` needs no checks.
         let w = w.map(|row| &row[..rows.len()]);
-        let mut acc = [[Self::zero(); V]; R];
+        let mut acc = [[self.zero(); V]; R];
         let b = b.as_ptr();
         for (e, &at) in rows.iter().enumerate() {
             let bv: [_; V] = std::array::from_fn(|v| {
                 // SAFETY: `at + v · LANES + LANES ≤ b.len()` by the function's contract, so
                 // the vector lies inside `b` (`direct_convolutions_match_the_definition` runs
-                // every tile to the planes' last read). Unchecked, layers 1, 3 and 4 at batch 1
-                // ran faster in eight of nine alternating runs (docs/performance.md).
-                Self::load(unsafe { &*b.add(at + v * LANES).cast::<[f32; LANES]>() })
+                // every tile to the planes' last read). Unchecked because the bounds checks
+                // in this innermost loop were measured to cost the direct kernels speed
+                // (docs/performance.md, "Direct convolutions from phase planes").
+                self.load(unsafe { &*b.add(at + v * LANES).cast::<[f32; LANES]>() })
             });
             for r in 0..R {
-                let s = Self::splat(w[r][e]);
+                let s = self.splat(w[r][e]);
                 for v in 0..V {
-                    acc[r][v] = Self::mul_add(s, bv[v], acc[r][v]);
+                    acc[r][v] = self.mul_add(s, bv[v], acc[r][v]);
                 }
             }
         }
-        Self::unload(acc)
+        self.unload(acc)
     }
 
     /// `[p][v] = earlier[p][v] + Σ_e b[at[p] + rows[e]] · w[e · V + v]`: vectors of output
@@ -159,59 +165,61 @@ pub(super) trait Lanes {
     /// `at[p] + rows[e] < b.len()` for every `p` and `e`.
     #[inline(always)]
     unsafe fn broadcast_inputs<const P: usize, const V: usize>(
+        self,
         w: &[[f32; LANES]],
         b: &[f32],
         rows: &[usize],
         at: [usize; P],
         earlier: Option<&[[[f32; LANES]; V]; P]>,
     ) -> [[[f32; LANES]; V]; P] {
-        let mut acc = [[Self::zero(); V]; P];
+        let mut acc = [[self.zero(); V]; P];
         if let Some(earlier) = earlier {
             for p in 0..P {
                 for v in 0..V {
-                    acc[p][v] = Self::load(&earlier[p][v]);
+                    acc[p][v] = self.load(&earlier[p][v]);
                 }
             }
         }
         // Where each position's reads start; read only at the offsets `rows` gives.
         let b = at.map(|at| b.as_ptr().wrapping_add(at));
         for (wv, &row) in w.as_chunks::<V>().0.iter().zip(rows) {
-            let wv: [_; V] = std::array::from_fn(|v| Self::load(&wv[v]));
+            let wv: [_; V] = std::array::from_fn(|v| self.load(&wv[v]));
             for p in 0..P {
                 // SAFETY: `at[p] + row < b.len()` by the function's contract
                 // (`direct_convolutions_match_the_definition` runs every tile to the planes'
-                // last read). Checked, layers 3, 4.0 and 4 at batch 1 ran 8–17 % slower in
-                // three alternating runs (docs/performance.md).
-                let s = Self::splat(unsafe { *b[p].add(row) });
+                // last read). Unchecked for the same reason as `gathers`' loads
+                // (docs/performance.md, "Along output channels").
+                let s = self.splat(unsafe { *b[p].add(row) });
                 for v in 0..V {
-                    acc[p][v] = Self::mul_add(s, wv[v], acc[p][v]);
+                    acc[p][v] = self.mul_add(s, wv[v], acc[p][v]);
                 }
             }
         }
-        Self::unload(acc)
+        self.unload(acc)
     }
 }
 
 /// [`Lanes::dots`] with a vector of sums for each dot product.
 #[inline(always)]
-fn dots_in_vectors<L: Lanes + ?Sized, const R: usize, const Q: usize>(
+fn dots_in_vectors<L: Lanes, const R: usize, const Q: usize>(
+    lanes: L,
     w: [&[[f32; LANES]]; R],
     p: [&[[f32; LANES]]; Q],
 ) -> [[f32; Q]; R] {
-    let mut acc = [[L::zero(); Q]; R];
+    let mut acc = [[lanes.zero(); Q]; R];
     for i in 0..p[0].len() {
-        let pv: [_; Q] = std::array::from_fn(|q| L::load(&p[q][i]));
+        let pv: [_; Q] = std::array::from_fn(|q| lanes.load(&p[q][i]));
         for r in 0..R {
-            let wv = L::load(&w[r][i]);
+            let wv = lanes.load(&w[r][i]);
             for q in 0..Q {
-                acc[r][q] = L::mul_add(wv, pv[q], acc[r][q]);
+                acc[r][q] = lanes.mul_add(wv, pv[q], acc[r][q]);
             }
         }
     }
     let mut sums = [[0.0; Q]; R];
     for r in 0..R {
         for q in 0..Q {
-            sums[r][q] = L::sum(acc[r][q]);
+            sums[r][q] = lanes.sum(acc[r][q]);
         }
     }
     sums
@@ -219,95 +227,84 @@ fn dots_in_vectors<L: Lanes + ?Sized, const R: usize, const Q: usize>(
 
 /// Arrays that the compiler vectorises for the CPU the binary was built for (a separate
 /// multiply and add: without a fused instruction `mul_add` is a library call).
-pub(super) struct Portable;
-
 impl Lanes for Portable {
     type Vector = [f32; LANES];
-    const ISA: Isa = Isa::Portable;
+    const REGISTERS: Registers = Registers::Wide;
 
     #[inline(always)]
-    fn zero() -> Self::Vector {
+    fn zero(self) -> Self::Vector {
         [0.0; LANES]
     }
 
     #[inline(always)]
-    fn load(v: &[f32; LANES]) -> Self::Vector {
+    fn load(self, v: &[f32; LANES]) -> Self::Vector {
         *v
     }
 
     #[inline(always)]
-    fn splat(x: f32) -> Self::Vector {
+    fn splat(self, x: f32) -> Self::Vector {
         [x; LANES]
     }
 
     #[inline(always)]
-    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
+    fn mul_add(self, a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
         std::array::from_fn(|l| a[l] * b[l] + c[l])
     }
 
     #[inline(always)]
-    fn sum(v: Self::Vector) -> f32 {
+    fn sum(self, v: Self::Vector) -> f32 {
         v.iter().sum()
     }
 
     #[inline(always)]
-    fn lanes(v: Self::Vector) -> [f32; LANES] {
+    fn lanes(self, v: Self::Vector) -> [f32; LANES] {
         v
     }
 }
 
 /// AVX-512 registers and fused multiply-adds: the compiler's own vectorisation of the
 /// portable tiles spread their accumulators over 128-bit registers and spilled them.
-///
-/// The module is private to the kernels, whose only uses of it are drivers compiled with
-/// `#[target_feature(enable = "avx512f")]` (`dots::Patches::multiply_avx512`,
-/// `direct::Task::run_avx512`) and called only where `Isa::best` (or, in tests,
-/// `Isa::available`) names it, checked at run time; each kernel's
-/// `the_portable_kernels_match_the_cpus_own` runs it against [`Portable`].
-#[cfg(target_arch = "x86_64")]
-pub(super) struct Avx512;
-
 #[cfg(target_arch = "x86_64")]
 impl Lanes for Avx512 {
     type Vector = std::arch::x86_64::__m512;
-    const ISA: Isa = Isa::Avx512;
+    const REGISTERS: Registers = Registers::Wide;
 
     #[inline(always)]
-    fn zero() -> Self::Vector {
-        // SAFETY: AVX-512F is there (see `Avx512`); no memory is touched.
+    fn zero(self) -> Self::Vector {
+        // SAFETY: the token proves AVX-512F; no memory is touched.
         unsafe { std::arch::x86_64::_mm512_setzero_ps() }
     }
 
     #[inline(always)]
-    fn load(v: &[f32; LANES]) -> Self::Vector {
-        // SAFETY: AVX-512F is there; the pointer is to sixteen valid floats, and the load
-        // needs no alignment.
+    fn load(self, v: &[f32; LANES]) -> Self::Vector {
+        // SAFETY: the token proves AVX-512F; the pointer is to sixteen valid floats, and the
+        // load needs no alignment.
         unsafe { std::arch::x86_64::_mm512_loadu_ps(v.as_ptr()) }
     }
 
     #[inline(always)]
-    fn splat(x: f32) -> Self::Vector {
-        // SAFETY: AVX-512F is there; no memory is touched.
+    fn splat(self, x: f32) -> Self::Vector {
+        // SAFETY: the token proves AVX-512F; no memory is touched.
         unsafe { std::arch::x86_64::_mm512_set1_ps(x) }
     }
 
     #[inline(always)]
-    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
-        // SAFETY: AVX-512F is there; no memory is touched.
+    fn mul_add(self, a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
+        // SAFETY: the token proves AVX-512F; no memory is touched.
         unsafe { std::arch::x86_64::_mm512_fmadd_ps(a, b, c) }
     }
 
     #[inline(always)]
-    fn sum(v: Self::Vector) -> f32 {
-        // SAFETY: AVX-512F is there; no memory is touched.
+    fn sum(self, v: Self::Vector) -> f32 {
+        // SAFETY: the token proves AVX-512F; no memory is touched.
         unsafe { std::arch::x86_64::_mm512_reduce_add_ps(v) }
     }
 
     #[inline(always)]
-    fn lanes(v: Self::Vector) -> [f32; LANES] {
+    fn lanes(self, v: Self::Vector) -> [f32; LANES] {
         let mut lanes = [0.0f32; LANES];
-        // SAFETY: AVX-512F is there; the pointer is to sixteen writable floats, and the
-        // store needs no alignment.
+        // SAFETY: the token proves AVX-512F; the pointer is to sixteen writable floats, and
+        // the store needs no alignment.
         unsafe { std::arch::x86_64::_mm512_storeu_ps(lanes.as_mut_ptr(), v) };
         lanes
     }
@@ -315,29 +312,22 @@ impl Lanes for Avx512 {
 
 /// AVX2 registers and fused multiply-adds, two registers a vector: the portable tiles compiled
 /// for the baseline run 128-bit vectors with a separate multiply and add.
-///
-/// As for [`Avx512`]: used only by drivers compiled with
-/// `#[target_feature(enable = "avx2,fma")]` (`dots::Patches::multiply_avx2`,
-/// `direct::Task::run_avx2`), called only where the CPU has both, checked at run time.
-#[cfg(target_arch = "x86_64")]
-pub(super) struct Avx2;
-
 #[cfg(target_arch = "x86_64")]
 impl Lanes for Avx2 {
     type Vector = [std::arch::x86_64::__m256; 2];
-    const ISA: Isa = Isa::Avx2;
+    const REGISTERS: Registers = Registers::Narrow;
 
     #[inline(always)]
-    fn zero() -> Self::Vector {
-        // SAFETY: AVX2 is there (see `Avx2`); no memory is touched.
+    fn zero(self) -> Self::Vector {
+        // SAFETY: the token proves AVX2; no memory is touched.
         [unsafe { std::arch::x86_64::_mm256_setzero_ps() }; 2]
     }
 
     #[inline(always)]
-    fn load(v: &[f32; LANES]) -> Self::Vector {
+    fn load(self, v: &[f32; LANES]) -> Self::Vector {
         let (low, high) = v.split_at(LANES / 2);
-        // SAFETY: AVX2 is there; each pointer is to eight valid floats, and the loads need no
-        // alignment.
+        // SAFETY: the token proves AVX2; each pointer is to eight valid floats, and the loads
+        // need no alignment.
         unsafe {
             [
                 std::arch::x86_64::_mm256_loadu_ps(low.as_ptr()),
@@ -347,21 +337,21 @@ impl Lanes for Avx2 {
     }
 
     #[inline(always)]
-    fn splat(x: f32) -> Self::Vector {
-        // SAFETY: AVX2 is there; no memory is touched.
+    fn splat(self, x: f32) -> Self::Vector {
+        // SAFETY: the token proves AVX2; no memory is touched.
         [unsafe { std::arch::x86_64::_mm256_set1_ps(x) }; 2]
     }
 
     #[inline(always)]
-    fn mul_add(a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
-        // SAFETY: AVX2 and FMA are there; no memory is touched.
+    fn mul_add(self, a: Self::Vector, b: Self::Vector, c: Self::Vector) -> Self::Vector {
+        // SAFETY: the token proves AVX2 and FMA; no memory is touched.
         std::array::from_fn(|h| unsafe { std::arch::x86_64::_mm256_fmadd_ps(a[h], b[h], c[h]) })
     }
 
     #[inline(always)]
-    fn sum(v: Self::Vector) -> f32 {
+    fn sum(self, v: Self::Vector) -> f32 {
         use std::arch::x86_64::*;
-        // SAFETY: AVX2 is there; no memory is touched.
+        // SAFETY: the token proves AVX2; no memory is touched.
         unsafe {
             let eight = _mm256_add_ps(v[0], v[1]);
             let four = _mm_add_ps(
@@ -374,11 +364,11 @@ impl Lanes for Avx2 {
     }
 
     #[inline(always)]
-    fn lanes(v: Self::Vector) -> [f32; LANES] {
+    fn lanes(self, v: Self::Vector) -> [f32; LANES] {
         let mut lanes = [0.0f32; LANES];
         let (low, high) = lanes.split_at_mut(LANES / 2);
-        // SAFETY: AVX2 is there; each pointer is to eight writable floats, and the stores need
-        // no alignment.
+        // SAFETY: the token proves AVX2; each pointer is to eight writable floats, and the
+        // stores need no alignment.
         unsafe {
             std::arch::x86_64::_mm256_storeu_ps(low.as_mut_ptr(), v[0]);
             std::arch::x86_64::_mm256_storeu_ps(high.as_mut_ptr(), v[1]);
@@ -391,26 +381,27 @@ impl Lanes for Avx2 {
     /// so that four weight rows by two patches (8 sums) fit beside their operands.
     #[inline(always)]
     fn dots<const R: usize, const Q: usize>(
+        self,
         w: [&[[f32; LANES]]; R],
         p: [&[[f32; LANES]]; Q],
     ) -> [[f32; Q]; R] {
         use std::arch::x86_64::*;
         if 2 * R * Q <= 12 {
-            return dots_in_vectors::<Self, R, Q>(w, p);
+            return dots_in_vectors::<Self, R, Q>(self, w, p);
         }
-        // SAFETY: AVX2 and FMA are there (see `Avx2`); no memory is touched.
+        // SAFETY: the token proves AVX2 and FMA; no memory is touched.
         let mut acc = [[unsafe { _mm256_setzero_ps() }; Q]; R];
         for i in 0..p[0].len() {
             for half in [0, LANES / 2] {
-                // SAFETY: AVX2 is there; each pointer is to the eight floats from `half` of a
-                // vector of sixteen, and the loads need no alignment.
+                // SAFETY: the token proves AVX2; each pointer is to the eight floats from
+                // `half` of a vector of sixteen, and the loads need no alignment.
                 let pv: [_; Q] =
                     std::array::from_fn(|q| unsafe { _mm256_loadu_ps(p[q][i][half..].as_ptr()) });
                 for r in 0..R {
                     // SAFETY: as for the patches.
                     let wv = unsafe { _mm256_loadu_ps(w[r][i][half..].as_ptr()) };
                     for q in 0..Q {
-                        // SAFETY: AVX2 and FMA are there; no memory is touched.
+                        // SAFETY: the token proves AVX2 and FMA; no memory is touched.
                         acc[r][q] = unsafe { _mm256_fmadd_ps(wv, pv[q], acc[r][q]) };
                     }
                 }
@@ -419,8 +410,8 @@ impl Lanes for Avx2 {
         let mut sums = [[0.0; Q]; R];
         for r in 0..R {
             for q in 0..Q {
-                // SAFETY: AVX2 is there; no memory is touched.
-                sums[r][q] = Self::sum([acc[r][q], unsafe { _mm256_setzero_ps() }]);
+                // SAFETY: the token proves AVX2; no memory is touched.
+                sums[r][q] = self.sum([acc[r][q], unsafe { _mm256_setzero_ps() }]);
             }
         }
         sums

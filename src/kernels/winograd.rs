@@ -26,82 +26,70 @@ use std::ops::Range;
 use std::sync::Arc;
 
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
-use super::conv::{
-    Chunk, Epilogue, Geometry, Shared, View, Weight, all_chunks, check_epilogue, check_input,
-    check_output, check_weight, chunking, even_split, grow, matmul, sum_in_order, unwritten,
-};
-use super::direct::Packed;
-#[cfg(target_arch = "x86_64")]
-use super::lanes::{Avx2, Avx512};
-use super::lanes::{Isa, LANES, Lanes, Portable};
-
-/// Which Winograd form: the side of the block of outputs a tile gives.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub enum Form {
-    /// F(2×2, 3×3): 4×4 tiles.
-    #[serde(rename = "2x2")]
-    F2x2,
-    /// F(4×4, 3×3): 6×6 tiles.
-    #[serde(rename = "4x4")]
-    F4x4,
-}
-
-impl Form {
-    pub const ALL: [Form; 2] = [Form::F2x2, Form::F4x4];
-
-    /// Outputs along a side of a tile's block.
-    pub fn block(self) -> usize {
-        match self {
-            Form::F2x2 => F2x2::M,
-            Form::F4x4 => F4x4::M,
-        }
-    }
-
-    /// Positions ξ of a transformed tile: the matrix products a chunk runs.
-    pub fn positions(self) -> usize {
-        (self.block() + 2).pow(2)
-    }
-}
-
-impl std::fmt::Display for Form {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let m = self.block();
-        write!(f, "F({m}×{m}, 3×3)")
-    }
-}
-
-/// How the tiles are cut: the form, about `tiles` tiles per chunk, `channels` input channels
-/// per block of the transformed input, and how each position's product is taken.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub struct Tiling {
-    pub form: Form,
-    pub tiles: usize,
-    pub channels: usize,
-    pub product: Product,
-}
-
-/// How each `M[ξ] = U[ξ] · V[ξ]` is taken.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Product {
-    /// By the matrix library, block by block of `channels` input channels.
-    Gemm,
-    /// In register tiles of a few tiles × 16 output channels over every input channel at
-    /// once (`channels` is all of them), `U[ξ]` packed along output channels; for an image
-    /// with fewer chunks than threads, the output channels are cut into bands instead of the
-    /// tiles, so that each band of `U` is read once a call.
-    AlongChannels,
-}
+use super::chunking::{Chunk, all_chunks, chunking, even_split};
+use super::geometry::Geometry;
+use super::isa::{Compiled, Isa, Kernel, Registers};
+use super::lanes::{LANES, Lanes};
+use super::machine::Machine;
+use super::matmul::{View, matmul, sum_in_order};
+use super::output::{Epilogue, Shared, check_epilogue, grow, written_by};
+use super::packing::{Packed, Weight};
+use super::plan::{Form, Pass, Product, Tiling};
 
 impl Tiling {
-    pub fn fits(&self, g: &Geometry) -> bool {
-        let channels_ok = match self.product {
-            Product::Gemm => self.channels >= 1,
-            Product::AlongChannels => self.channels == g.channels,
+    /// Whether the tiling can run `pass` on `g`: products along output channels only in a
+    /// forward pass, as [`Tiling::candidates`] offers them (their packed transform is kept
+    /// with an inference weight).
+    pub fn fits(&self, pass: Pass, g: &Geometry) -> bool {
+        let (channels_ok, pass_ok) = match self.product {
+            Product::Gemm => (self.channels >= 1, true),
+            Product::AlongChannels => (self.channels == g.channels, pass == Pass::Forward),
         };
-        eligible(g) && self.tiles >= 1 && channels_ok
+        eligible(g) && self.tiles >= 1 && channels_ok && pass_ok
+    }
+
+    /// The tilings offered the tuner where `g` is eligible, in both forms: chunks whose
+    /// transformed input and products (ξ × (channels + out_channels) × tiles floats, ξ the
+    /// form's 16 or 36 positions) are about the size of L2, and twice and four times that
+    /// (wider products); in a forward pass, also products along output channels, with chunks
+    /// whose transformed input, at each position ξ, fills half of L2, and a quarter of that.
+    pub fn candidates(pass: Pass, g: &Geometry, machine: &Machine) -> Vec<Self> {
+        let mut tilings = Vec::new();
+        if !eligible(g) {
+            return tilings;
+        }
+        for form in Form::ALL {
+            for channels in [g.channels.min(64), g.channels.min(128)] {
+                let bytes = 4 * form.positions() * (channels + g.out_channels);
+                let tiles = (machine.l2_bytes / bytes).max(16);
+                let sizes: &[usize] = if channels == g.channels.min(64) {
+                    &[1, 2, 4]
+                } else {
+                    &[2]
+                };
+                for &times in sizes {
+                    tilings.push(Self {
+                        form,
+                        tiles: tiles * times,
+                        channels,
+                        product: Product::Gemm,
+                    });
+                }
+            }
+            if pass == Pass::Forward {
+                let tiles = machine.l2_bytes / (8 * g.channels.max(1));
+                for tiles in [tiles / 4, tiles] {
+                    tilings.push(Self {
+                        form,
+                        tiles: tiles.max(16),
+                        channels: g.channels,
+                        product: Product::AlongChannels,
+                    });
+                }
+            }
+        }
+        tilings
     }
 }
 
@@ -123,7 +111,7 @@ const _: () = assert!(F2x2::A <= MAX_SIDE && F4x4::A <= MAX_SIDE);
 trait Transforms {
     const FORM: Form;
     /// Outputs along a side of a block.
-    const M: usize;
+    const M: usize = Self::FORM.block();
     /// A tile's side.
     const A: usize = Self::M + 2;
     /// `G`, `A × 3`.
@@ -180,7 +168,6 @@ struct F2x2;
 
 impl Transforms for F2x2 {
     const FORM: Form = Form::F2x2;
-    const M: usize = 2;
     const G: &'static [[f32; 3]] = &[
         [1.0, 0.0, 0.0],
         [0.5, 0.5, 0.5],
@@ -222,7 +209,6 @@ struct F4x4;
 
 impl Transforms for F4x4 {
     const FORM: Form = Form::F4x4;
-    const M: usize = 4;
     const G: &'static [[f32; 3]] = &[
         [1.0 / 4.0, 0.0, 0.0],
         [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
@@ -391,7 +377,7 @@ impl InputScratch {
 /// rows, then across, on each row split by column phase, so that every step reads contiguous
 /// memory.
 #[inline(always)]
-fn transform_input_portable<F: Transforms>(
+fn transform_input<F: Transforms>(
     x: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -447,7 +433,7 @@ fn transform_input_portable<F: Transforms>(
 /// Writes `Aᵀ m A` of the chunk's tiles into `y` (through `out`), applied down then across,
 /// then maps the chunk's outputs by `epilogue`.
 #[inline(always)]
-fn transform_output_portable<F: Transforms>(
+fn transform_output<F: Transforms>(
     products: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -506,12 +492,15 @@ fn transform_output_portable<F: Transforms>(
                     let block_row = &y[r * m..(r + 1) * m];
                     for (t, group) in row.chunks_mut(m).enumerate() {
                         for (dst, values) in group.iter_mut().zip(block_row) {
-                            *dst = values[rl * cols + t];
+                            dst.write(values[rl * cols + t]);
                         }
                     }
                 }
             }
             if let Some(e) = epilogue {
+                // SAFETY: the loops above wrote every element of the region: each of its rows
+                // whole, `m` columns a tile.
+                let region = unsafe { region.assume_init_mut() };
                 e.apply(o, region, plane + first_row * out_w);
             }
         }
@@ -558,7 +547,7 @@ impl GradScratch {
 /// adjoint of the output transform, applied down the rows and then across, as the input
 /// transform is.
 #[inline(always)]
-fn transform_grad_portable<F: Transforms>(
+fn transform_grad<F: Transforms>(
     dy: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -617,64 +606,8 @@ thread_local! {
 }
 
 // The transforms' loops are element-wise; compiled for the baseline's 128-bit vectors they
-// took a third of layer 1's time, so where the CPU has AVX-512, or AVX2 and FMA, they run
-// compiled for it.
-
-/// `$dispatch(isa, args…)`: `$portable` compiled for `isa` (AVX-512, or AVX2 with FMA), the same
-/// loops on wider vectors, or as it is where the CPU has neither.
-macro_rules! compiled_for {
-    ($(#[$doc:meta])* $dispatch:ident = $portable:ident ($($arg:ident: $ty:ty),*)) => {
-        $(#[$doc])*
-        #[allow(clippy::too_many_arguments)]
-        fn $dispatch<F: Transforms>(isa: Isa, $($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx512f")]
-            fn avx512<F: Transforms>($($arg: $ty),*) {
-                $portable::<F>($($arg),*)
-            }
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2,fma")]
-            fn avx2<F: Transforms>($($arg: $ty),*) {
-                $portable::<F>($($arg),*)
-            }
-            match isa {
-                // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the
-                // function is the portable one compiled for it
-                // (`the_transforms_match_on_every_isa`,
-                // `weight_gradients_match_on_every_isa_and_thread_count`).
-                #[cfg(target_arch = "x86_64")]
-                Isa::Avx512 => unsafe { avx512::<F>($($arg),*) },
-                // SAFETY: as for AVX-512.
-                #[cfg(target_arch = "x86_64")]
-                Isa::Avx2 => unsafe { avx2::<F>($($arg),*) },
-                _ => $portable::<F>($($arg),*),
-            }
-        }
-    };
-}
-
-compiled_for!(
-    /// [`transform_input_portable`] compiled for `isa`.
-    transform_input = transform_input_portable(
-        x: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, block: Range<usize>,
-        v: &mut [f32], scratch: &mut InputScratch
-    )
-);
-compiled_for!(
-    /// [`transform_output_portable`] compiled for `isa`, for the output channels `outputs`,
-    /// whose products `products` holds (`[ξ][o - outputs.start][tile in chunk]`).
-    transform_output = transform_output_portable(
-        products: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, outputs: Range<usize>,
-        out: Shared, epilogue: Option<&Epilogue>
-    )
-);
-compiled_for!(
-    /// [`transform_grad_portable`] compiled for `isa`.
-    transform_grad = transform_grad_portable(
-        dy: &[f32], g: &Geometry, tiles: Tiles, chunk: &Chunk, e: &mut [f32],
-        scratch: &mut GradScratch
-    )
-);
+// would leave most of a wider vector unit idle, so each runs through `Isa::run`, compiled for
+// the CPU's widest instructions (`isa::Compiled`).
 
 /// `y = conv(x, w)` for a 3×3 stride-1 geometry, then `epilogue`. The weight's transform is
 /// kept with its packs where the caller keeps them (inference's weights do not change), and
@@ -703,11 +636,10 @@ fn forward_in<F: Transforms>(
     tiling: Tiling,
 ) -> Vec<f32> {
     assert!(eligible(g), "Winograd needs a 3×3 stride-1 convolution");
-    check_input(g, x);
-    check_weight(g, w.values);
+    g.check_input(x);
+    g.check_weight(w.values);
     check_epilogue(g, &epilogue);
     let xi_count = F::A * F::A;
-    let positions = g.out_height() * g.out_width();
     let tiles = Tiles::of(g, F::M);
     let transform = || transform_weight::<F>(w.values, g.out_channels, g.channels);
     if tiling.product == Product::AlongChannels {
@@ -722,11 +654,6 @@ fn forward_in<F: Transforms>(
         Some(packs) => packs().transformed(F::FORM, transform),
         None => Arc::new(transform()),
     };
-    // SAFETY: every output is written before the function returns: the chunks cover each
-    // tile row once, and tile row `ty` writes output rows `m ty` to `m ty + m - 1` whole (those
-    // inside the output); `winograd_matches_the_definitions` sees a NaN wherever one is missed.
-    let mut y = unsafe { unwritten(g.batch * g.out_channels * positions) };
-    let out = Shared::new(&mut y);
     let chunking = chunking(
         g.batch,
         tiles.rows,
@@ -737,7 +664,7 @@ fn forward_in<F: Transforms>(
     let blocks: Vec<Range<usize>> =
         even_split(g.channels, g.channels.div_ceil(tiling.channels.max(1))).collect();
     let o_count = g.out_channels;
-    all_chunks(&chunking).into_par_iter().for_each(|chunk| {
+    let run = |out: Shared, chunk: &Chunk| {
         BUFFERS.with_borrow_mut(|Buffers { v, m, rows }| {
             let chunk_tiles = chunk.images * chunk.rows.len() * tiles.cols;
             let rows = InputScratch::for_shape(rows, tiling.form, g, tiles.cols);
@@ -745,7 +672,9 @@ fn forward_in<F: Transforms>(
             grow(m, xi_count * o_count * chunk_tiles);
             for block in &blocks {
                 let v = grow(v, xi_count * block.len() * chunk_tiles);
-                transform_input::<F>(isa, x, g, tiles, chunk, block.clone(), v, rows);
+                isa.run(Compiled(|| {
+                    transform_input::<F>(x, g, tiles, chunk, block.clone(), v, rows)
+                }));
                 for xi in 0..xi_count {
                     let lhs = View::rows(&u[xi * o_count * g.channels + block.start..], g.channels);
                     let rhs = View::rows(&v[xi * block.len() * chunk_tiles..], chunk_tiles);
@@ -755,10 +684,21 @@ fn forward_in<F: Transforms>(
                 }
             }
             let outputs = 0..o_count;
-            transform_output::<F>(isa, m, g, tiles, chunk, outputs, out, epilogue.as_ref());
+            isa.run(Compiled(|| {
+                transform_output::<F>(m, g, tiles, chunk, outputs, out, epilogue.as_ref())
+            }));
         })
-    });
-    y
+    };
+    // SAFETY: every output is written: the chunks cover each tile row once, and tile row `ty`
+    // writes output rows `m ty` to `m ty + m - 1` whole (those inside the output);
+    // `winograd_matches_the_definitions` sees a NaN wherever one is missed.
+    unsafe {
+        written_by(g.output_len(), |out| {
+            all_chunks(&chunking)
+                .into_par_iter()
+                .for_each(|chunk| run(out, chunk))
+        })
+    }
 }
 
 /// `U[ξ]` (`u`, `[ξ][out_channels][channels]`) packed along output channels, one vector of
@@ -786,7 +726,6 @@ fn forward_along_channels<F: Transforms>(
     tiling: Tiling,
 ) -> Vec<f32> {
     let xi_count = F::A * F::A;
-    let positions = g.out_height() * g.out_width();
     let tiles = Tiles::of(g, F::M);
     let threads = rayon::current_num_threads();
     // An image of fewer tiles than a chunk per thread is cut along its output channels: each
@@ -805,29 +744,34 @@ fn forward_along_channels<F: Transforms>(
                 .map(move |o| (chunk, o..(o + band_rows).min(g.out_channels)))
         })
         .collect();
-    // SAFETY: every output is written before the function returns: the tasks cover each tile
-    // row and output channel once, and tile row `ty` writes output rows `m ty` to
-    // `m ty + m - 1` whole (those inside the output) of its band's channels;
-    // `winograd_matches_the_definitions` sees a NaN wherever one is missed.
-    let mut y = unsafe { unwritten(g.batch * g.out_channels * positions) };
-    let out = Shared::new(&mut y);
-    tasks.into_par_iter().for_each(|(chunk, outputs)| {
+    let run = |out: Shared, (chunk, outputs): (&Chunk, Range<usize>)| {
         BUFFERS.with_borrow_mut(|Buffers { v, m, rows }| {
             let chunk_tiles = chunk.images * chunk.rows.len() * tiles.cols;
             let rows = InputScratch::for_shape(rows, tiling.form, g, tiles.cols);
             let v = grow(v, xi_count * g.channels * chunk_tiles);
-            transform_input::<F>(isa, x, g, tiles, chunk, 0..g.channels, v, rows);
+            isa.run(Compiled(|| {
+                transform_input::<F>(x, g, tiles, chunk, 0..g.channels, v, rows)
+            }));
             let m = grow(m, xi_count * outputs.len() * chunk_tiles);
             products_along_channels(isa, u, v, m, outputs.clone(), chunk_tiles);
-            transform_output::<F>(isa, m, g, tiles, chunk, outputs, out, epilogue.as_ref());
+            isa.run(Compiled(|| {
+                transform_output::<F>(m, g, tiles, chunk, outputs, out, epilogue.as_ref())
+            }));
         })
-    });
-    y
+    };
+    // SAFETY: every output is written: the tasks cover each tile row and output channel once,
+    // and tile row `ty` writes output rows `m ty` to `m ty + m - 1` whole (those inside the
+    // output) of its band's channels; `winograd_matches_the_definitions` sees a NaN wherever
+    // one is missed.
+    unsafe {
+        written_by(g.output_len(), |out| {
+            tasks.into_par_iter().for_each(|task| run(out, task))
+        })
+    }
 }
 
 /// `m[ξ][o - outputs.start][t] = Σ_c U[ξ][o][c] · v[ξ][c][t]` for the output channels
-/// `outputs` (a whole number of vectors from its start) and `tiles` tiles, on `isa`'s
-/// kernels, which the CPU has.
+/// `outputs` (a whole number of vectors from its start) and `tiles` tiles, on `isa`'s kernels.
 fn products_along_channels(
     isa: Isa,
     u: &[Packed],
@@ -836,38 +780,45 @@ fn products_along_channels(
     outputs: Range<usize>,
     tiles: usize,
 ) {
-    match isa {
-        // SAFETY: `Isa::best` and `Isa::available` name only what the CPU has; the function
-        // is the portable one over that ISA's kernels (`the_transforms_match_on_every_isa`).
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { products_avx512(u, v, m, outputs, tiles) },
-        // SAFETY: as for AVX-512.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { products_avx2(u, v, m, outputs, tiles) },
-        _ => products_by::<Portable>(u, v, m, outputs, tiles),
+    isa.run(ProductsAlongChannels {
+        u,
+        v,
+        m,
+        outputs,
+        tiles,
+    })
+}
+
+/// [`products_along_channels`]' loops, for [`Isa::run`].
+struct ProductsAlongChannels<'a> {
+    u: &'a [Packed],
+    v: &'a [f32],
+    m: &'a mut [f32],
+    outputs: Range<usize>,
+    tiles: usize,
+}
+
+impl Kernel for ProductsAlongChannels<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<L: Lanes>(self, lanes: L) {
+        products_by(lanes, self.u, self.v, self.m, self.outputs, self.tiles)
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn products_avx512(u: &[Packed], v: &[f32], m: &mut [f32], outputs: Range<usize>, tiles: usize) {
-    products_by::<Avx512>(u, v, m, outputs, tiles)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn products_avx2(u: &[Packed], v: &[f32], m: &mut [f32], outputs: Range<usize>, tiles: usize) {
-    products_by::<Avx2>(u, v, m, outputs, tiles)
 }
 
 /// The most tiles a register tile of [`products_by`] holds: 12 vectors of sums where 24 fit,
 /// 6 (12 of AVX2's 16 registers) where they do not.
-fn tile_tiles(isa: Isa) -> usize {
-    if isa.holds_wide_tiles() { 12 } else { 6 }
+fn tile_tiles(registers: Registers) -> usize {
+    match registers {
+        Registers::Wide => 12,
+        Registers::Narrow => 6,
+    }
 }
 
 #[inline(always)]
 fn products_by<L: Lanes>(
+    lanes: L,
     u: &[Packed],
     v: &[f32],
     m: &mut [f32],
@@ -878,7 +829,7 @@ fn products_by<L: Lanes>(
     // Where input channel `c`'s value of a tile lies in `v[ξ]`, from that tile's.
     let rows: Vec<usize> = (0..channels).map(|c| c * tiles).collect();
     // The tiles in near-equal groups, so that no group is left with one or two.
-    let groups = tiles.div_ceil(tile_tiles(L::ISA));
+    let groups = tiles.div_ceil(tile_tiles(L::REGISTERS));
     let band = outputs.len();
     for (xi, u) in u.iter().enumerate() {
         let v = &v[xi * channels * tiles..][..channels * tiles];
@@ -887,6 +838,7 @@ fn products_by<L: Lanes>(
             let w = u.rows(o, 0..channels);
             for group in even_split(tiles, groups) {
                 let at = Products {
+                    lanes,
                     w,
                     v,
                     rows: &rows,
@@ -897,7 +849,7 @@ fn products_by<L: Lanes>(
                 macro_rules! tile {
                     ($($p:literal)*) => {
                         match group.len() {
-                            $($p => at.write::<L, $p>(sums, tiles, lanes),)*
+                            $($p => at.write::<$p>(sums, tiles, lanes),)*
                             _ => unreachable!("a group holds at most 12 tiles"),
                         }
                     };
@@ -910,23 +862,27 @@ fn products_by<L: Lanes>(
 
 /// A register tile of [`products_by`]: a vector of output channels (packed weight `w`, one
 /// vector an input channel) by the tiles from `first`.
-struct Products<'a> {
+struct Products<'a, L> {
+    lanes: L,
     w: &'a [[f32; LANES]],
     v: &'a [f32],
     rows: &'a [usize],
     first: usize,
 }
 
-impl Products<'_> {
+impl<L: Lanes> Products<'_, L> {
     /// Writes the tile's sums of its first `lanes` output channels into `sums` (rows of
     /// `tiles`, one an output channel).
     #[inline(always)]
-    fn write<L: Lanes, const P: usize>(&self, sums: &mut [f32], tiles: usize, lanes: usize) {
+    fn write<const P: usize>(&self, sums: &mut [f32], tiles: usize, lanes: usize) {
         assert!(self.first + P <= tiles && self.v.len() == self.rows.len() * tiles);
         let at: [usize; P] = std::array::from_fn(|p| self.first + p);
         // SAFETY: `at[p] + rows[c] = first + p + c · tiles < channels · tiles = v.len()`
         // (checked above) for every `p < P` and channel `c`.
-        let values = unsafe { L::broadcast_inputs::<P, 1>(self.w, self.v, self.rows, at, None) };
+        let values = unsafe {
+            self.lanes
+                .broadcast_inputs::<P, 1>(self.w, self.v, self.rows, at, None)
+        };
         for lane in 0..lanes {
             let row = &mut sums[lane * tiles + self.first..][..P];
             for (dst, value) in row.iter_mut().zip(&values) {
@@ -940,8 +896,8 @@ impl Products<'_> {
 /// convolution of `dy` with the weight transposed and turned by 180°, padded by `2 - p`.
 pub fn input_grad(dy: &[f32], w: &[f32], g: &Geometry, tiling: Tiling) -> Vec<f32> {
     assert!(eligible(g), "Winograd needs a 3×3 stride-1 convolution");
-    check_output(g, dy);
-    check_weight(g, w);
+    g.check_output(dy);
+    g.check_weight(w);
     let (o_count, c_count) = (g.out_channels, g.channels);
     let mut turned = vec![0.0f32; w.len()];
     for o in 0..o_count {
@@ -988,8 +944,8 @@ fn weight_grad_in<F: Transforms>(
     tiling: Tiling,
 ) -> Vec<f32> {
     assert!(eligible(g), "Winograd needs a 3×3 stride-1 convolution");
-    check_input(g, x);
-    check_output(g, dy);
+    g.check_input(x);
+    g.check_output(dy);
     let xi_count = F::A * F::A;
     let (o_count, c_count) = (g.out_channels, g.channels);
     let tiles = Tiles::of(g, F::M);
@@ -1010,11 +966,15 @@ fn weight_grad_in<F: Transforms>(
             for chunk in group {
                 let chunk_tiles = chunk.images * chunk.rows.len() * tiles.cols;
                 let e = grow(&mut e, xi_count * o_count * chunk_tiles);
-                transform_grad::<F>(isa, dy, g, tiles, chunk, e, &mut grad_rows);
+                isa.run(Compiled(|| {
+                    transform_grad::<F>(dy, g, tiles, chunk, e, &mut grad_rows)
+                }));
                 let rows = InputScratch::for_shape(&mut input_rows, tiling.form, g, tiles.cols);
                 for block in &blocks {
                     let v = grow(&mut v, xi_count * block.len() * chunk_tiles);
-                    transform_input::<F>(isa, x, g, tiles, chunk, block.clone(), v, rows);
+                    isa.run(Compiled(|| {
+                        transform_input::<F>(x, g, tiles, chunk, block.clone(), v, rows)
+                    }));
                     for xi in 0..xi_count {
                         let lhs = View::rows(&e[xi * o_count * chunk_tiles..], chunk_tiles);
                         let rhs = View::columns(&v[xi * block.len() * chunk_tiles..], chunk_tiles);
@@ -1077,8 +1037,8 @@ fn transform_weight_grad<F: Transforms>(sums: &[f32], n: usize) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::conv::Packs;
-    use crate::kernels::conv::tests::{Maps, close, reference, values};
+    use crate::kernels::packing::Packs;
+    use crate::kernels::reference::{Maps, close, reference, values};
 
     /// Every eligible shape the kernel has paths for: padding 0, 1 and 2; even and odd output
     /// sizes (a last tile half outside); one channel; more channels than a block.
@@ -1214,7 +1174,7 @@ mod tests {
             let got = forward(&x, weight, &g, None, tiling);
             close(&got, &y, &format!("y, {tiling:?} kept"));
         }
-        assert_eq!(packs.len(), (0, Form::ALL.len(), Form::ALL.len()));
+        assert_eq!(packs.counts(), (0, Form::ALL.len(), Form::ALL.len()));
     }
 
     /// The weight gradient sums over a pool's threads in a fixed order, so any number of

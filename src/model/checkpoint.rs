@@ -10,7 +10,7 @@ use burn::tensor::Device;
 
 use super::{Network, NetworkConfig};
 use crate::atomic;
-use crate::data::preprocess::Settings;
+use crate::data::processed::Settings;
 
 const CONFIG_KEY: &str = "rcfusion.network";
 const CLASSES_KEY: &str = "rcfusion.classes";
@@ -47,6 +47,12 @@ pub struct CheckpointInfo {
     pub classes: Vec<String>,
     /// How raw depth crops become the network's input, where known (`predict --depth` uses it).
     pub preprocessing: Option<Settings>,
+}
+
+/// Bytes a trained stage keeps on disk: its best checkpoint and the last epoch's, and that
+/// epoch's optimizer state, `optimizer_copies` floats a parameter.
+pub fn stage_bytes(network: &NetworkConfig, optimizer_copies: usize) -> u64 {
+    (network.num_params() * 4 * (2 + optimizer_copies)) as u64
 }
 
 /// A native checkpoint is a burnpack file (`.bpk`).

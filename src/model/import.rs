@@ -273,7 +273,7 @@ pub fn verify_named_hash(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Loads a whole RCFusion state dict with the names documented in the README (`rgb.*`,
+/// Loads a whole RCFusion state dict with the names documented in docs/network.md (`rgb.*`,
 /// `depth.*`, `proj_rgb.{l}.*`, `proj_depth.{l}.*`, `gru.*`, `classifier.*`, and `fc.*` for
 /// the fc-fusion variant).
 pub fn load_fusion(model: &mut RcFusion, path: &Path) -> Result<LoadReport> {

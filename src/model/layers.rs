@@ -203,8 +203,8 @@ pub(crate) mod tests {
     /// Winograd, in each form, at the same bounds.
     #[test]
     fn winograd_kernels_train_like_burns_operations() {
-        use crate::kernels::tune::{self, Pass, Policy};
-        use crate::kernels::winograd::Form;
+        use crate::kernels::plan::{Form, Pass};
+        use crate::kernels::tune::{self, Policy};
         for form in Form::ALL {
             let before = [Pass::Forward, Pass::InputGrad].map(tune::winograd_runs);
             tune::with_policy(Policy::Winograd(form), train_step_matches_on_one_draw);

@@ -185,6 +185,40 @@ impl NetworkConfig {
             _ => stream + 2.0 * resnet::FEATURE_DIM as f64 * k,
         }
     }
+
+    /// Multiply-adds ×2 of one training step for one pair: the backward pass costs about
+    /// twice the forward, and frozen backbones take none.
+    pub fn training_flops(&self, frozen_backbones: bool) -> f64 {
+        let total = self.forward_flops();
+        if !frozen_backbones {
+            return 3.0 * total;
+        }
+        let stream = NetworkConfig::for_modality(&self.model, Modality::Rgb, self.num_classes);
+        let backbones = 2.0 * stream.forward_flops();
+        backbones + 3.0 * (total - backbones)
+    }
+
+    /// How many parameters the network has (0 where it cannot be built).
+    pub fn num_params(&self) -> usize {
+        use burn::module::Module;
+        match self.init(&backend::device(backend::BackendKind::Flex)) {
+            Ok(Network::Fusion(net)) => net.num_params(),
+            Ok(Network::Single { net, .. }) => net.num_params(),
+            Err(_) => 0,
+        }
+    }
+}
+
+/// `batch` random RGB and normal images, `[batch, 3, size, size]`, standard-normal: inputs to
+/// time a network on.
+pub fn random_inputs(batch: usize, size: usize, device: &Device) -> [Tensor<4>; 2] {
+    [(); 2].map(|_| {
+        Tensor::<4>::random(
+            [batch, 3, size, size],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            device,
+        )
+    })
 }
 
 /// A built network of any configured variant.

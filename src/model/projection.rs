@@ -52,9 +52,9 @@ impl ProjectionBlock {
     /// With running statistics (inference) the block is its two convolutions through
     /// [`layers`], each with its batch norm and ReLU fused in: the convolution's plan cuts the
     /// work over the threads, where for the matrix form below gemm packs a whole weight on the
-    /// calling thread before its workers start (batch-1 inference 1.1–1.3× faster, batch 32
-    /// level). Training takes the matrix form, whose backward ran frozen-backbone steps 8–10%
-    /// faster (docs/performance.md).
+    /// calling thread before its workers start, which holds a batch of one back. Training takes
+    /// the matrix form, whose backward is the cheaper of the two (docs/performance.md, "The
+    /// projection blocks").
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         if layers::uses_batch_statistics(&self.spatial_bn, &x.device()) {
             return self.forward_as_products(x);

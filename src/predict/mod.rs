@@ -13,8 +13,9 @@ use image::RgbImage;
 
 use crate::data::DataConfig;
 use crate::data::dataset::read_classes;
+use crate::data::encode::{DepthPixels, crop_offset, encode_images, read_depth};
 use crate::data::image::{batch, normalised_chw, read_rgb};
-use crate::data::preprocess::{DepthPixels, Settings, crop_offset, encode_images, read_depth};
+use crate::data::processed::Settings;
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Modality, ModelConfig};
 use crate::model::{Network, NetworkConfig, import};

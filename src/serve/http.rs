@@ -1,10 +1,10 @@
-//! The HTTP routes: a subset of the Open Inference Protocol (KServe v2) for the one model
-//! `rcfusion`, and `/metrics`.
+//! The HTTP transport: the Open Inference Protocol's routes ([`super::oip`] reads and writes
+//! their bodies) for the one model `rcfusion`, and `/metrics`.
 
 use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 use axum::Router;
 use axum::body::{Body, Bytes};
 use axum::extract::{MatchedPath, Path, Request, State};
@@ -13,17 +13,15 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use http_body_util::BodyExt;
-use serde::Deserialize;
 use serde_json::{Value, json};
 use tokio::sync::oneshot;
 
 use super::batcher::{Job, Queue, Refused};
 use super::metrics::{Metrics, Route, RouteStatus};
-use super::request::{DepthKind, Encoded, EncodedPair, check_inputs, prepare};
+use super::oip::{self, Asked, MODEL_NAME};
+use super::request::prepare;
 use crate::model::checkpoint::CheckpointInfo;
-use crate::predict::{InputSpec, Prediction};
-
-pub const MODEL_NAME: &str = "rcfusion";
+use crate::predict::InputSpec;
 
 /// What the routes need of the loaded model.
 pub struct Loaded {
@@ -34,31 +32,8 @@ pub struct Loaded {
 
 impl Loaded {
     pub fn new(info: &CheckpointInfo, spec: InputSpec) -> Self {
-        let k = info.classes.len();
-        let image = |name: &str| json!({"name": name, "datatype": "BYTES", "shape": [-1]});
         Self {
-            metadata: json!({
-                "name": MODEL_NAME,
-                "versions": ["1"],
-                "platform": "rcfusion_burn",
-                "inputs": [
-                    image("rgb"),
-                    image("depth"),
-                    image("normals"),
-                    {"name": "loc", "datatype": "INT32", "shape": [-1, 2]},
-                ],
-                "outputs": [
-                    {"name": "probabilities", "datatype": "FP32", "shape": [-1, k]},
-                    {"name": "label", "datatype": "BYTES", "shape": [-1]},
-                    {"name": "top_k_labels", "datatype": "BYTES", "shape": [-1, -1]},
-                    {"name": "top_k_probabilities", "datatype": "FP32", "shape": [-1, -1]},
-                ],
-                "classes": info.classes,
-                "modality": spec.modality.name(),
-                "image_size": spec.image_size,
-                "model": info.network.model,
-                "preprocessing": info.preprocessing,
-            }),
+            metadata: oip::model_metadata(info, &spec),
             spec,
             classes: info.classes.clone(),
         }
@@ -180,235 +155,6 @@ async fn metrics(State(shared): State<Arc<Shared>>) -> impl IntoResponse {
     )
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct InferRequest {
-    #[serde(default)]
-    id: Option<String>,
-    inputs: Vec<InputTensor>,
-    #[serde(default)]
-    parameters: Parameters,
-    #[serde(default)]
-    outputs: Option<Vec<RequestedOutput>>,
-}
-
-#[derive(Deserialize)]
-struct InputTensor {
-    name: String,
-    datatype: String,
-    shape: Vec<i64>,
-    data: Value,
-}
-
-#[derive(Deserialize, Default)]
-struct Parameters {
-    top_k: Option<i64>,
-}
-
-#[derive(Deserialize)]
-struct RequestedOutput {
-    name: String,
-}
-
-const OUTPUTS: [&str; 4] = [
-    "probabilities",
-    "label",
-    "top_k_labels",
-    "top_k_probabilities",
-];
-
-/// A tensor's data in row-major order, flattening nested arrays as OIP allows.
-fn flatten(data: &Value, out: &mut Vec<Value>) {
-    match data {
-        Value::Array(items) => items.iter().for_each(|v| flatten(v, out)),
-        other => out.push(other.clone()),
-    }
-}
-
-/// The request's pairs, each still encoded, and its top-k.
-struct Parsed {
-    pairs: Vec<EncodedPair>,
-    top_k: usize,
-    outputs: Vec<&'static str>,
-}
-
-fn parse(request: InferRequest, loaded: &Loaded, default_top_k: usize) -> Result<Parsed> {
-    let mut rgb = None;
-    let mut depth = None;
-    let mut loc = None;
-    for input in request.inputs {
-        let slot = match input.name.as_str() {
-            "rgb" => &mut rgb,
-            "depth" | "normals" => &mut depth,
-            "loc" => &mut loc,
-            other => {
-                bail!("unknown input {other:?}: the inputs are rgb, depth or normals, and loc")
-            }
-        };
-        if slot.is_some() {
-            bail!(
-                "input {:?} is given twice (depth and normals are one input: give one)",
-                input.name
-            );
-        }
-        *slot = Some(input);
-    }
-    let mut n = None;
-    let mut count = |input: &InputTensor, per_pair: &[i64]| -> Result<Vec<Value>> {
-        let name = &input.name;
-        let rank_ok = input.shape.len() == 1 + per_pair.len()
-            && input.shape[1..] == *per_pair
-            && input.shape[0] >= 0;
-        if !rank_ok {
-            let expected = if per_pair.is_empty() { "[N]" } else { "[N, 2]" };
-            bail!(
-                "input {name:?} has shape {:?}; expected {expected}",
-                input.shape
-            );
-        }
-        let pairs = input.shape[0] as usize;
-        let mut data = Vec::new();
-        flatten(&input.data, &mut data);
-        let expected = pairs * per_pair.iter().product::<i64>() as usize;
-        if data.len() != expected {
-            bail!(
-                "input {name:?} has shape {:?} but {} data elements",
-                input.shape,
-                data.len()
-            );
-        }
-        match n {
-            None => n = Some((name.clone(), pairs)),
-            Some((ref first, m)) if m != pairs => {
-                bail!("inputs disagree on N: {first:?} has {m} pairs, {name:?} has {pairs}")
-            }
-            Some(_) => {}
-        }
-        Ok(data)
-    };
-    let strings = |input: &InputTensor, data: Vec<Value>| -> Result<Vec<String>> {
-        if input.datatype != "BYTES" {
-            bail!(
-                "input {:?} is {}; expected BYTES (base64 PNG)",
-                input.name,
-                input.datatype
-            );
-        }
-        data.into_iter()
-            .enumerate()
-            .map(|(i, v)| match v {
-                Value::String(s) => Ok(s),
-                other => bail!(
-                    "input {:?} [{i}] is {other}; expected a base64 string",
-                    input.name
-                ),
-            })
-            .collect()
-    };
-    let rgb = match &rgb {
-        Some(t) => Some(strings(t, count(t, &[])?)?),
-        None => None,
-    };
-    let depth = match &depth {
-        Some(t) => {
-            let kind = if t.name == "depth" {
-                DepthKind::Raw
-            } else {
-                DepthKind::Normals
-            };
-            Some((kind, strings(t, count(t, &[])?)?))
-        }
-        None => None,
-    };
-    let loc = match &loc {
-        Some(t) => {
-            if !matches!(t.datatype.as_str(), "INT32" | "INT64") {
-                bail!("input \"loc\" is {}; expected INT32", t.datatype);
-            }
-            let values = count(t, &[2])?
-                .into_iter()
-                .map(|v| {
-                    v.as_i64()
-                        .filter(|x| i32::try_from(*x).is_ok())
-                        .map(|x| x as f64)
-                })
-                .collect::<Option<Vec<f64>>>();
-            Some(values.ok_or_else(|| anyhow::anyhow!("input \"loc\" holds a non-integer"))?)
-        }
-        None => None,
-    };
-    let Some((_, n)) = n else {
-        bail!("the request has no inputs: give rgb and depth or normals");
-    };
-    if n == 0 {
-        bail!("N is 0: the request has no pairs");
-    }
-    check_inputs(
-        loaded.spec.modality,
-        rgb.is_some(),
-        depth.as_ref().map(|(k, _)| *k),
-    )?;
-    if loc.is_some() && !matches!(depth, Some((DepthKind::Raw, _))) {
-        bail!("`loc` applies only to raw `depth`");
-    }
-    let k = loaded.classes.len();
-    let top_k = match request.parameters.top_k {
-        None => default_top_k.min(k),
-        Some(t) if t >= 1 && t as usize <= k => t as usize,
-        Some(t) => bail!("top_k is {t}; the model has {k} classes, so it must be 1 to {k}"),
-    };
-    let outputs = match request.outputs {
-        None => OUTPUTS.to_vec(),
-        Some(wanted) => wanted
-            .iter()
-            .map(|o| {
-                OUTPUTS
-                    .iter()
-                    .copied()
-                    .find(|known| *known == o.name)
-                    .ok_or_else(|| {
-                        anyhow::anyhow!(
-                            "unknown output {:?}: the outputs are {}",
-                            o.name,
-                            OUTPUTS.join(", ")
-                        )
-                    })
-            })
-            .collect::<Result<_>>()?,
-    };
-    let mut rgb = rgb.map(Vec::into_iter);
-    let mut depth = depth.map(|(kind, d)| (kind, d.into_iter()));
-    let pairs = (0..n)
-        .map(|i| {
-            Ok(EncodedPair {
-                rgb: match &mut rgb {
-                    Some(items) => Some(Encoded::base64(
-                        format!("input \"rgb\" [{i}]"),
-                        &items.next().expect("n items"),
-                    )?),
-                    None => None,
-                },
-                depth: match &mut depth {
-                    Some((kind, items)) => Some((
-                        *kind,
-                        Encoded::base64(
-                            format!("input {:?} [{i}]", kind.name()),
-                            &items.next().expect("n items"),
-                        )?,
-                    )),
-                    None => None,
-                },
-                loc: loc.as_ref().map(|l| (l[2 * i], l[2 * i + 1])),
-            })
-        })
-        .collect::<Result<_>>()?;
-    Ok(Parsed {
-        pairs,
-        top_k,
-        outputs,
-    })
-}
-
 async fn infer(
     State(shared): State<Arc<Shared>>,
     Path(name): Path<String>,
@@ -416,10 +162,12 @@ async fn infer(
 ) -> Result<Response, Failure> {
     let loaded = model(&shared, &name)?;
     let body = read_body(body, shared.max_body).await?;
-    let request: InferRequest = serde_json::from_slice(&body)
-        .map_err(|e| bad_request(format!("the body is not an inference request: {e}")))?;
-    let id = request.id.clone();
-    let parsed = parse(request, loaded, shared.default_top_k).map_err(bad_request)?;
+    let asked = Asked {
+        modality: loaded.spec.modality,
+        classes: loaded.classes.len(),
+        default_top_k: shared.default_top_k,
+    };
+    let parsed = oip::parse(&body, asked).map_err(bad_request)?;
     drop(body);
     let slot = shared.queue.reserve(parsed.pairs.len()).map_err(refused)?;
     let spec = loaded.spec.clone();
@@ -449,12 +197,12 @@ async fn infer(
             )
         })?
         .map_err(|e| Failure(StatusCode::INTERNAL_SERVER_ERROR, e))?;
-    Ok(axum::Json(answer_body(
-        id,
+    Ok(axum::Json(oip::answer(
+        parsed.id,
         &predictions,
         parsed.top_k,
         &parsed.outputs,
-        loaded,
+        loaded.classes.len(),
     ))
     .into_response())
 }
@@ -500,47 +248,6 @@ fn refused(r: Refused) -> Failure {
         Refused::Full | Refused::Stopped => StatusCode::SERVICE_UNAVAILABLE,
     };
     Failure(status, r.to_string())
-}
-
-fn answer_body(
-    id: Option<String>,
-    predictions: &[Prediction],
-    top_k: usize,
-    outputs: &[&str],
-    loaded: &Loaded,
-) -> Value {
-    let n = predictions.len();
-    let k = loaded.classes.len();
-    let tensors: Vec<Value> = outputs
-        .iter()
-        .map(|&name| match name {
-            "probabilities" => json!({
-                "name": name, "datatype": "FP32", "shape": [n, k],
-                "data": predictions.iter().flat_map(|p| &p.probabilities).collect::<Vec<_>>(),
-            }),
-            "label" => json!({
-                "name": name, "datatype": "BYTES", "shape": [n],
-                "data": predictions.iter().map(|p| &p.top[0].label).collect::<Vec<_>>(),
-            }),
-            "top_k_labels" => json!({
-                "name": name, "datatype": "BYTES", "shape": [n, top_k],
-                "data": predictions.iter().flat_map(|p| p.top.iter().map(|r| &r.label)).collect::<Vec<_>>(),
-            }),
-            _ => json!({
-                "name": name, "datatype": "FP32", "shape": [n, top_k],
-                "data": predictions.iter().flat_map(|p| p.top.iter().map(|r| r.probability)).collect::<Vec<_>>(),
-            }),
-        })
-        .collect();
-    let mut body = json!({
-        "model_name": MODEL_NAME,
-        "model_version": "1",
-        "outputs": tensors,
-    });
-    if let Some(id) = id {
-        body["id"] = Value::String(id);
-    }
-    body
 }
 
 #[cfg(test)]

@@ -7,6 +7,7 @@
 pub mod batcher;
 pub mod http;
 pub mod metrics;
+pub mod oip;
 pub mod request;
 mod stdio;
 
@@ -22,7 +23,7 @@ use crate::predict::{InputSpec, Predictor};
 use batcher::Batching;
 use metrics::Metrics;
 
-pub use http::MODEL_NAME;
+pub use oip::MODEL_NAME;
 pub use stdio::run_stdio;
 
 /// How the server batches and what it accepts.

@@ -4,8 +4,8 @@ use anyhow::{Context, Result, bail};
 use base64::Engine;
 use base64::engine::{DecodePaddingMode, GeneralPurpose, GeneralPurposeConfig};
 
+use crate::data::encode::{DepthPixels, depth_map};
 use crate::data::image::decode_bytes;
-use crate::data::preprocess::{DepthPixels, depth_map};
 use crate::model::Modality;
 use crate::predict::{DecodedPair, InputSpec, PreparedPair};
 

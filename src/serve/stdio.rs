@@ -14,7 +14,7 @@ use tokio::sync::oneshot;
 use super::batcher::{self, Answer, Job};
 use super::request::{DepthKind, Encoded, EncodedPair, check_inputs, prepare};
 use super::{Open, Options, inference_thread};
-use crate::data::preprocess::crop_offset;
+use crate::data::encode::crop_offset;
 use crate::predict::{DepthInput, InputSpec};
 
 /// One request line: images as paths or as base64 PNG (`*_png`).

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
-use crate::data::loader::Validation;
+use crate::data::processed::Validation;
 use crate::runs::Stage;
 
 /// `[train]`. Defaults follow the paper (Section IV.C).
@@ -70,6 +70,12 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// Floats a parameter the optimizer keeps as its state: RMSprop's squared averages, and
+    /// its momentum buffers where momentum is on.
+    pub fn optimizer_state_copies(&self) -> usize {
+        if self.momentum > 0.0 { 2 } else { 1 }
+    }
+
     /// Checks the values that serde cannot: counts, rates and fractions.
     pub fn validate(&self) -> Result<()> {
         if self.stages.is_empty() {

@@ -22,11 +22,11 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 
 pub use config::TrainConfig;
-pub use step::{Stepper, Trainable};
+pub use step::{Stepper, Trainable, synthetic_steps};
 
 use crate::backend::{self, DeviceSpec};
 use crate::data::DataConfig;
-use crate::data::loader::ProcessedSet;
+use crate::data::processed::ProcessedSet;
 use crate::model::checkpoint;
 use crate::model::import::TORCHVISION_RESNET18;
 use crate::model::resnet::ResNet18;

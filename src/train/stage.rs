@@ -9,7 +9,8 @@ use burn::tensor::Device;
 
 use super::state::{StageState, epoch_seed, param_ids, read_state, with_param_ids};
 use super::{Setup, Stepper, Trainable};
-use crate::data::loader::{Batch, Loader, LoaderOptions, ProcessedSet, Subset, Validation};
+use crate::data::loader::{Batch, Loader, LoaderOptions};
+use crate::data::processed::{ProcessedSet, Subset, Validation};
 use crate::inference::accuracy;
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Network, NetworkConfig};
@@ -83,6 +84,23 @@ struct Winner<M> {
     stepper: Stepper,
 }
 
+/// Where `--resume` finds a stage.
+// Made once a stage: boxing the larger variant buys nothing.
+#[allow(clippy::large_enum_variant)]
+enum Resumed<M> {
+    /// Trained to its last epoch already, with its best validation accuracy.
+    Finished(Option<f64>),
+    Going(Progress<M>),
+}
+
+/// A stage under way: where it stands, the optimizer, and the model after the last finished
+/// epoch (none before the first).
+struct Progress<M> {
+    state: StageState,
+    stepper: Stepper,
+    model: Option<M>,
+}
+
 impl StageRun<'_> {
     fn label(&self) -> String {
         format!("split {} {}", self.split, self.stage.name())
@@ -96,24 +114,59 @@ impl StageRun<'_> {
         init: impl Fn(usize) -> Result<M>,
     ) -> Result<Option<f64>> {
         let t = self.setup.train;
-        let runs = RunDir::new(&t.output);
-        let dir = runs.stage_dir(self.split, self.stage);
+        let inputs = self.inputs()?;
+        let fresh = |start: usize| -> Result<M> {
+            let model = init(start)?;
+            Ok(if t.freeze_backbones {
+                model.freeze_backbones()
+            } else {
+                model
+            })
+        };
+        let info = self.checkpoint_info();
+        let mut progress = match self.resumed(&inputs, &info, &fresh)? {
+            Resumed::Finished(best) => return Ok(best),
+            Resumed::Going(progress) => progress,
+        };
+        for epoch in progress.state.epochs_done..t.epochs {
+            let lr = self.learning_rate(epoch);
+            let trained = match progress.model.take() {
+                None if t.multi_start > 1 => {
+                    let winner = self.multi_start(&fresh, &inputs, lr)?;
+                    progress.stepper = winner.stepper;
+                    progress.state.starts = winner.starts;
+                    winner.epoch
+                }
+                model => {
+                    let start = match model {
+                        Some(m) => m,
+                        None => fresh(0)?,
+                    };
+                    self.hold(epoch, &mut progress.stepper);
+                    self.epoch(start, &mut progress.stepper, &inputs, epoch, lr, "")?
+                }
+            };
+            self.record(&mut progress.state, &inputs, epoch, lr, &trained)?;
+            self.keep_if_best(&mut progress.state, &inputs, &info, &trained)?;
+            self.commit(&mut progress, &inputs, &info, epoch, trained)?;
+        }
+        Ok(progress.state.best_validation)
+    }
+
+    /// What every epoch reads: the stage folder (made here), the split's training and
+    /// validation subsets, the loader's options and the devices.
+    fn inputs(&self) -> Result<EpochInputs> {
+        let t = self.setup.train;
+        let dir = RunDir::new(&t.output).stage_dir(self.split, self.stage);
         std::fs::create_dir_all(&dir)
             .with_context(|| format!("cannot create {}", dir.display()))?;
-        let plain = backend::of(self.setup.devices[0]);
+        let subset = |subset| {
+            self.set
+                .subset_with(self.split, subset, self.setup.seed, t.validation)
+        };
         let inputs = EpochInputs {
-            train_ix: self.set.subset_with(
-                self.split,
-                Subset::Train,
-                self.setup.seed,
-                t.validation,
-            )?,
-            val_ix: self.set.subset_with(
-                self.split,
-                Subset::Validation,
-                self.setup.seed,
-                t.validation,
-            )?,
+            train_ix: subset(Subset::Train)?,
+            val_ix: subset(Subset::Validation)?,
             options: LoaderOptions {
                 batch_size: t.batch_size,
                 shuffle: true,
@@ -122,7 +175,7 @@ impl StageRun<'_> {
                 prefetch: 2,
             },
             devices: backend::autodiff_devices(&self.setup.devices),
-            plain,
+            plain: backend::of(self.setup.devices[0]),
             dir,
         };
         let validates = t.validation != Validation::None;
@@ -135,15 +188,12 @@ impl StageRun<'_> {
                 t.validation.name()
             );
         }
-        let fresh = |start: usize| -> Result<M> {
-            let model = init(start)?;
-            Ok(if t.freeze_backbones {
-                model.freeze_backbones()
-            } else {
-                model
-            })
-        };
-        let info = CheckpointInfo {
+        Ok(inputs)
+    }
+
+    /// What the stage's checkpoints carry.
+    fn checkpoint_info(&self) -> CheckpointInfo {
+        CheckpointInfo {
             network: NetworkConfig::for_modality(
                 self.setup.model,
                 self.stage.modality(),
@@ -151,11 +201,45 @@ impl StageRun<'_> {
             ),
             classes: self.set.classes.clone(),
             preprocessing: Some(self.set.settings.clone()),
-        };
-        let dir = &inputs.dir;
-        let decay_epoch = (t.epochs as f64 * t.lr_decay_at).round() as usize;
-        let state_path = runs.state(self.split, self.stage);
-        let mut state = if self.resume && state_path.is_file() {
+        }
+    }
+
+    fn state_path(&self) -> PathBuf {
+        RunDir::new(&self.setup.train.output).state(self.split, self.stage)
+    }
+
+    /// The epoch from which the learning rate decays.
+    fn decay_epoch(&self) -> usize {
+        let t = self.setup.train;
+        (t.epochs as f64 * t.lr_decay_at).round() as usize
+    }
+
+    fn learning_rate(&self, epoch: usize) -> f64 {
+        let t = self.setup.train;
+        if epoch >= self.decay_epoch() {
+            t.learning_rate * t.lr_decay
+        } else {
+            t.learning_rate
+        }
+    }
+
+    /// Holds the projection blocks from the decay on, where the config asks.
+    fn hold(&self, epoch: usize, stepper: &mut Stepper) {
+        stepper.hold_projections =
+            self.setup.train.freeze_projections_at_decay && epoch >= self.decay_epoch();
+    }
+
+    /// Where the stage stands: from its state file under `--resume` (the network it names
+    /// checked against the config, the model and optimizer restored), else from the start.
+    fn resumed<M: Trainable>(
+        &self,
+        inputs: &EpochInputs,
+        info: &CheckpointInfo,
+        fresh: &impl Fn(usize) -> Result<M>,
+    ) -> Result<Resumed<M>> {
+        let t = self.setup.train;
+        let state_path = self.state_path();
+        let state = if self.resume && state_path.is_file() {
             read_state(&state_path)?
         } else {
             StageState {
@@ -174,7 +258,7 @@ impl StageRun<'_> {
         }
         // A resumed stage, finished or not, must be the network the config describes now.
         if let Some(weights) = &state.weights {
-            let path = dir.join(weights);
+            let path = inputs.dir.join(weights);
             let saved = checkpoint::read_info(&path)?;
             let changed = saved.network.differences(&info.network);
             if !changed.is_empty() {
@@ -193,19 +277,16 @@ impl StageRun<'_> {
             }
         }
         if state.finished {
-            return Ok(state.best_validation);
+            return Ok(Resumed::Finished(state.best_validation));
         }
-        let hold = |epoch: usize, stepper: &mut Stepper| {
-            stepper.hold_projections = t.freeze_projections_at_decay && epoch >= decay_epoch;
-        };
         let mut stepper = Stepper::new(t, inputs.devices.clone());
         let mut model = None;
         if let (Some(weights), Some(optimizer)) = (&state.weights, &state.optimizer) {
             let mut resumed = fresh(0)?;
-            checkpoint::fill(&mut resumed, &dir.join(weights))?;
+            checkpoint::fill(&mut resumed, &inputs.dir.join(weights))?;
             let resumed = with_param_ids(resumed, &state.param_ids)
                 .with_context(|| format!("{}", state_path.display()))?;
-            let path = dir.join(optimizer);
+            let path = inputs.dir.join(optimizer);
             stepper.optim = stepper.optim.load(&path).map_err(|e| {
                 anyhow::anyhow!("cannot read optimizer state {}: {e:?}", path.display())
             })?;
@@ -218,88 +299,106 @@ impl StageRun<'_> {
                 );
             }
         }
-        for epoch in state.epochs_done..t.epochs {
-            let lr = if epoch >= decay_epoch {
-                t.learning_rate * t.lr_decay
-            } else {
-                t.learning_rate
-            };
-            let Epoch {
-                model: trained,
-                figures,
-                validation: val_acc,
-                network,
-            } = if model.is_none() && t.multi_start > 1 {
-                let winner = self.multi_start(&fresh, &inputs, lr, &hold)?;
-                stepper = winner.stepper;
-                state.starts = winner.starts;
-                winner.epoch
-            } else {
-                let start = match model.take() {
-                    Some(m) => m,
-                    None => fresh(0)?,
-                };
-                hold(epoch, &mut stepper);
-                self.epoch(start, &mut stepper, &inputs, epoch, lr, "")?
-            };
-            let m = EpochMetrics {
-                epoch: epoch + 1,
-                learning_rate: lr,
-                train_loss: figures.loss,
-                train_accuracy: figures.accuracy,
-                validation_accuracy: val_acc,
-                pairs_per_s: figures.pairs_per_s,
-            };
-            state.history.push(m.clone());
-            runs::write_metrics(dir, &state.history)?;
-            if self.progress {
-                let validation = val_acc.map_or("no validation".into(), |v| {
-                    format!("validation {:.1}%", 100.0 * v)
-                });
-                eprintln!(
-                    "{} epoch {}/{}: loss {:.3}, train {:.1}%, {validation}, {:.1} pairs/s",
-                    self.label(),
-                    m.epoch,
-                    t.epochs,
-                    m.train_loss,
-                    100.0 * m.train_accuracy,
-                    m.pairs_per_s
-                );
-            }
-            // Without validation the last epoch is the one kept.
-            let better = match (val_acc, state.best_validation) {
-                (Some(v), Some(best)) => v > best,
-                _ => true,
-            };
-            if better {
-                state.best_validation = val_acc;
-                checkpoint::save(&network, &info, &dir.join("best.bpk"))?;
-            }
-            let weights = format!("epoch_{}.bpk", epoch + 1);
-            let optimizer = format!("epoch_{}.optim.bpk", epoch + 1);
-            checkpoint::save(&network, &info, &dir.join(&weights))?;
-            atomic::write_with(&dir.join(&optimizer), |tmp| {
-                stepper.optim.save(tmp).map_err(|e| {
-                    anyhow::anyhow!("cannot write optimizer state {}: {e:?}", tmp.display())
-                })
-            })?;
-            let previous = [
-                state.weights.replace(weights),
-                state.optimizer.replace(optimizer),
-            ];
-            state.epochs_done = epoch + 1;
-            state.param_ids = param_ids(&trained);
-            state.finished = state.epochs_done == t.epochs;
-            atomic::write(
-                &state_path,
-                serde_json::to_string_pretty(&state)?.as_bytes(),
-            )?;
-            for old in previous.into_iter().flatten() {
-                let _ = std::fs::remove_file(dir.join(old));
-            }
-            model = Some(trained);
+        Ok(Resumed::Going(Progress {
+            state,
+            stepper,
+            model,
+        }))
+    }
+
+    /// Adds the epoch's figures to the stage's metrics files, and says them.
+    fn record<M>(
+        &self,
+        state: &mut StageState,
+        inputs: &EpochInputs,
+        epoch: usize,
+        lr: f64,
+        trained: &Epoch<M>,
+    ) -> Result<()> {
+        let m = EpochMetrics {
+            epoch: epoch + 1,
+            learning_rate: lr,
+            train_loss: trained.figures.loss,
+            train_accuracy: trained.figures.accuracy,
+            validation_accuracy: trained.validation,
+            pairs_per_s: trained.figures.pairs_per_s,
+        };
+        state.history.push(m.clone());
+        runs::write_metrics(&inputs.dir, &state.history)?;
+        if self.progress {
+            let validation = trained.validation.map_or("no validation".into(), |v| {
+                format!("validation {:.1}%", 100.0 * v)
+            });
+            eprintln!(
+                "{} epoch {}/{}: loss {:.3}, train {:.1}%, {validation}, {:.1} pairs/s",
+                self.label(),
+                m.epoch,
+                self.setup.train.epochs,
+                m.train_loss,
+                100.0 * m.train_accuracy,
+                m.pairs_per_s
+            );
         }
-        Ok(state.best_validation)
+        Ok(())
+    }
+
+    /// Model selection: the epoch becomes `best.bpk` where its validation accuracy is the
+    /// best so far (without validation, every epoch does, so the last is kept).
+    fn keep_if_best<M>(
+        &self,
+        state: &mut StageState,
+        inputs: &EpochInputs,
+        info: &CheckpointInfo,
+        trained: &Epoch<M>,
+    ) -> Result<()> {
+        let better = match (trained.validation, state.best_validation) {
+            (Some(v), Some(best)) => v > best,
+            _ => true,
+        };
+        if better {
+            state.best_validation = trained.validation;
+            checkpoint::save(&trained.network, info, &inputs.dir.join("best.bpk"))?;
+        }
+        Ok(())
+    }
+
+    /// Commits the finished epoch: its weights and optimizer state, then the state file that
+    /// names them (written last, so it never names a file not yet complete), then the previous
+    /// epoch's files go.
+    fn commit<M: Trainable>(
+        &self,
+        progress: &mut Progress<M>,
+        inputs: &EpochInputs,
+        info: &CheckpointInfo,
+        epoch: usize,
+        trained: Epoch<M>,
+    ) -> Result<()> {
+        let dir = &inputs.dir;
+        let weights = format!("epoch_{}.bpk", epoch + 1);
+        let optimizer = format!("epoch_{}.optim.bpk", epoch + 1);
+        checkpoint::save(&trained.network, info, &dir.join(&weights))?;
+        atomic::write_with(&dir.join(&optimizer), |tmp| {
+            progress.stepper.optim.save(tmp).map_err(|e| {
+                anyhow::anyhow!("cannot write optimizer state {}: {e:?}", tmp.display())
+            })
+        })?;
+        let state = &mut progress.state;
+        let previous = [
+            state.weights.replace(weights),
+            state.optimizer.replace(optimizer),
+        ];
+        state.epochs_done = epoch + 1;
+        state.param_ids = param_ids(&trained.model);
+        state.finished = state.epochs_done == self.setup.train.epochs;
+        atomic::write(
+            &self.state_path(),
+            serde_json::to_string_pretty(&state)?.as_bytes(),
+        )?;
+        for old in previous.into_iter().flatten() {
+            let _ = std::fs::remove_file(dir.join(old));
+        }
+        progress.model = Some(trained.model);
+        Ok(())
     }
 
     /// The paper's multi-start: each initialisation trains for the first epoch with its own
@@ -309,14 +408,13 @@ impl StageRun<'_> {
         fresh: &impl Fn(usize) -> Result<M>,
         inputs: &EpochInputs,
         lr: f64,
-        hold: &impl Fn(usize, &mut Stepper),
     ) -> Result<Winner<M>> {
         let t = self.setup.train;
         let mut starts = Vec::with_capacity(t.multi_start);
         let mut best: Option<(Epoch<M>, Stepper, f64)> = None;
         for start in 0..t.multi_start {
             let mut stepper = Stepper::new(t, inputs.devices.clone());
-            hold(0, &mut stepper);
+            self.hold(0, &mut stepper);
             let tag = format!(" start {}/{}", start + 1, t.multi_start);
             let epoch = self.epoch(fresh(start)?, &mut stepper, inputs, 0, lr, &tag)?;
             let score = epoch.score();

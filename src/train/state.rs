@@ -9,7 +9,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
-use crate::data::loader::Validation;
+use crate::data::processed::Validation;
 use crate::runs::{EpochMetrics, Stage};
 
 /// Where a stage stands, committed after each epoch (the file names it points to are written

@@ -7,14 +7,15 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::Linear;
 use burn::nn::loss::{CrossEntropyLoss, CrossEntropyLossConfig};
 use burn::optim::{GradientsAccumulator, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 
-use super::TrainConfig;
 use super::rmsprop::RmsProp;
+use super::{Setup, TrainConfig};
+use crate::backend;
 use crate::data::loader::Batch;
 use crate::inference::int_values;
 use crate::kernels::tune;
-use crate::model::{Modality, Network, RcFusion, SingleStream};
+use crate::model::{Modality, Network, NetworkConfig, RcFusion, SingleStream, random_inputs};
 
 /// Rescales each column (one output unit's incoming weights) to norm at most `max`.
 fn max_norm(weight: Param<Tensor<2>>, max: f64) -> Param<Tensor<2>> {
@@ -190,6 +191,44 @@ pub struct Stepper {
     clip_grad_norm: Option<f64>,
     /// Leave the projection blocks as they are (their learning rate at 0).
     pub hold_projections: bool,
+}
+
+/// Training steps of the fusion network on one batch of `batch` random pairs: the step `train`
+/// takes (`frozen`: backbones frozen) over `setup`'s devices, one a call, for `bench` and
+/// `check` to time.
+pub fn synthetic_steps(
+    setup: &Setup,
+    classes: usize,
+    frozen: bool,
+    batch: usize,
+) -> Result<impl FnMut() -> Result<()> + use<>> {
+    let devices = backend::autodiff_devices(&setup.devices);
+    let device = devices[0].clone();
+    let network = NetworkConfig::for_modality(setup.model, Modality::Rgbd, classes);
+    let Network::Fusion(mut model) = network.init(&device)? else {
+        unreachable!("an rgbd config builds a fusion network")
+    };
+    if frozen {
+        model = model.freeze_backbones();
+    }
+    let [rgb, normals] = random_inputs(batch, setup.model.image_size, &device);
+    let labels: Vec<i64> = (0..batch as i64).map(|i| i % classes as i64).collect();
+    let batch_data = Batch {
+        rgb,
+        normals,
+        labels: Tensor::from_data(TensorData::new(labels, [batch]), &device),
+        indices: (0..batch).collect(),
+    };
+    let mut stepper = Stepper::new(setup.train, devices);
+    let learning_rate = setup.train.learning_rate;
+    // A step takes the model and gives back the updated one.
+    let mut model = Some(model);
+    Ok(move || {
+        let current = model.take().expect("each step gives the model back");
+        let (updated, _, _) = stepper.step(current, &batch_data, learning_rate)?;
+        model = Some(updated);
+        Ok(())
+    })
 }
 
 /// One device's part of a step: its gradients (on the main device), its share of the batch

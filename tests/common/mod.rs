@@ -1,6 +1,5 @@
 //! Test support: the parity fixtures written by `scripts/make_parity_fixtures.py`, their weight
 //! generator, and PyTorch-named state dicts built from them.
-#![allow(dead_code)] // each test binary uses its own part of this module
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

@@ -1,11 +1,17 @@
 //! The `rcfusion` command line: parses the arguments and hands each subcommand to its file in
 //! `commands/`, which calls the library.
 
-mod commands;
+#![warn(clippy::undocumented_unsafe_blocks)]
 
+mod commands;
+mod heap;
+
+use std::io::IsTerminal;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::{Parser, Subcommand};
+use rcfusion::kernels::tune;
 
 /// RCFusion: RGB-D object recognition with recurrent convolutional fusion.
 ///
@@ -24,7 +30,7 @@ enum Command {
     /// Classify an RGB image and its surface-normal image.
     ///
     /// With a native checkpoint (.bpk) nothing else is needed. With a PyTorch state dict
-    /// (.pth or .safetensors, names as in the README) pass --config for the [model] settings
+    /// (.pth or .safetensors, names as in docs/network.md) pass --config for the [model] settings
     /// and --classes for the class names.
     ///
     /// Example: rcfusion predict --checkpoint model.bpk --rgb mug_crop.png --normals mug_normals.png
@@ -57,8 +63,8 @@ enum Command {
     /// ONNX: inputs `rgb` and `depth` (the surface-normal image; a single-modality model has
     /// its stream's one), float32 [N, 3, S, S] with pixel values in [0, 1], the ImageNet
     /// normalisation inside the graph; outputs `logits` and `probabilities`. safetensors: the
-    /// README's PyTorch names, read by scripts/rcfusion_torch.py. Both carry the class names
-    /// and the model and preprocessing settings as metadata.
+    /// PyTorch names of docs/network.md, read by scripts/rcfusion_torch.py. Both carry the
+    /// class names and the model and preprocessing settings as metadata.
     ///
     /// Example: rcfusion export --checkpoint runs/wrgbd/split_1/fusion/best.bpk --format onnx
     /// --out rcfusion.onnx
@@ -129,11 +135,32 @@ enum Command {
     Bench(commands::bench::BenchArgs),
 }
 
+/// Prints what the convolution-plan tuner reports on stderr; where someone watches, the count
+/// of shapes tuned goes on in place on one line.
+fn print_tuning(event: &tune::Event) {
+    static COUNTING: AtomicBool = AtomicBool::new(false);
+    match event {
+        tune::Event::Timed { .. } => {
+            if std::io::stderr().is_terminal() {
+                eprint!("\r{event} ");
+                COUNTING.store(true, Ordering::Relaxed);
+            }
+        }
+        _ => {
+            if COUNTING.swap(false, Ordering::Relaxed) {
+                eprintln!();
+            }
+            eprintln!("{event}");
+        }
+    }
+}
+
 fn main() -> ExitCode {
-    rcfusion::backend::heap_in_huge_pages();
-    rcfusion::backend::keep_freed_memory();
+    heap::heap_in_huge_pages();
+    heap::keep_freed_memory();
     let command = Cli::parse().command;
-    rcfusion::kernels::tune::configure_from_env();
+    tune::set_reporter(print_tuning);
+    tune::configure_from_env();
     let result = match command {
         Command::Predict(args) => commands::predict::exec(args),
         Command::Import(args) => commands::import::exec(args),

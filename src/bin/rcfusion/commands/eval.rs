@@ -5,8 +5,9 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Args;
 use rcfusion::config::Config;
-use rcfusion::eval::{self, parse_splits};
+use rcfusion::eval;
 use rcfusion::runs::RunDir;
+use rcfusion::runs::parse_splits;
 
 #[derive(Args)]
 pub struct EvalArgs {

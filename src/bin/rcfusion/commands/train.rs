@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 use rcfusion::config::Config;
-use rcfusion::eval::parse_splits;
+use rcfusion::runs::parse_splits;
 use rcfusion::train;
 
 #[derive(Args)]

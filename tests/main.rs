@@ -1,0 +1,26 @@
+//! The integration tests, one binary (as ripgrep's and cargo's are): each module holds the
+//! tests of one part of the tool, through the library or the binary; `common` is their support.
+//! CONTRIBUTING.md says what each holds and how its inputs are made or fetched.
+
+mod bench;
+mod checkpoints;
+mod cli_predict;
+mod common;
+mod configs;
+mod end_to_end;
+mod export;
+mod faults;
+mod import_errors;
+mod layout;
+mod loader;
+mod middlebury;
+mod onnx_gru;
+mod parity;
+mod preprocess;
+mod protocol;
+mod readers;
+mod real_weights;
+mod resume;
+mod serve;
+mod tune;
+mod wgpu;
