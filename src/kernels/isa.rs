@@ -145,20 +145,6 @@ pub trait Kernel {
     fn run<L: Lanes>(self, lanes: L) -> Self::Output;
 }
 
-/// Portable loops, written for the compiler to vectorise, compiled for the instruction set
-/// [`Isa::run`] holds: `isa.run(Compiled(|| body()))` runs them on its wider vectors. What the
-/// closure calls must be `#[inline(always)]`, as for any [`Kernel`].
-pub struct Compiled<C>(pub C);
-
-impl<R, C: FnOnce() -> R> Kernel for Compiled<C> {
-    type Output = R;
-
-    #[inline(always)]
-    fn run<L: Lanes>(self, _: L) -> R {
-        (self.0)()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -29,7 +29,7 @@ use rayon::prelude::*;
 
 use super::chunking::{Chunk, all_chunks, chunking, even_split};
 use super::geometry::Geometry;
-use super::isa::{Compiled, Isa, Kernel, Registers};
+use super::isa::{Isa, Kernel, Registers};
 use super::lanes::{LANES, Lanes};
 use super::machine::Machine;
 use super::matmul::{View, matmul, sum_in_order};
@@ -377,7 +377,7 @@ impl InputScratch {
 /// rows, then across, on each row split by column phase, so that every step reads contiguous
 /// memory.
 #[inline(always)]
-fn transform_input<F: Transforms>(
+fn transform_input_portable<F: Transforms>(
     x: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -433,7 +433,7 @@ fn transform_input<F: Transforms>(
 /// Writes `Aᵀ m A` of the chunk's tiles into `y` (through `out`), applied down then across,
 /// then maps the chunk's outputs by `epilogue`.
 #[inline(always)]
-fn transform_output<F: Transforms>(
+fn transform_output_portable<F: Transforms>(
     products: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -547,7 +547,7 @@ impl GradScratch {
 /// adjoint of the output transform, applied down the rows and then across, as the input
 /// transform is.
 #[inline(always)]
-fn transform_grad<F: Transforms>(
+fn transform_grad_portable<F: Transforms>(
     dy: &[f32],
     g: &Geometry,
     tiles: Tiles,
@@ -607,7 +607,76 @@ thread_local! {
 
 // The transforms' loops are element-wise; compiled for the baseline's 128-bit vectors they
 // would leave most of a wider vector unit idle, so each runs through `Isa::run`, compiled for
-// the CPU's widest instructions (`isa::Compiled`).
+// the CPU's widest instructions.
+
+/// `$name(isa, args…)`: `$body(args…)` compiled for `isa`, through a [`Kernel`] `$kernel` whose
+/// `run` is inlined into the function `Isa::run` compiles for the instruction set (a closure
+/// would not be: it would run compiled for the baseline). The argument types name `'a`.
+macro_rules! compiled_for {
+    ($(#[$doc:meta])* $name:ident = $body:ident ($($arg:ident: $ty:ty),* $(,)?) as $kernel:ident) => {
+        struct $kernel<'a, F> {
+            $($arg: $ty,)*
+            form: std::marker::PhantomData<F>,
+        }
+
+        impl<F: Transforms> Kernel for $kernel<'_, F> {
+            type Output = ();
+
+            #[inline(always)]
+            fn run<L: Lanes>(self, _: L) {
+                $body::<F>($(self.$arg),*)
+            }
+        }
+
+        $(#[$doc])*
+        #[allow(clippy::too_many_arguments)]
+        fn $name<'a, F: Transforms>(isa: Isa, $($arg: $ty),*) {
+            isa.run($kernel::<F> {
+                $($arg,)*
+                form: std::marker::PhantomData,
+            })
+        }
+    };
+}
+
+compiled_for!(
+    /// [`transform_input_portable`] compiled for `isa`.
+    transform_input = transform_input_portable(
+        x: &'a [f32],
+        g: &'a Geometry,
+        tiles: Tiles,
+        chunk: &'a Chunk,
+        block: Range<usize>,
+        v: &'a mut [f32],
+        scratch: &'a mut InputScratch,
+    ) as InputTransform
+);
+
+compiled_for!(
+    /// [`transform_output_portable`] compiled for `isa`, for the output channels `outputs`,
+    /// whose products `products` holds (`[ξ][o - outputs.start][tile in chunk]`).
+    transform_output = transform_output_portable(
+        products: &'a [f32],
+        g: &'a Geometry,
+        tiles: Tiles,
+        chunk: &'a Chunk,
+        outputs: Range<usize>,
+        out: Shared<'a>,
+        epilogue: Option<&'a Epilogue<'a>>,
+    ) as OutputTransform
+);
+
+compiled_for!(
+    /// [`transform_grad_portable`] compiled for `isa`.
+    transform_grad = transform_grad_portable(
+        dy: &'a [f32],
+        g: &'a Geometry,
+        tiles: Tiles,
+        chunk: &'a Chunk,
+        e: &'a mut [f32],
+        scratch: &'a mut GradScratch,
+    ) as GradTransform
+);
 
 /// `y = conv(x, w)` for a 3×3 stride-1 geometry, then `epilogue`. The weight's transform is
 /// kept with its packs where the caller keeps them (inference's weights do not change), and
@@ -672,9 +741,7 @@ fn forward_in<F: Transforms>(
             grow(m, xi_count * o_count * chunk_tiles);
             for block in &blocks {
                 let v = grow(v, xi_count * block.len() * chunk_tiles);
-                isa.run(Compiled(|| {
-                    transform_input::<F>(x, g, tiles, chunk, block.clone(), v, rows)
-                }));
+                transform_input::<F>(isa, x, g, tiles, chunk, block.clone(), v, rows);
                 for xi in 0..xi_count {
                     let lhs = View::rows(&u[xi * o_count * g.channels + block.start..], g.channels);
                     let rhs = View::rows(&v[xi * block.len() * chunk_tiles..], chunk_tiles);
@@ -684,9 +751,7 @@ fn forward_in<F: Transforms>(
                 }
             }
             let outputs = 0..o_count;
-            isa.run(Compiled(|| {
-                transform_output::<F>(m, g, tiles, chunk, outputs, out, epilogue.as_ref())
-            }));
+            transform_output::<F>(isa, m, g, tiles, chunk, outputs, out, epilogue.as_ref());
         })
     };
     // SAFETY: every output is written: the chunks cover each tile row once, and tile row `ty`
@@ -749,14 +814,10 @@ fn forward_along_channels<F: Transforms>(
             let chunk_tiles = chunk.images * chunk.rows.len() * tiles.cols;
             let rows = InputScratch::for_shape(rows, tiling.form, g, tiles.cols);
             let v = grow(v, xi_count * g.channels * chunk_tiles);
-            isa.run(Compiled(|| {
-                transform_input::<F>(x, g, tiles, chunk, 0..g.channels, v, rows)
-            }));
+            transform_input::<F>(isa, x, g, tiles, chunk, 0..g.channels, v, rows);
             let m = grow(m, xi_count * outputs.len() * chunk_tiles);
             products_along_channels(isa, u, v, m, outputs.clone(), chunk_tiles);
-            isa.run(Compiled(|| {
-                transform_output::<F>(m, g, tiles, chunk, outputs, out, epilogue.as_ref())
-            }));
+            transform_output::<F>(isa, m, g, tiles, chunk, outputs, out, epilogue.as_ref());
         })
     };
     // SAFETY: every output is written: the tasks cover each tile row and output channel once,
@@ -966,15 +1027,11 @@ fn weight_grad_in<F: Transforms>(
             for chunk in group {
                 let chunk_tiles = chunk.images * chunk.rows.len() * tiles.cols;
                 let e = grow(&mut e, xi_count * o_count * chunk_tiles);
-                isa.run(Compiled(|| {
-                    transform_grad::<F>(dy, g, tiles, chunk, e, &mut grad_rows)
-                }));
+                transform_grad::<F>(isa, dy, g, tiles, chunk, e, &mut grad_rows);
                 let rows = InputScratch::for_shape(&mut input_rows, tiling.form, g, tiles.cols);
                 for block in &blocks {
                     let v = grow(&mut v, xi_count * block.len() * chunk_tiles);
-                    isa.run(Compiled(|| {
-                        transform_input::<F>(x, g, tiles, chunk, block.clone(), v, rows)
-                    }));
+                    transform_input::<F>(isa, x, g, tiles, chunk, block.clone(), v, rows);
                     for xi in 0..xi_count {
                         let lhs = View::rows(&e[xi * o_count * chunk_tiles..], chunk_tiles);
                         let rhs = View::columns(&v[xi * block.len() * chunk_tiles..], chunk_tiles);
