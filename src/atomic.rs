@@ -1,5 +1,7 @@
-//! Writing files so that nothing is ever half-written: write under a temporary name in the same
-//! folder, then rename into place.
+//! Writing files so that nothing is ever half-written or lost: write under a temporary name in
+//! the same folder, sync it, rename it into place, then sync the folder. A kill leaves the old
+//! file or the new one; the syncs make that true after a power cut too, where ext4 and xfs may
+//! otherwise commit the rename before the data and leave an empty or partial file.
 
 use std::path::{Path, PathBuf};
 
@@ -12,15 +14,38 @@ pub fn temporary_name(path: &Path) -> PathBuf {
     PathBuf::from(name)
 }
 
-/// Writes `path` by handing its temporary name to `write`, then renaming.
+/// Writes `path` by handing its temporary name to `write`, then syncing and renaming.
 pub fn write_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let tmp = temporary_name(path);
-    if let Err(e) = write(&tmp) {
+    if let Err(e) = write(&tmp).and_then(|()| sync_file(&tmp)) {
         let _ = std::fs::remove_file(&tmp);
         return Err(e);
     }
     std::fs::rename(&tmp, path)
-        .with_context(|| format!("cannot move {} into place", path.display()))
+        .with_context(|| format!("cannot move {} into place", path.display()))?;
+    sync_folder_of(path)
+}
+
+/// Flushes a written file's data to the disk.
+fn sync_file(path: &Path) -> Result<()> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("cannot sync {} to disk", path.display()))
+}
+
+/// Flushes the folder holding `path`, so that a rename into it survives a power cut. (Only
+/// Unix opens a folder as a file; elsewhere the rename's durability is the system's.)
+fn sync_folder_of(path: &Path) -> Result<()> {
+    if cfg!(unix) {
+        let dir = match path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+        std::fs::File::open(dir)
+            .and_then(|f| f.sync_all())
+            .with_context(|| format!("cannot sync folder {} to disk", dir.display()))?;
+    }
+    Ok(())
 }
 
 /// Writes `bytes` to `path` atomically.

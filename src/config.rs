@@ -101,6 +101,10 @@ impl Config {
             train: &self.train,
             devices: self.training_devices(),
             seed: self.seed,
+            // `train` records the text itself, and says why where it cannot be written.
+            config_digest: self
+                .to_toml()
+                .map_or_else(|_| "unknown".into(), |text| digest(&text)),
         }
     }
 
@@ -111,12 +115,75 @@ impl Config {
         let base = path.parent().unwrap_or(Path::new("."));
         Self::parse(&text, &path.display().to_string(), base)
     }
+
+    /// The configuration as TOML text, every key written out (as `run.json` records it).
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string(self).context("cannot write the configuration as TOML")
+    }
+
+    /// The keys whose values differ between `self` and `recorded`, as `key: recorded → now`,
+    /// among those that change what training computes. Where files are (the dataset, the run
+    /// folder, the weights' paths) and which stages a command trains or how often it saves
+    /// step checkpoints do not change a stage's result, and are left out.
+    pub fn result_differences(&self, recorded: &Config) -> Vec<String> {
+        const NOT_RESULTS: [&str; 9] = [
+            "data.root",
+            "data.processed",
+            "data.splits",
+            "data.list",
+            "model.rgb_weights",
+            "model.depth_weights",
+            "train.output",
+            "train.stages",
+            "train.checkpoint_every_steps",
+        ];
+        crate::diff::records(recorded, self, &NOT_RESULTS)
+    }
+}
+
+/// The start of the SHA-256 of a configuration's TOML text (16 hexadecimal digits), as the
+/// checkpoints and `run.json` name it.
+pub fn digest(toml_text: &str) -> String {
+    use sha2::{Digest, Sha256};
+    format!("{:x}", Sha256::digest(toml_text.as_bytes()))[..16].to_string()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::backend::Adapter;
+
+    #[test]
+    fn a_recorded_config_reads_back_and_only_result_keys_differ() {
+        let c = Config::parse(
+            "seed = 3\n[data]\nroot = \"raw\"\nsquare = \"stretch\"\n[data.augment]\nflip_horizontal = true\n[train]\nepochs = 4\n",
+            "inline",
+            Path::new("/base"),
+        )
+        .unwrap();
+        let recorded: Config = toml::from_str(&c.to_toml().unwrap()).unwrap();
+        assert_eq!(recorded, c);
+        assert!(c.result_differences(&recorded).is_empty());
+        let mut changed = recorded.clone();
+        changed.train.epochs = 5;
+        changed.train.output = "elsewhere".into();
+        changed.train.checkpoint_every_steps = Some(7);
+        changed.data.augment = None;
+        assert_eq!(
+            changed.result_differences(&recorded),
+            vec![
+                "data.augment.flip_horizontal: true → (unset)".to_string(),
+                "data.augment.flip_vertical: false → (unset)".to_string(),
+                "data.augment.rotate90: false → (unset)".to_string(),
+                "data.augment.scale: [1.0,1.0] → (unset)".to_string(),
+                "train.epochs: 4 → 5".to_string(),
+            ]
+        );
+        assert_ne!(
+            digest(&c.to_toml().unwrap()),
+            digest(&changed.to_toml().unwrap())
+        );
+    }
 
     #[test]
     fn defaults_follow_the_paper() {

@@ -33,11 +33,12 @@ pub fn run(out: &Path) -> Result<()> {
     let options = preprocess::Options {
         strict: true,
         progress: true,
+        overwrite: false,
     };
     let summary = preprocess::run(&config.data, config.model.image_size, options)?;
     println!("preprocess: {summary}");
     train::install_interrupt_handler()?;
-    train::train_split(&config.training(), 1, true, true)?;
+    train::train_split(&config.training(), 1, true, train::Existing::Resume)?;
     let report = eval::evaluate(&config.evaluation(), &[1], &eval::Figures::default())?;
     predict_first_test_pair(&config)?;
     let runs = RunDir::new(&config.train.output);

@@ -16,7 +16,7 @@
 //!
 //! Beside them: [`config`] composes the sections into the configuration file, [`backend`]
 //! turns the configured backend into a device (and holds the burn extension flex runs
-//! [`kernels`] through), [`atomic`] and [`progress`] serve every stage.
+//! [`kernels`] through), [`atomic`], [`diff`] and [`progress`] serve every stage.
 
 #![warn(clippy::undocumented_unsafe_blocks)]
 
@@ -27,6 +27,7 @@ pub mod check;
 pub mod config;
 pub mod data;
 pub mod demo;
+pub mod diff;
 pub mod eval;
 pub mod export;
 pub mod inference;
@@ -37,3 +38,8 @@ pub mod progress;
 pub mod runs;
 pub mod serve;
 pub mod train;
+
+/// The tool's version.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
+/// The git commit the tool was built from ("unknown" outside a checkout; `build.rs`).
+pub const COMMIT: &str = env!("RCFUSION_COMMIT");

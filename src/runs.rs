@@ -2,8 +2,10 @@
 //! `predict` and the demo read them. One place names every file in it.
 //!
 //! ```text
+//! <output>/run.json           every `train` invocation: how it was made and how it ended
 //! <output>/split_<N>/<stage>/{best.bpk, epoch_<E>.bpk, epoch_<E>.optim.bpk, state.json,
-//!                             metrics.jsonl, metrics.csv}
+//!                             metrics.jsonl, metrics.csv,
+//!                             epoch_<E>_step_<S>.bpk, epoch_<E>_step_<S>.optim.bpk}
 //! <output>/split_<N>/report/  per-split figures
 //! <output>/report/            figures over the evaluated splits
 //! <output>/eval.{json,md}     the table
@@ -87,6 +89,11 @@ impl RunDir {
     /// The stage's per-epoch figures (`metrics.jsonl`).
     pub fn metrics(&self, split: u32, stage: Stage) -> PathBuf {
         self.stage_dir(split, stage).join("metrics.jsonl")
+    }
+
+    /// The record of every `train` invocation on this folder (`run.json`).
+    pub fn run_record(&self) -> PathBuf {
+        self.root.join("run.json")
     }
 
     /// A split's figures.
@@ -269,6 +276,156 @@ impl RunDir {
 impl Drop for SplitLock {
     fn drop(&mut self) {
         let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// One `train` invocation, as `run.json` records it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Invocation {
+    pub version: String,
+    /// The commit the tool was built from ("unknown" outside a checkout).
+    pub commit: String,
+    /// The command line, as typed.
+    pub command: Vec<String>,
+    pub splits: Vec<u32>,
+    /// The configuration as it was resolved (paths against the config's folder), as TOML.
+    pub config: String,
+    /// The start of the SHA-256 of `config`, as the checkpoints of the run carry it.
+    pub config_digest: String,
+    pub backend: String,
+    pub devices: Vec<String>,
+    /// The CPU (model name and caches) and the threads the run computes on.
+    pub cpu: String,
+    pub threads: usize,
+    pub host: String,
+    pub pid: u32,
+    /// UTC, RFC 3339.
+    pub started: String,
+    pub ended: Option<String>,
+    /// `running`, then `finished`, `interrupted` (Ctrl-C, or a process found dead) or
+    /// `failed: <why>`.
+    pub status: String,
+}
+
+/// The time now, as `run.json` writes it.
+fn now() -> String {
+    chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true)
+}
+
+impl Invocation {
+    /// An invocation starting now in this process; `config` is the resolved TOML text.
+    pub fn starting(
+        command: Vec<String>,
+        splits: Vec<u32>,
+        config: String,
+        config_digest: String,
+        backend: String,
+        devices: Vec<String>,
+    ) -> Self {
+        Self {
+            version: crate::VERSION.into(),
+            commit: crate::COMMIT.into(),
+            command,
+            splits,
+            config,
+            config_digest,
+            backend,
+            devices,
+            cpu: crate::kernels::machine::Machine::current().cpu.clone(),
+            threads: rayon::current_num_threads(),
+            host: host_name(),
+            pid: std::process::id(),
+            started: now(),
+            ended: None,
+            status: "running".into(),
+        }
+    }
+}
+
+/// Reads `run.json` (empty where there is none).
+pub fn read_invocations(path: &Path) -> Result<Vec<Invocation>> {
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| {
+        format!(
+            "{} is not a run record (a JSON list of invocations)",
+            path.display()
+        )
+    })
+}
+
+/// Where [`RunDir::record`] put an invocation, to settle it when it ends.
+#[derive(Debug)]
+pub struct Recorded {
+    path: PathBuf,
+    index: usize,
+}
+
+impl RunDir {
+    /// Changes `run.json` under its lock (several `train`s of other splits may share the
+    /// folder), writing it atomically.
+    fn edit_record<T>(&self, edit: impl FnOnce(&mut Vec<Invocation>) -> T) -> Result<T> {
+        std::fs::create_dir_all(&self.root)
+            .with_context(|| format!("cannot create {}", self.root.display()))?;
+        let path = self.run_record();
+        let lock_path = self.root.join("run.json.lock");
+        let lock = std::fs::File::create(&lock_path)
+            .with_context(|| format!("cannot create {}", lock_path.display()))?;
+        lock.lock()
+            .with_context(|| format!("cannot lock {}", lock_path.display()))?;
+        let mut entries = read_invocations(&path)?;
+        let out = edit(&mut entries);
+        atomic::write(&path, serde_json::to_string_pretty(&entries)?.as_bytes())?;
+        Ok(out)
+    }
+
+    /// Appends an invocation to `run.json`. Earlier ones still `running` whose process on
+    /// this machine is gone (killed, or the machine went down) become `interrupted`, and what
+    /// killed writers left under temporary names in the run folder goes.
+    pub fn record(&self, invocation: Invocation) -> Result<Recorded> {
+        atomic::remove_leftovers(&self.root)?;
+        let index = self.edit_record(|entries| {
+            for e in entries.iter_mut() {
+                if e.status == "running" && e.host == invocation.host && !alive(e.pid) {
+                    e.status = "interrupted".into();
+                }
+            }
+            entries.push(invocation);
+            entries.len() - 1
+        })?;
+        Ok(Recorded {
+            path: self.run_record(),
+            index,
+        })
+    }
+
+    /// Records how an invocation ended: its status and the time.
+    pub fn settle(&self, recorded: &Recorded, status: String) -> Result<()> {
+        self.edit_record(|entries| {
+            if let Some(e) = entries.get_mut(recorded.index) {
+                e.ended = Some(now());
+                e.status = status;
+            }
+        })
+        .with_context(|| {
+            format!(
+                "cannot record the end of the run in {}",
+                recorded.path.display()
+            )
+        })
+    }
+
+    /// The configuration (TOML) of the latest invocation that trained `split`, if any.
+    pub fn recorded_config(&self, split: u32) -> Result<Option<String>> {
+        let entries = read_invocations(&self.run_record())?;
+        Ok(entries
+            .into_iter()
+            .rev()
+            .find(|e| e.splits.contains(&split))
+            .map(|e| e.config))
     }
 }
 

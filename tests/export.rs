@@ -18,9 +18,9 @@ use rcfusion::backend::{self, BackendKind};
 use rcfusion::model::Network;
 use rcfusion::predict::import_network;
 
-/// The interpreter with `onnxruntime` and `onnx`, or `None` (a failure in CI) where there is
+/// The interpreter with `onnxruntime`, `onnx` and numpy, or `None` (a failure in CI) where there is
 /// none.
-fn python() -> Option<PathBuf> {
+pub fn python() -> Option<PathBuf> {
     let path = std::env::var_os("RCFUSION_PYTHON")
         .map(PathBuf::from)
         .unwrap_or_else(|| {

@@ -7,6 +7,8 @@ mod checkpoints;
 mod cli_predict;
 mod common;
 mod configs;
+mod deploy;
+mod durable;
 mod end_to_end;
 mod export;
 mod faults;

@@ -115,6 +115,41 @@ fn a_second_run_does_nothing_and_a_changed_input_is_redone() {
     assert_eq!(leftovers, 0);
 }
 
+#[test]
+fn a_processed_set_made_with_other_settings_is_remade_only_with_overwrite() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dataset(dir.path());
+    run(&config).unwrap();
+    let c = config.to_str().unwrap();
+    let image = dir
+        .path()
+        .join("out/images/red_dome/red_dome_1_1_1_normals.png");
+    let before = std::fs::read(&image).unwrap();
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &config,
+        text.replace("image_size = 32", "image_size = 64").replace(
+            "processed = \"out\"",
+            "processed = \"out\"\nsquare = \"stretch\"",
+        ),
+    )
+    .unwrap();
+    let err = common::failure(rcfusion(&["preprocess", "--config", c], "2"));
+    assert!(
+        err.contains("image_size: 32 → 64")
+            && err.contains("square: \"pad\" → \"stretch\"")
+            && err.contains(dir.path().join("out").to_str().unwrap())
+            && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&image).unwrap(), before);
+    let out = rcfusion(&["preprocess", "--config", c, "--overwrite", "--json"], "2");
+    let summary: serde_json::Value = serde_json::from_str(&common::ok(out)).unwrap();
+    assert_eq!(summary["written"], 36);
+    let remade = image::open(&image).unwrap();
+    assert_eq!((remade.width(), remade.height()), (64, 64));
+}
+
 fn walk(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).unwrap() {

@@ -246,7 +246,10 @@ fn validation_none_trains_on_every_training_instance_and_says_so() {
         .replace("validation = \"none\"", "validation = \"frames\"");
     std::fs::write(&c, other).unwrap();
     let err = failure(rcfusion(&["train", "--config", &c, "--resume"]));
-    assert!(err.contains("validation = \"none\""), "{err}");
+    assert!(
+        err.contains("train.validation: \"none\" → \"frames\""),
+        "{err}"
+    );
 }
 
 fn host() -> String {

@@ -17,16 +17,16 @@ use serde_json::{Value, json};
 use common::{ok, rcfusion};
 
 /// A parity case's weights as a native checkpoint, with its images and a raw depth crop.
-struct Model {
+pub struct Model {
     dir: tempfile::TempDir,
-    checkpoint: String,
+    pub checkpoint: String,
     rgb: Vec<PathBuf>,
     normals: Vec<PathBuf>,
     classes: Vec<String>,
 }
 
 impl Model {
-    fn new(case: &str) -> Self {
+    pub fn new(case: &str) -> Self {
         let case = common::case(case);
         let dir = tempfile::tempdir().unwrap();
         let checkpoint = case.write_native(dir.path(), "rcfusion");
@@ -52,7 +52,7 @@ impl Model {
     }
 
     /// `predict --json`'s probabilities for a pair given as predict's flags.
-    fn predict(&self, flags: &[&str]) -> Vec<f64> {
+    pub fn predict(&self, flags: &[&str]) -> Vec<f64> {
         let mut args = vec!["predict", "--checkpoint", &self.checkpoint, "--json"];
         args.extend_from_slice(flags);
         let out: Value = serde_json::from_str(&ok(rcfusion(&args))).unwrap();
@@ -60,7 +60,7 @@ impl Model {
     }
 }
 
-fn floats(v: &Value) -> Vec<f64> {
+pub fn floats(v: &Value) -> Vec<f64> {
     v.as_array()
         .unwrap()
         .iter()
@@ -68,7 +68,7 @@ fn floats(v: &Value) -> Vec<f64> {
         .collect()
 }
 
-fn b64(path: &Path) -> String {
+pub fn b64(path: &Path) -> String {
     BASE64.encode(std::fs::read(path).unwrap())
 }
 
@@ -77,7 +77,7 @@ fn s(p: &Path) -> &str {
 }
 
 /// A running `rcfusion serve`; killed when dropped.
-struct Server {
+pub struct Server {
     child: Child,
     address: SocketAddr,
     /// The server's stderr, line by line.
@@ -86,7 +86,7 @@ struct Server {
 
 impl Server {
     /// Starts on a free port and waits until it is ready.
-    fn start(model: &Model, extra: &[&str]) -> Self {
+    pub fn start(model: &Model, extra: &[&str]) -> Self {
         Self::start_with(model, extra, &[])
     }
 
@@ -162,7 +162,7 @@ impl Server {
         (status, body)
     }
 
-    fn infer(&self, request: &Value) -> (u16, Value) {
+    pub fn infer(&self, request: &Value) -> (u16, Value) {
         self.post("/v2/models/rcfusion/infer", &request.to_string())
     }
 
@@ -190,7 +190,7 @@ fn agent() -> ureq::Agent {
         .into()
 }
 
-fn images(name: &str, data: Vec<String>) -> Value {
+pub fn images(name: &str, data: Vec<String>) -> Value {
     json!({"name": name, "datatype": "BYTES", "shape": [data.len()], "data": data})
 }
 
@@ -205,7 +205,7 @@ fn normals_request(pairs: &[(&Path, &Path)], top_k: usize) -> Value {
     })
 }
 
-fn output<'a>(answer: &'a Value, name: &str) -> &'a Value {
+pub fn output<'a>(answer: &'a Value, name: &str) -> &'a Value {
     answer["outputs"]
         .as_array()
         .unwrap()
@@ -214,7 +214,7 @@ fn output<'a>(answer: &'a Value, name: &str) -> &'a Value {
         .unwrap_or_else(|| panic!("no output {name} in {answer}"))
 }
 
-fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+pub fn max_diff(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len());
     a.iter()
         .zip(b)
@@ -670,6 +670,23 @@ fn sigterm_answers_the_requests_in_flight_and_exits_0() {
     );
 }
 
+/// `serve --stdio` of `model` given `lines`, run to its end.
+pub fn stdio(model: &Model, lines: &[String]) -> std::process::Output {
+    let mut child = common::command()
+        .args(["serve", "--stdio", "--checkpoint", &model.checkpoint])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    for line in lines {
+        writeln!(stdin, "{line}").unwrap();
+    }
+    drop(stdin);
+    child.wait_with_output().unwrap()
+}
+
 #[test]
 fn stdio_answers_in_order_and_reports_bad_lines_without_stopping() {
     let model = Model::new("gru_all_64");
@@ -687,19 +704,7 @@ fn stdio_answers_in_order_and_reports_bad_lines_without_stopping() {
         json!({"id": 6, "rgb_png": "***", "normals": normals}).to_string(),
         json!({"id": 7, "rgb": rgb, "normals": normals}).to_string(),
     ];
-    let mut child = common::command()
-        .args(["serve", "--stdio", "--checkpoint", &model.checkpoint])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut stdin = child.stdin.take().unwrap();
-    for line in &lines {
-        writeln!(stdin, "{line}").unwrap();
-    }
-    drop(stdin);
-    let out = child.wait_with_output().unwrap();
+    let out = stdio(&model, &lines);
     assert!(
         out.status.success(),
         "{}",

@@ -47,6 +47,7 @@ fn predictor(config: &Config, classes: usize) -> Result<Predictor> {
         network: network.clone(),
         classes: (0..classes).map(|i| format!("class_{i}")).collect(),
         preprocessing: Some(Settings::new(&config.data, config.model.image_size)),
+        provenance: None,
     };
     Ok(Predictor::new(network.init(&device)?, info, device))
 }

@@ -40,6 +40,32 @@ pub struct Intrinsics {
     pub cy: f64,
 }
 
+impl Intrinsics {
+    /// `[fx, fy, cx, cy]` in pixels of the full frame; the focal lengths must be positive.
+    pub fn from_values([fx, fy, cx, cy]: [f64; 4]) -> anyhow::Result<Self> {
+        if ![fx, fy, cx, cy].iter().all(|v| v.is_finite()) || fx <= 0.0 || fy <= 0.0 {
+            anyhow::bail!(
+                "intrinsics [{fx}, {fy}, {cx}, {cy}] are not a camera's: fx, fy, cx, cy in pixels, focal lengths positive"
+            );
+        }
+        Ok(Self { fx, fy, cx, cy })
+    }
+
+    /// `fx,fy,cx,cy`, as `--intrinsics` takes them.
+    pub fn parse(text: &str) -> anyhow::Result<Self> {
+        let values: Vec<f64> = text
+            .split(',')
+            .map(|v| v.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .ok()
+            .filter(|v: &Vec<f64>| v.len() == 4)
+            .ok_or_else(|| {
+                anyhow::anyhow!("expected fx,fy,cx,cy (four numbers, pixels), got {text:?}")
+            })?;
+        Self::from_values([values[0], values[1], values[2], values[3]])
+    }
+}
+
 impl Default for Intrinsics {
     fn default() -> Self {
         Self {

@@ -74,6 +74,23 @@ pub fn crop_offset(loc: Option<&Location>) -> Result<(f64, f64)> {
     }
 }
 
+/// An RGB crop squared (`settings.square`, black padding) and resized, as `preprocess` writes
+/// it.
+pub fn fit_rgb(img: &RgbImage, settings: &Settings) -> RgbImage {
+    fit(img, settings.image_size as u32, settings.square, [0, 0, 0])
+}
+
+/// An encoded depth image squared (`settings.square`, padded with the encoding's neutral
+/// colour) and resized, as `preprocess` writes it.
+pub fn fit_encoded(img: &RgbImage, settings: &Settings) -> RgbImage {
+    fit(
+        img,
+        settings.image_size as u32,
+        settings.square,
+        settings.depth_encoding.padding(),
+    )
+}
+
 /// Squares (pad or stretch) and resizes to `size`.
 fn fit(img: &RgbImage, size: u32, square: Square, pad: [u8; 3]) -> RgbImage {
     let squared;
@@ -158,16 +175,7 @@ pub fn encode_images(
             img
         }
     };
-    let size = settings.image_size as u32;
-    Ok((
-        fit(rgb, size, settings.square, [0, 0, 0]),
-        fit(
-            &encoded,
-            size,
-            settings.square,
-            settings.depth_encoding.padding(),
-        ),
-    ))
+    Ok((fit_rgb(rgb, settings), fit_encoded(&encoded, settings)))
 }
 
 /// Encodes one raw sample into its pair of output images.

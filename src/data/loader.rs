@@ -73,18 +73,32 @@ impl Loader {
         epoch: u64,
         device: &Device,
     ) -> Self {
+        Self::from_batch(set, indices, options, epoch, 0, device)
+    }
+
+    /// The pass [`Loader::new`] makes, from its batch `first` on: the batches before it are
+    /// neither read nor drawn, and the ones after are those of the whole pass.
+    pub fn from_batch(
+        set: &ProcessedSet,
+        indices: &[usize],
+        options: &LoaderOptions,
+        epoch: u64,
+        first: usize,
+        device: &Device,
+    ) -> Self {
         let mut order = indices.to_vec();
         let epoch_seed = options.seed ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15);
         if options.shuffle {
             order.shuffle(&mut ChaCha8Rng::seed_from_u64(epoch_seed));
         }
+        let batch_size = options.batch_size.max(1);
+        order.drain(..(first * batch_size).min(order.len()));
         let (sender, receiver) = sync_channel(options.prefetch.max(1));
         let dir = set.dir.clone();
         let samples: Vec<Sample> = order.iter().map(|&i| set.samples[i].clone()).collect();
         let size = set.settings.image_size;
         let encoding = set.settings.depth_encoding;
         let augment = options.augment.clone();
-        let batch_size = options.batch_size.max(1);
         let worker = std::thread::spawn(move || {
             for (chunk_samples, chunk_order) in
                 samples.chunks(batch_size).zip(order.chunks(batch_size))

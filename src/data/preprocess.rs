@@ -173,6 +173,8 @@ pub struct Options {
     pub strict: bool,
     /// Draw a progress bar (only shown on a terminal).
     pub progress: bool,
+    /// Rewrite a processed set made with other settings (else that is refused).
+    pub overwrite: bool,
 }
 
 /// Runs the whole preprocessing of `data` at `image_size`.
@@ -189,7 +191,18 @@ pub fn run(data: &DataConfig, image_size: usize, options: Options) -> Result<Sum
     // A run killed part-way leaves its unfinished files under temporary names.
     atomic::remove_leftovers(out)?;
     let settings = Settings::new(data, image_size);
-    let reuse = processed::written_settings(out).as_ref() == Some(&settings);
+    let written = processed::written_settings(out);
+    if let Some(before) = &written
+        && *before != settings
+        && !options.overwrite
+    {
+        bail!(
+            "{} holds a processed set made with other settings ({}); pass --overwrite to remake it with these (what was trained on it no longer matches it then), or point [data] processed elsewhere",
+            out.display(),
+            before.differences(&settings).join(", ")
+        );
+    }
+    let reuse = written.as_ref() == Some(&settings);
     processed::write_settings(out, &settings)?;
 
     let bar = progress::bar(

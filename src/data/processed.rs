@@ -44,6 +44,11 @@ impl Settings {
             square: data.square,
         }
     }
+
+    /// What differs from `now`, as `key: self → now`.
+    pub fn differences(&self, now: &Settings) -> Vec<String> {
+        crate::diff::records(self, now, &[])
+    }
 }
 
 /// One training-ready pair.

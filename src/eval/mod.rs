@@ -140,6 +140,20 @@ pub struct EvalReport {
     /// How the evaluated checkpoints were selected, as their training states record it: each
     /// `[train] validation` setting that occurs (`none`: the last epoch, no model selection).
     pub validation: BTreeSet<&'static str>,
+    /// Every checkpoint read, and how it was made.
+    pub checkpoints: Vec<CheckpointRead>,
+}
+
+/// A checkpoint `eval` read, with the commit and configuration digest it carries (none for
+/// one not made by `train`, or made before checkpoints carried them); the digest finds the
+/// configuration in the run folder's `run.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct CheckpointRead {
+    pub split: u32,
+    pub stage: &'static str,
+    pub path: String,
+    pub commit: Option<String>,
+    pub config_digest: Option<String>,
 }
 
 /// What `eval` reads of the configuration.
@@ -168,6 +182,7 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
     let k = set.classes.len();
     let mut results = Vec::new();
     let mut summed: BTreeMap<&'static str, Vec<Vec<usize>>> = BTreeMap::new();
+    let mut checkpoints = Vec::new();
     for &split in splits {
         let test = set.subset(split, Subset::Test, setup.seed)?;
         let mut accuracy_by_stage = BTreeMap::new();
@@ -219,6 +234,13 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
                     path.display()
                 );
             }
+            checkpoints.push(CheckpointRead {
+                split,
+                stage: stage.name(),
+                path: path.display().to_string(),
+                commit: info.provenance.as_ref().map(|p| p.commit.clone()),
+                config_digest: info.provenance.as_ref().map(|p| p.config_digest.clone()),
+            });
             let embed = figures.enabled && figures.tsne_points > 0;
             let inference = infer(&network, &set, &test, setup.batch_size, &device, embed)?;
             let acc = inference.accuracy(&set);
@@ -308,6 +330,7 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
         mean,
         std,
         validation,
+        checkpoints,
     };
     let out = runs.root();
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;

@@ -15,6 +15,7 @@ use crate::data::processed::Settings;
 const CONFIG_KEY: &str = "rcfusion.network";
 const CLASSES_KEY: &str = "rcfusion.classes";
 const PREPROCESSING_KEY: &str = "rcfusion.preprocessing";
+const PROVENANCE_KEY: &str = "rcfusion.provenance";
 /// SHA-256 of the weights ([`weights_digest`]): a checkpoint whose bytes changed after it was
 /// written is refused instead of answering with other weights.
 const DIGEST_KEY: &str = "rcfusion.weights_sha256";
@@ -47,12 +48,24 @@ pub struct CheckpointInfo {
     pub classes: Vec<String>,
     /// How raw depth crops become the network's input, where known (`predict --depth` uses it).
     pub preprocessing: Option<Settings>,
+    /// How the weights were made, where `train` made them.
+    pub provenance: Option<Provenance>,
 }
 
-/// Bytes a trained stage keeps on disk: its best checkpoint and the last epoch's, and that
-/// epoch's optimizer state, `optimizer_copies` floats a parameter.
+/// What a trained checkpoint says of the run that made it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Provenance {
+    /// The commit the tool was built from.
+    pub commit: String,
+    /// The digest of the configuration, as `run.json` records it beside the configuration.
+    pub config_digest: String,
+}
+
+/// Bytes a stage holds on disk at most while it trains: its best checkpoint, the last epoch's
+/// and two step checkpoints (a new one is written before the one before goes), each but the
+/// best with its optimizer state of `optimizer_copies` floats a parameter.
 pub fn stage_bytes(network: &NetworkConfig, optimizer_copies: usize) -> u64 {
-    (network.num_params() * 4 * (2 + optimizer_copies)) as u64
+    (network.num_params() * 4 * (4 + 3 * optimizer_copies)) as u64
 }
 
 /// A native checkpoint is a burnpack file (`.bpk`).
@@ -78,6 +91,11 @@ pub fn save(network: &Network, info: &CheckpointInfo, path: &Path) -> Result<()>
         .as_ref()
         .map(serde_json::to_string)
         .transpose()?;
+    let provenance_json = info
+        .provenance
+        .as_ref()
+        .map(serde_json::to_string)
+        .transpose()?;
     let digest = match network {
         Network::Fusion(net) => weights_digest(net),
         Network::Single { net, .. } => weights_digest(net),
@@ -91,6 +109,9 @@ pub fn save(network: &Network, info: &CheckpointInfo, path: &Path) -> Result<()>
             .metadata(DIGEST_KEY, digest.clone());
         if let Some(json) = preprocessing_json {
             store = store.metadata(PREPROCESSING_KEY, json);
+        }
+        if let Some(json) = provenance_json {
+            store = store.metadata(PROVENANCE_KEY, json);
         }
         match network {
             Network::Fusion(net) => net.save_into(&mut store),
@@ -134,10 +155,16 @@ pub fn read_info(path: &Path) -> Result<CheckpointInfo> {
         .map(|json| serde_json::from_str(json))
         .transpose()
         .with_context(|| format!("{}: unreadable preprocessing settings", path.display()))?;
+    let provenance = meta
+        .get(PROVENANCE_KEY)
+        .map(|json| serde_json::from_str(json))
+        .transpose()
+        .with_context(|| format!("{}: unreadable provenance", path.display()))?;
     Ok(CheckpointInfo {
         network,
         classes,
         preprocessing,
+        provenance,
     })
 }
 

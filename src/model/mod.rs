@@ -126,21 +126,7 @@ impl NetworkConfig {
             }
             v
         };
-        let (a, b) = (fields(self), fields(other));
-        let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
-            return Vec::new();
-        };
-        let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
-        keys.sort();
-        keys.dedup();
-        keys.into_iter()
-            .filter(|k| a.get(*k) != b.get(*k))
-            .map(|k| {
-                let show =
-                    |v: Option<&serde_json::Value>| v.map_or("–".into(), |v| v.to_string());
-                format!("{k}: {} → {}", show(a.get(k)), show(b.get(k)))
-            })
-            .collect()
+        crate::diff::values(&fields(self), &fields(other), &[])
     }
 
     /// Multiply-adds ×2 of one forward pass for one pair (convolutions, projections, fusion and

@@ -13,7 +13,10 @@ use image::RgbImage;
 
 use crate::data::DataConfig;
 use crate::data::dataset::read_classes;
-use crate::data::encode::{DepthPixels, crop_offset, encode_images, read_depth};
+use crate::data::depth::Intrinsics;
+use crate::data::encode::{
+    DepthPixels, crop_offset, encode_images, fit_encoded, fit_rgb, read_depth,
+};
 use crate::data::image::{batch, normalised_chw, read_rgb};
 use crate::data::processed::Settings;
 use crate::model::checkpoint::{self, CheckpointInfo};
@@ -57,6 +60,7 @@ pub fn import_network(
         network: NetworkConfig::new(model.clone(), classes.len()),
         classes,
         preprocessing: None,
+        provenance: None,
     };
     let mut network = info.network.init(device)?;
     match &mut network {
@@ -117,25 +121,40 @@ pub struct PreparedPair {
 pub struct InputSpec {
     pub image_size: usize,
     pub modality: Modality,
-    /// How a raw depth crop is encoded: the checkpoint's preprocessing, without a mask.
-    pub raw_depth: Settings,
+    /// How a pair is squared and a raw depth crop encoded: the checkpoint's preprocessing,
+    /// without a mask.
+    pub preprocessing: Settings,
 }
 
 impl InputSpec {
     fn new(info: &CheckpointInfo) -> Self {
         let size = info.network.model.image_size;
-        let raw_depth = match &info.preprocessing {
+        let preprocessing = match &info.preprocessing {
             Some(s) => Settings {
                 use_mask: false,
                 ..s.clone()
             },
             None => Settings::new(&DataConfig::default(), size),
         };
+        let preprocessing = Settings {
+            image_size: size,
+            ..preprocessing
+        };
         Self {
             image_size: size,
             modality: info.network.model.modality,
-            raw_depth,
+            preprocessing,
         }
+    }
+
+    /// The same, with raw depth back-projected through another camera's intrinsics (those
+    /// of the full frame the crops were cut from).
+    pub fn with_intrinsics(&self, intrinsics: Option<Intrinsics>) -> InputSpec {
+        let mut spec = self.clone();
+        if let Some(k) = intrinsics {
+            spec.preprocessing.intrinsics = k;
+        }
+        spec
     }
 
     /// An all-zero input (for a warm-up pass).
@@ -147,8 +166,9 @@ impl InputSpec {
         }
     }
 
-    /// Normalises a pair; a raw depth crop is encoded exactly as `preprocess` does. An image
-    /// the network does not read may be absent and is left as zeros.
+    /// Normalises a pair: a raw depth crop is encoded, and both images are squared (padded
+    /// or stretched, as the checkpoint's `square` says) and resized, exactly as `preprocess`
+    /// does. An image the network does not read may be absent and is left as zeros.
     pub fn prepare(&self, pair: DecodedPair) -> Result<PreparedPair> {
         let size = self.image_size;
         let modality = self.modality;
@@ -157,7 +177,7 @@ impl InputSpec {
             let rgb = pair
                 .rgb
                 .context("raw depth needs its RGB crop (both crops are squared together)")?;
-            let (rgb, normals) = encode_images(&rgb, raw, &self.raw_depth)?;
+            let (rgb, normals) = encode_images(&rgb, raw, &self.preprocessing)?;
             return Ok(PreparedPair {
                 rgb: normalised_chw(&rgb, size),
                 normals: normalised_chw(&normals, size),
@@ -175,15 +195,16 @@ impl InputSpec {
             );
         }
         let zeros = || vec![0.0f32; 3 * size * size];
+        let settings = &self.preprocessing;
         let rgb = match &pair.rgb {
-            Some(img) => normalised_chw(img, size),
+            Some(img) => normalised_chw(&fit_rgb(img, settings), size),
             None if modality != Modality::Depth => {
                 bail!("a {} model needs an RGB image", modality.name())
             }
             None => zeros(),
         };
         let normals = match &pair.depth {
-            Some(DepthPixels::Encoded(img)) => normalised_chw(img, size),
+            Some(DepthPixels::Encoded(img)) => normalised_chw(&fit_encoded(img, settings), size),
             _ if modality != Modality::Rgb => {
                 bail!("a {} model needs a depth image", modality.name())
             }
@@ -262,6 +283,12 @@ impl Predictor {
             info,
             device,
         }
+    }
+
+    /// Back-projects raw depth through another camera's intrinsics (none: the checkpoint's).
+    pub fn with_intrinsics(mut self, intrinsics: Option<Intrinsics>) -> Self {
+        self.spec = self.spec.with_intrinsics(intrinsics);
+        self
     }
 
     pub fn modality(&self) -> Modality {

@@ -7,6 +7,7 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use super::request::{DepthKind, Encoded, EncodedPair, check_inputs};
+use crate::data::depth::Intrinsics;
 use crate::model::Modality;
 use crate::model::checkpoint::CheckpointInfo;
 use crate::predict::{InputSpec, Prediction};
@@ -75,6 +76,8 @@ struct InputTensor {
 #[derive(Deserialize, Default)]
 struct Parameters {
     top_k: Option<i64>,
+    /// The camera's `[fx, fy, cx, cy]` for raw `depth` (default: the checkpoint's).
+    intrinsics: Option<[f64; 4]>,
 }
 
 #[derive(Deserialize)]
@@ -141,9 +144,22 @@ pub fn parse(body: &[u8], asked: Asked) -> Result<Parsed> {
     if loc.is_some() && !matches!(depth, Some((DepthKind::Raw, _))) {
         bail!("`loc` applies only to raw `depth`");
     }
+    let intrinsics = request
+        .parameters
+        .intrinsics
+        .map(Intrinsics::from_values)
+        .transpose()
+        .context("parameters.intrinsics")?;
+    if intrinsics.is_some() && !matches!(depth, Some((DepthKind::Raw, _))) {
+        bail!("parameters.intrinsics apply only to raw `depth`");
+    }
+    let mut pairs = pairs(n, rgb, depth, loc)?;
+    for pair in &mut pairs {
+        pair.intrinsics = intrinsics;
+    }
     Ok(Parsed {
         id: request.id,
-        pairs: pairs(n, rgb, depth, loc)?,
+        pairs,
         top_k: top_k(request.parameters.top_k, asked)?,
         outputs: outputs(request.outputs)?,
     })
@@ -300,6 +316,7 @@ fn pairs(
                 rgb,
                 depth,
                 loc: loc.as_ref().map(|l| (l[2 * i], l[2 * i + 1])),
+                intrinsics: None,
             })
         })
         .collect()

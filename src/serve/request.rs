@@ -4,6 +4,7 @@ use anyhow::{Context, Result, bail};
 use base64::Engine;
 use base64::engine::{DecodePaddingMode, GeneralPurpose, GeneralPurposeConfig};
 
+use crate::data::depth::Intrinsics;
 use crate::data::encode::{DepthPixels, depth_map};
 use crate::data::image::decode_bytes;
 use crate::model::Modality;
@@ -53,11 +54,13 @@ impl DepthKind {
     }
 }
 
-/// One pair of a request: encoded images and, for raw depth, the crop's 1-based corner.
+/// One pair of a request: encoded images and, for raw depth, the crop's 1-based corner and
+/// the camera's intrinsics (default: the checkpoint's).
 pub struct EncodedPair {
     pub rgb: Option<Encoded>,
     pub depth: Option<(DepthKind, Encoded)>,
     pub loc: Option<(f64, f64)>,
+    pub intrinsics: Option<Intrinsics>,
 }
 
 /// Whether a request with these inputs can be answered by a `modality` model; the message
@@ -92,6 +95,9 @@ pub fn prepare(spec: &InputSpec, pair: EncodedPair) -> Result<PreparedPair> {
             if pair.loc.is_some() {
                 bail!("`loc` applies only to raw `depth`, not to `normals`");
             }
+            if pair.intrinsics.is_some() {
+                bail!("`intrinsics` apply only to raw `depth`, not to `normals`");
+            }
             Some(DepthPixels::Encoded(image(e)?.to_rgb8()))
         }
         Some((DepthKind::Raw, e)) => {
@@ -103,5 +109,6 @@ pub fn prepare(spec: &InputSpec, pair: EncodedPair) -> Result<PreparedPair> {
             })
         }
     };
-    spec.prepare(DecodedPair { rgb, depth })
+    spec.with_intrinsics(pair.intrinsics)
+        .prepare(DecodedPair { rgb, depth })
 }

@@ -14,6 +14,7 @@ use tokio::sync::oneshot;
 use super::batcher::{self, Answer, Job};
 use super::request::{DepthKind, Encoded, EncodedPair, check_inputs, prepare};
 use super::{Open, Options, inference_thread};
+use crate::data::depth::Intrinsics;
 use crate::data::encode::crop_offset;
 use crate::predict::{DepthInput, InputSpec};
 
@@ -31,6 +32,8 @@ struct Line {
     normals_png: Option<String>,
     /// A raw depth crop's 1-based top-left corner in its frame.
     loc: Option<[f64; 2]>,
+    /// The camera's `[fx, fy, cx, cy]` for raw depth (default: the checkpoint's).
+    intrinsics: Option<[f64; 4]>,
     top_k: Option<usize>,
 }
 
@@ -91,7 +94,13 @@ impl Line {
             },
             (None, None) => None,
         };
-        Ok(EncodedPair { rgb, depth, loc })
+        let intrinsics = self.intrinsics.map(Intrinsics::from_values).transpose()?;
+        Ok(EncodedPair {
+            rgb,
+            depth,
+            loc,
+            intrinsics,
+        })
     }
 }
 

@@ -43,7 +43,15 @@ pub struct TrainConfig {
     pub validation: Validation,
     /// Run folder: one sub-folder per split and stage.
     pub output: PathBuf,
+    /// Save a step checkpoint (model, optimizer, place in the epoch) every this many training
+    /// steps, so that `--resume` loses at most that much of an epoch. Unset: one after every
+    /// [`STEP_CHECKPOINT_INTERVAL`] of training, which keeps a checkpoint's cost (a second or two
+    /// for the fusion network) well under 1 % of the work it saves.
+    pub checkpoint_every_steps: Option<usize>,
 }
+
+/// How much training a step checkpoint saves when `checkpoint_every_steps` is not set.
+pub const STEP_CHECKPOINT_INTERVAL: std::time::Duration = std::time::Duration::from_secs(600);
 
 impl Default for TrainConfig {
     fn default() -> Self {
@@ -65,6 +73,7 @@ impl Default for TrainConfig {
             freeze_projections_at_decay: false,
             validation: Validation::Instances,
             output: PathBuf::from("runs/wrgbd"),
+            checkpoint_every_steps: None,
         }
     }
 }
@@ -90,6 +99,10 @@ impl TrainConfig {
             ("epochs", self.epochs),
             ("batch_size", self.batch_size),
             ("multi_start", self.multi_start),
+            (
+                "checkpoint_every_steps",
+                self.checkpoint_every_steps.unwrap_or(1),
+            ),
         ] {
             if value == 0 {
                 bail!("train.{name} must be at least 1");
@@ -143,7 +156,7 @@ mod tests {
     fn the_defaults_are_valid_and_every_out_of_range_value_is_named() {
         TrainConfig::default().validate().unwrap();
         type Spoil = fn(&mut TrainConfig);
-        let cases: [(&str, Spoil); 14] = [
+        let cases: [(&str, Spoil); 15] = [
             ("stages is empty", |t| t.stages.clear()),
             ("lists \"rgb\" twice", |t| {
                 t.stages = vec![Stage::Rgb, Stage::Rgb]
@@ -151,6 +164,9 @@ mod tests {
             ("epochs must be at least 1", |t| t.epochs = 0),
             ("batch_size must be at least 1", |t| t.batch_size = 0),
             ("multi_start must be at least 1", |t| t.multi_start = 0),
+            ("checkpoint_every_steps must be at least 1", |t| {
+                t.checkpoint_every_steps = Some(0)
+            }),
             ("learning_rate must be a positive", |t| {
                 t.learning_rate = 0.0
             }),

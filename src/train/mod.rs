@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 
-pub use config::TrainConfig;
+pub use config::{STEP_CHECKPOINT_INTERVAL, TrainConfig};
 pub use step::{Stepper, Trainable, synthetic_steps};
 
 use crate::backend::{self, DeviceSpec};
@@ -45,6 +45,9 @@ pub struct Setup<'a> {
     /// The training devices, the one that keeps the model first.
     pub devices: Vec<DeviceSpec>,
     pub seed: u64,
+    /// The digest of the whole configuration ([`crate::config::digest`]), which the stage
+    /// checkpoints carry.
+    pub config_digest: String,
 }
 
 impl Setup<'_> {
@@ -69,7 +72,8 @@ pub fn install_interrupt_handler() -> Result<()> {
         .context("cannot install the Ctrl-C handler")
 }
 
-fn interrupted() -> bool {
+/// Whether Ctrl-C stopped (or is stopping) training.
+pub fn interrupted() -> bool {
     INTERRUPTED.load(Ordering::SeqCst)
 }
 
@@ -121,13 +125,67 @@ pub fn check_pretrained(setup: &Setup, split: u32, stage: Stage) -> Result<()> {
     Ok(())
 }
 
+/// What `train` does with a stage whose folder already holds files of an earlier run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Existing {
+    /// Refuse to touch it (the default: days of training are not thrown away by a typo).
+    Refuse,
+    /// Continue it from its last checkpoint; a finished stage is kept as it is (`--resume`).
+    Resume,
+    /// Remove what it holds and train it again from the start (`--overwrite`).
+    Overwrite,
+}
+
+/// The files of an earlier run in a stage folder, by name (temporary files of killed writers
+/// aside: those are removed before training).
+fn earlier_files(dir: &Path) -> Result<Vec<String>> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Ok(Vec::new());
+    };
+    let mut names = Vec::new();
+    for entry in entries {
+        let entry = entry.with_context(|| format!("cannot list {}", dir.display()))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if entry.path().is_file() && !name.ends_with(".tmp") {
+            names.push(name);
+        }
+    }
+    names.sort();
+    Ok(names)
+}
+
+/// Refuses, under [`Existing::Refuse`], to train split `split` where one of the configured
+/// stages already holds an earlier run's files; the message names the folder, the files and
+/// both ways on. Checking every split before the first is trained means a long multi-split
+/// run cannot stop on this after hours.
+pub fn check_existing(setup: &Setup, split: u32, existing: Existing) -> Result<()> {
+    if existing != Existing::Refuse {
+        return Ok(());
+    }
+    let runs = RunDir::new(&setup.train.output);
+    for &stage in &setup.train.stages {
+        let dir = runs.stage_dir(split, stage);
+        let files = earlier_files(&dir)?;
+        if !files.is_empty() {
+            bail!(
+                "split {split} {}: {} already holds a run ({}); pass --resume to continue it (a finished stage is kept), or --overwrite to train it again from the start, replacing those files",
+                stage.name(),
+                dir.display(),
+                files.join(", ")
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Trains the configured stages on one split; returns each stage's best validation accuracy
-/// (none with `validation = "none"`, where the last epoch is kept).
+/// (none with `validation = "none"`, where the last epoch is kept). `existing` says what to do
+/// with stages an earlier run left files in.
 pub fn train_split(
     setup: &Setup,
     split: u32,
     progress: bool,
-    resume: bool,
+    existing: Existing,
 ) -> Result<Vec<(Stage, Option<f64>)>> {
     setup.check()?;
     let set = ProcessedSet::open(&setup.data.processed)?;
@@ -144,9 +202,27 @@ pub fn train_split(
     }
     let runs = RunDir::new(&setup.train.output);
     let _lock = runs.lock_split(split)?;
+    check_existing(setup, split, existing)?;
     for &stage in &setup.train.stages {
+        let dir = runs.stage_dir(split, stage);
         // A run killed while writing a checkpoint leaves it under a temporary name.
-        crate::atomic::remove_leftovers(&runs.stage_dir(split, stage))?;
+        crate::atomic::remove_leftovers(&dir)?;
+        if existing == Existing::Overwrite {
+            let files = earlier_files(&dir)?;
+            if !files.is_empty() {
+                eprintln!(
+                    "split {split} {}: --overwrite: training again from the start, replacing {} in {}",
+                    stage.name(),
+                    files.join(", "),
+                    dir.display()
+                );
+            }
+            for name in files {
+                let path = dir.join(name);
+                std::fs::remove_file(&path)
+                    .with_context(|| format!("cannot remove {}", path.display()))?;
+            }
+        }
     }
     let device = backend::autodiff_devices(&setup.devices).swap_remove(0);
     let mut results = Vec::new();
@@ -157,7 +233,7 @@ pub fn train_split(
             split,
             stage,
             progress,
-            resume,
+            resume: existing == Existing::Resume,
         };
         let network_config =
             NetworkConfig::for_modality(setup.model, stage.modality(), set.classes.len());

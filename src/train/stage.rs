@@ -1,18 +1,22 @@
 //! One stage of one split: its epochs, the paper's multi-start, validation-based model
 //! selection and the checkpoints `--resume` continues from.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 
-use super::state::{StageState, epoch_seed, param_ids, read_state, with_param_ids};
+use super::config::STEP_CHECKPOINT_INTERVAL;
+use super::state::{
+    SavedStart, StageState, Starting, StepPoint, epoch_seed, param_ids, read_state, step_seed,
+    with_param_ids,
+};
 use super::{Setup, Stepper, Trainable};
 use crate::data::loader::{Batch, Loader, LoaderOptions};
 use crate::data::processed::{ProcessedSet, Subset, Validation};
 use crate::inference::accuracy;
-use crate::model::checkpoint::{self, CheckpointInfo};
+use crate::model::checkpoint::{self, CheckpointInfo, Provenance};
 use crate::model::{Network, NetworkConfig};
 use crate::runs::{self, EpochMetrics, RunDir, Stage};
 use crate::{atomic, backend, progress};
@@ -25,6 +29,31 @@ fn for_stage(batch: Batch, stage: Stage) -> Batch {
             ..batch
         },
         _ => batch,
+    }
+}
+
+/// Where an epoch saves its step checkpoints: the stage's state, which names the latest, what
+/// the checkpoints carry, and the multi-start initialisation being trained (0 outside one).
+struct StepSaving<'a> {
+    state: &'a mut StageState,
+    info: &'a CheckpointInfo,
+    start: usize,
+}
+
+/// Writes an optimizer's state to `path` atomically.
+fn save_optimizer(stepper: &Stepper, path: &Path) -> Result<()> {
+    atomic::write_with(path, |tmp| {
+        stepper
+            .optim
+            .save(tmp)
+            .map_err(|e| anyhow::anyhow!("cannot write optimizer state {}: {e:?}", tmp.display()))
+    })
+}
+
+/// Removes files a newer checkpoint has replaced (one that is already gone is no loss).
+fn remove_old(dir: &Path, names: impl IntoIterator<Item = String>) {
+    for name in names {
+        let _ = std::fs::remove_file(dir.join(name));
     }
 }
 
@@ -94,7 +123,7 @@ enum Resumed<M> {
 }
 
 /// A stage under way: where it stands, the optimizer, and the model after the last finished
-/// epoch (none before the first).
+/// epoch or step checkpoint (none before the first).
 struct Progress<M> {
     state: StageState,
     stepper: Stepper,
@@ -132,7 +161,8 @@ impl StageRun<'_> {
             let lr = self.learning_rate(epoch);
             let trained = match progress.model.take() {
                 None if t.multi_start > 1 => {
-                    let winner = self.multi_start(&fresh, &inputs, lr)?;
+                    let winner =
+                        self.multi_start(&fresh, &inputs, lr, &mut progress.state, &info)?;
                     progress.stepper = winner.stepper;
                     progress.state.starts = winner.starts;
                     winner.epoch
@@ -143,7 +173,13 @@ impl StageRun<'_> {
                         None => fresh(0)?,
                     };
                     self.hold(epoch, &mut progress.stepper);
-                    self.epoch(start, &mut progress.stepper, &inputs, epoch, lr, "")?
+                    let saving = StepSaving {
+                        state: &mut progress.state,
+                        info: &info,
+                        start: 0,
+                    };
+                    let stepper = &mut progress.stepper;
+                    self.epoch(start, stepper, &inputs, epoch, lr, "", Some(saving))?
                 }
             };
             self.record(&mut progress.state, &inputs, epoch, lr, &trained)?;
@@ -201,6 +237,10 @@ impl StageRun<'_> {
             ),
             classes: self.set.classes.clone(),
             preprocessing: Some(self.set.settings.clone()),
+            provenance: Some(Provenance {
+                commit: crate::COMMIT.into(),
+                config_digest: self.setup.config_digest.clone(),
+            }),
         }
     }
 
@@ -257,7 +297,8 @@ impl StageRun<'_> {
             );
         }
         // A resumed stage, finished or not, must be the network the config describes now.
-        if let Some(weights) = &state.weights {
+        let latest = state.within.as_ref().map(|p| &p.weights);
+        if let Some(weights) = latest.or(state.weights.as_ref()) {
             let path = inputs.dir.join(weights);
             let saved = checkpoint::read_info(&path)?;
             let changed = saved.network.differences(&info.network);
@@ -281,22 +322,43 @@ impl StageRun<'_> {
         }
         let mut stepper = Stepper::new(t, inputs.devices.clone());
         let mut model = None;
-        if let (Some(weights), Some(optimizer)) = (&state.weights, &state.optimizer) {
-            let mut resumed = fresh(0)?;
-            checkpoint::fill(&mut resumed, &inputs.dir.join(weights))?;
-            let resumed = with_param_ids(resumed, &state.param_ids)
-                .with_context(|| format!("{}", state_path.display()))?;
-            let path = inputs.dir.join(optimizer);
-            stepper.optim = stepper.optim.load(&path).map_err(|e| {
-                anyhow::anyhow!("cannot read optimizer state {}: {e:?}", path.display())
-            })?;
-            model = Some(resumed);
-            if self.progress {
+        if state.epochs_done == 0 && t.multi_start > 1 {
+            // The multi-start takes up its own starts and step checkpoints.
+            if self.progress && (state.starting.is_some() || state.within.is_some()) {
+                let done = state.starting.as_ref().map_or(0, |s| s.scores.len());
                 eprintln!(
-                    "{}: resuming after epoch {}",
+                    "{}: resuming the multi-start after {done} of {} starts",
                     self.label(),
-                    state.epochs_done
+                    t.multi_start
                 );
+            }
+        } else {
+            let saved = match &state.within {
+                Some(p) => Some((&p.weights, &p.optimizer, &p.param_ids)),
+                None => state
+                    .weights
+                    .as_ref()
+                    .zip(state.optimizer.as_ref())
+                    .map(|(w, o)| (w, o, &state.param_ids)),
+            };
+            if let Some((weights, optimizer, ids)) = saved {
+                let (resumed, restored) = self.restore(inputs, fresh, weights, optimizer, ids)?;
+                (model, stepper) = (Some(resumed), restored);
+                if self.progress {
+                    match &state.within {
+                        Some(p) => eprintln!(
+                            "{}: resuming epoch {} after step {}",
+                            self.label(),
+                            p.epoch + 1,
+                            p.steps
+                        ),
+                        None => eprintln!(
+                            "{}: resuming after epoch {}",
+                            self.label(),
+                            state.epochs_done
+                        ),
+                    }
+                }
             }
         }
         Ok(Resumed::Going(Progress {
@@ -304,6 +366,28 @@ impl StageRun<'_> {
             stepper,
             model,
         }))
+    }
+
+    /// A model and its optimizer as a checkpoint saved them: the weights, the optimizer state
+    /// and the parameter identities that tie the two together.
+    fn restore<M: Trainable>(
+        &self,
+        inputs: &EpochInputs,
+        fresh: &impl Fn(usize) -> Result<M>,
+        weights: &str,
+        optimizer: &str,
+        ids: &[u64],
+    ) -> Result<(M, Stepper)> {
+        let mut model = fresh(0)?;
+        checkpoint::fill(&mut model, &inputs.dir.join(weights))?;
+        let model = with_param_ids(model, ids)
+            .with_context(|| format!("{}", self.state_path().display()))?;
+        let mut stepper = Stepper::new(self.setup.train, inputs.devices.clone());
+        let path = inputs.dir.join(optimizer);
+        stepper.optim = stepper.optim.load(&path).map_err(|e| {
+            anyhow::anyhow!("cannot read optimizer state {}: {e:?}", path.display())
+        })?;
+        Ok((model, stepper))
     }
 
     /// Adds the epoch's figures to the stage's metrics files, and says them.
@@ -377,46 +461,107 @@ impl StageRun<'_> {
         let weights = format!("epoch_{}.bpk", epoch + 1);
         let optimizer = format!("epoch_{}.optim.bpk", epoch + 1);
         checkpoint::save(&trained.network, info, &dir.join(&weights))?;
-        atomic::write_with(&dir.join(&optimizer), |tmp| {
-            progress.stepper.optim.save(tmp).map_err(|e| {
-                anyhow::anyhow!("cannot write optimizer state {}: {e:?}", tmp.display())
-            })
-        })?;
+        save_optimizer(&progress.stepper, &dir.join(&optimizer))?;
         let state = &mut progress.state;
-        let previous = [
+        let mut previous = vec![
             state.weights.replace(weights),
             state.optimizer.replace(optimizer),
         ];
+        if let Some(step) = state.within.take() {
+            previous.extend([Some(step.weights), Some(step.optimizer)]);
+        }
+        if let Some(starting) = state.starting.take() {
+            previous.extend([Some(starting.best.weights), Some(starting.best.optimizer)]);
+        }
         state.epochs_done = epoch + 1;
         state.param_ids = param_ids(&trained.model);
         state.finished = state.epochs_done == self.setup.train.epochs;
-        atomic::write(
-            &self.state_path(),
-            serde_json::to_string_pretty(&state)?.as_bytes(),
-        )?;
-        for old in previous.into_iter().flatten() {
-            let _ = std::fs::remove_file(dir.join(old));
-        }
+        self.write_state(state)?;
+        remove_old(dir, previous.into_iter().flatten());
         progress.model = Some(trained.model);
         Ok(())
     }
 
+    /// Writes the stage's state file.
+    fn write_state(&self, state: &StageState) -> Result<()> {
+        atomic::write(
+            &self.state_path(),
+            serde_json::to_string_pretty(state)?.as_bytes(),
+        )
+    }
+
+    /// Saves a step checkpoint after `point.steps` steps of the epoch under way: its model
+    /// and optimizer, then the state that names them, then the step checkpoint before goes.
+    fn save_step<M: Trainable>(
+        &self,
+        saving: &mut StepSaving,
+        dir: &Path,
+        model: &M,
+        stepper: &Stepper,
+        point: StepPoint,
+    ) -> Result<()> {
+        let network = model.valid().into_network(self.stage.modality());
+        checkpoint::save(&network, saving.info, &dir.join(&point.weights))?;
+        save_optimizer(stepper, &dir.join(&point.optimizer))?;
+        let previous = saving.state.within.replace(point);
+        self.write_state(saving.state)?;
+        if let Some(old) = previous {
+            remove_old(dir, [old.weights, old.optimizer]);
+        }
+        Ok(())
+    }
+
     /// The paper's multi-start: each initialisation trains for the first epoch with its own
-    /// optimizer, and the best on validation goes on.
+    /// optimizer, and the best on validation goes on. Between starts, the state keeps the
+    /// scores so far and the best start's model and optimizer; inside one, its step checkpoints:
+    /// a resume takes up both.
     fn multi_start<M: Trainable>(
         &self,
         fresh: &impl Fn(usize) -> Result<M>,
         inputs: &EpochInputs,
         lr: f64,
+        state: &mut StageState,
+        info: &CheckpointInfo,
     ) -> Result<Winner<M>> {
         let t = self.setup.train;
         let mut starts = Vec::with_capacity(t.multi_start);
         let mut best: Option<(Epoch<M>, Stepper, f64)> = None;
-        for start in 0..t.multi_start {
-            let mut stepper = Stepper::new(t, inputs.devices.clone());
+        if let Some(so_far) = &state.starting {
+            let saved = &so_far.best;
+            let (model, stepper) = self.restore(
+                inputs,
+                fresh,
+                &saved.weights,
+                &saved.optimizer,
+                &saved.param_ids,
+            )?;
+            let epoch = Epoch {
+                network: model.valid().into_network(self.stage.modality()),
+                model,
+                figures: EpochFigures {
+                    loss: saved.loss,
+                    accuracy: saved.accuracy,
+                    pairs_per_s: saved.pairs_per_s,
+                },
+                validation: saved.validation,
+            };
+            let score = epoch.score();
+            starts.clone_from(&so_far.scores);
+            best = Some((epoch, stepper, score));
+        }
+        for start in starts.len()..t.multi_start {
+            let resumed = state
+                .within
+                .clone()
+                .filter(|p| p.epoch == 0 && p.start == start);
+            let (model, mut stepper) = match &resumed {
+                Some(p) => self.restore(inputs, fresh, &p.weights, &p.optimizer, &p.param_ids)?,
+                None => (fresh(start)?, Stepper::new(t, inputs.devices.clone())),
+            };
             self.hold(0, &mut stepper);
             let tag = format!(" start {}/{}", start + 1, t.multi_start);
-            let epoch = self.epoch(fresh(start)?, &mut stepper, inputs, 0, lr, &tag)?;
+            let saving = StepSaving { state, info, start };
+            let epoch = self.epoch(model, &mut stepper, inputs, 0, lr, &tag, Some(saving))?;
             let score = epoch.score();
             if self.progress {
                 let after = epoch
@@ -427,8 +572,18 @@ impl StageRun<'_> {
                 eprintln!("{}{tag}: {after} after one epoch", self.label());
             }
             starts.push(score);
-            if best.as_ref().is_none_or(|(_, _, b)| score > *b) {
+            let better = best.as_ref().is_none_or(|(_, _, b)| score > *b);
+            if better {
                 best = Some((epoch, stepper, score));
+            }
+            if start + 1 < t.multi_start {
+                let (kept, kept_stepper, _) = best.as_ref().context("a start was trained")?;
+                self.keep_start(
+                    state,
+                    inputs,
+                    &starts,
+                    better.then_some((kept, kept_stepper, info)),
+                )?;
             }
         }
         let (epoch, stepper, score) = best.context("multi_start must be at least 1")?;
@@ -443,7 +598,56 @@ impl StageRun<'_> {
         })
     }
 
-    /// Trains `model` for one epoch (epoch index `epoch`, 0-based).
+    /// Records a finished start of a multi-start for a resume: the scores so far and, where
+    /// `new_best` gives it, the best start's model and optimizer (else the best saved before
+    /// stays); the start's step checkpoint and a replaced best go.
+    fn keep_start<M: Trainable>(
+        &self,
+        state: &mut StageState,
+        inputs: &EpochInputs,
+        scores: &[f64],
+        new_best: Option<(&Epoch<M>, &Stepper, &CheckpointInfo)>,
+    ) -> Result<()> {
+        let dir = &inputs.dir;
+        let mut old = Vec::new();
+        let best = match (new_best, state.starting.take()) {
+            (Some((epoch, stepper, info)), before) => {
+                let n = scores.len();
+                let saved = SavedStart {
+                    weights: format!("start_{n}.bpk"),
+                    optimizer: format!("start_{n}.optim.bpk"),
+                    param_ids: param_ids(&epoch.model),
+                    loss: epoch.figures.loss,
+                    accuracy: epoch.figures.accuracy,
+                    pairs_per_s: epoch.figures.pairs_per_s,
+                    validation: epoch.validation,
+                };
+                checkpoint::save(&epoch.network, info, &dir.join(&saved.weights))?;
+                save_optimizer(stepper, &dir.join(&saved.optimizer))?;
+                if let Some(b) = before {
+                    old.extend([b.best.weights, b.best.optimizer]);
+                }
+                saved
+            }
+            (None, Some(before)) => before.best,
+            (None, None) => bail!("a multi-start has no best start to keep"),
+        };
+        state.starting = Some(Starting {
+            scores: scores.to_vec(),
+            best,
+        });
+        if let Some(step) = state.within.take() {
+            old.extend([step.weights, step.optimizer]);
+        }
+        self.write_state(state)?;
+        remove_old(dir, old);
+        Ok(())
+    }
+
+    /// Trains `model` for one epoch (epoch index `epoch`, 0-based), from its step checkpoint
+    /// where `saving`'s state holds one, saving step checkpoints as `[train]` asks where
+    /// `saving` is given.
+    #[allow(clippy::too_many_arguments)]
     fn epoch<M: Trainable>(
         &self,
         mut model: M,
@@ -452,13 +656,19 @@ impl StageRun<'_> {
         epoch: usize,
         lr: f64,
         tag: &str,
+        mut saving: Option<StepSaving>,
     ) -> Result<Epoch<M>> {
         let t = self.setup.train;
         let seed = epoch_seed(self.setup.seed, self.stage, epoch);
-        for (i, device) in inputs.devices.iter().enumerate() {
-            // Each device draws its own dropout masks; the main one as a single device would.
-            device.seed(seed.wrapping_add((i as u64) << 56));
-        }
+        let from = saving
+            .as_ref()
+            .and_then(|s| s.state.within.clone().filter(|p| p.start == s.start))
+            .filter(|p| p.epoch == epoch);
+        let (mut steps, mut loss_sum, mut correct, mut seen, seconds_before) = from
+            .map_or((0, 0.0, 0, 0, 0.0), |p| {
+                (p.steps, p.loss_sum, p.correct, p.seen, p.seconds)
+            });
+        let total_steps = inputs.train_ix.len().div_ceil(t.batch_size);
         let bar = progress::bar(
             inputs.train_ix.len() as u64,
             self.progress,
@@ -470,13 +680,16 @@ impl StageRun<'_> {
             epoch + 1,
             t.epochs
         ));
+        bar.set_position(seen as u64);
         let start = Instant::now();
-        let (mut loss_sum, mut correct, mut seen) = (0.0, 0usize, 0usize);
-        let batches = Loader::new(
+        let seconds = || seconds_before + start.elapsed().as_secs_f64();
+        let mut last_saved = Instant::now();
+        let batches = Loader::from_batch(
             self.set,
             &inputs.train_ix,
             &inputs.options,
             epoch as u64,
+            steps,
             &inputs.devices[0],
         );
         for batch in batches {
@@ -488,6 +701,18 @@ impl StageRun<'_> {
                 );
             }
             let batch = for_stage(batch?, self.stage);
+            // Each step draws from a seed of its own, so that a resumed epoch draws what an
+            // uninterrupted one would; the first from the epoch's, which burn's lazily
+            // initialised parameters also draw from at their first use. Each device draws its
+            // own dropout masks, the main one as a single device would.
+            let step = if steps == 0 {
+                seed
+            } else {
+                step_seed(seed, steps)
+            };
+            for (i, device) in inputs.devices.iter().enumerate() {
+                device.seed(step.wrapping_add((i as u64) << 56));
+            }
             let n = batch.indices.len();
             let (stepped, loss_value, right) =
                 stepper.step(model, &batch, lr).with_context(|| {
@@ -499,6 +724,7 @@ impl StageRun<'_> {
                     )
                 })?;
             model = stepped;
+            steps += 1;
             correct += right;
             loss_sum += loss_value * n as f64;
             seen += n;
@@ -507,14 +733,44 @@ impl StageRun<'_> {
                 "loss {:.3} acc {:.1}% {:.1} pairs/s",
                 loss_sum / seen as f64,
                 100.0 * correct as f64 / seen as f64,
-                seen as f64 / start.elapsed().as_secs_f64()
+                seen as f64 / seconds()
             ));
+            let due = match t.checkpoint_every_steps {
+                Some(every) => steps % every == 0,
+                None => last_saved.elapsed() >= STEP_CHECKPOINT_INTERVAL,
+            };
+            // The epoch's last step is followed by the epoch's own checkpoint.
+            if let Some(saving) = saving.as_mut()
+                && due
+                && steps < total_steps
+            {
+                let name = match saving.start {
+                    0 if t.multi_start == 1 || epoch > 0 => {
+                        format!("epoch_{}_step_{steps}", epoch + 1)
+                    }
+                    start => format!("epoch_{}_start_{}_step_{steps}", epoch + 1, start + 1),
+                };
+                let point = StepPoint {
+                    start: saving.start,
+                    epoch,
+                    steps,
+                    weights: format!("{name}.bpk"),
+                    optimizer: format!("{name}.optim.bpk"),
+                    param_ids: param_ids(&model),
+                    loss_sum,
+                    correct,
+                    seen,
+                    seconds: seconds(),
+                };
+                self.save_step(saving, &inputs.dir, &model, stepper, point)?;
+                last_saved = Instant::now();
+            }
         }
         bar.finish_and_clear();
         let figures = EpochFigures {
             loss: loss_sum / seen.max(1) as f64,
             accuracy: correct as f64 / seen.max(1) as f64,
-            pairs_per_s: seen as f64 / start.elapsed().as_secs_f64(),
+            pairs_per_s: seen as f64 / seconds(),
         };
         let network = model.valid().into_network(self.stage.modality());
         let validation = if inputs.val_ix.is_empty() {

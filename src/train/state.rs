@@ -33,6 +33,35 @@ pub struct StageState {
     /// or without validation its negated training loss.
     #[serde(default)]
     pub starts: Vec<f64>,
+    /// The epoch under way, where a step checkpoint was saved in it since the last finished
+    /// epoch: `--resume` continues from there.
+    #[serde(default)]
+    pub within: Option<StepPoint>,
+    /// The multi-start of the first epoch, while it is under way: the starts finished so far.
+    #[serde(default)]
+    pub starting: Option<Starting>,
+}
+
+/// A step checkpoint: the epoch under way after `steps` of its training steps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepPoint {
+    /// The multi-start initialisation being trained (0 outside a multi-start).
+    #[serde(default)]
+    pub start: usize,
+    /// The epoch (0-based) and the steps of it taken.
+    pub epoch: usize,
+    pub steps: usize,
+    /// The model and optimizer state after those steps (file names in the stage folder).
+    pub weights: String,
+    pub optimizer: String,
+    /// Parameter identities of that model.
+    pub param_ids: Vec<u64>,
+    /// The epoch's figures so far: the summed loss, right answers and pairs seen, and the
+    /// seconds of training they took.
+    pub loss_sum: f64,
+    pub correct: usize,
+    pub seen: usize,
+    pub seconds: f64,
 }
 
 pub(super) fn read_state(path: &Path) -> Result<StageState> {
@@ -42,10 +71,44 @@ pub(super) fn read_state(path: &Path) -> Result<StageState> {
         .with_context(|| format!("{} is not a training state", path.display()))
 }
 
+/// The starts of a multi-start that have trained their epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Starting {
+    /// Each one's score after its epoch (validation accuracy, or the negated training loss).
+    pub scores: Vec<f64>,
+    /// The best of them so far.
+    pub best: SavedStart,
+}
+
+/// A finished start, as a resume takes it up: its model and optimizer (file names in the stage
+/// folder) and its epoch's figures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SavedStart {
+    pub weights: String,
+    pub optimizer: String,
+    pub param_ids: Vec<u64>,
+    pub loss: f64,
+    pub accuracy: f64,
+    pub pairs_per_s: f64,
+    pub validation: Option<f64>,
+}
+
 /// The generator seed of a stage's epoch: a function of the epoch alone, so a resumed run draws
 /// what an uninterrupted one would.
 pub(super) fn epoch_seed(seed: u64, stage: Stage, epoch: usize) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((stage as u64) << 32) ^ epoch as u64
+}
+
+/// The generator seed of a training step after the first (`step`, 0-based, of the epoch whose
+/// seed is `epoch_seed`; the first draws from `epoch_seed` itself): the dropout masks of a step
+/// depend on where it is alone, so a run resumed from a step checkpoint draws what an
+/// uninterrupted one would.
+pub(super) fn step_seed(epoch_seed: u64, step: usize) -> u64 {
+    // splitmix64's finaliser: neighbouring steps get unrelated seeds.
+    let mut z = epoch_seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
 }
 
 /// The generator seed that initialises a stage's network: start `start` of a multi-start.
@@ -115,6 +178,7 @@ mod tests {
             network: NetworkConfig::new(cfg.clone(), 3),
             classes: vec!["a".into(), "b".into(), "c".into()],
             preprocessing: None,
+            provenance: None,
         };
         let network = original.valid().into_network(Modality::Rgb);
         checkpoint::save(&network, &info, &path).unwrap();

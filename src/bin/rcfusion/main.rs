@@ -49,10 +49,13 @@ enum Command {
     /// HTTP routes: GET /v2/health/live, /v2/health/ready (200 once the model is warmed up),
     /// /v2/models/rcfusion (inputs, outputs, classes, preprocessing), /metrics (Prometheus);
     /// POST /v2/models/rcfusion/infer with base64 PNG inputs `rgb` and `depth` (raw 16-bit)
-    /// or `normals`, optional `loc`, and parameters.top_k. Requests that arrive together run
+    /// or `normals`, optional `loc`, and parameters.top_k and parameters.intrinsics
+    /// ([fx, fy, cx, cy] for raw depth). Pairs are squared as the checkpoint's preprocessing
+    /// squared the training images. Requests that arrive together run
     /// as one batch. SIGTERM or Ctrl-C stops accepting, answers what was accepted, exits 0.
     ///
-    /// --stdio reads one request per line, {"id", "rgb", "depth" | "normals", "loc"} with
+    /// --stdio reads one request per line, {"id", "rgb", "depth" | "normals", "loc",
+    /// "intrinsics"} with
     /// paths (or "rgb_png", "depth_png", "normals_png" with base64), and writes one answer
     /// per line in the same order: predict --json's object with the id, or {"id", "error"}.
     ///
@@ -91,6 +94,11 @@ enum Command {
     /// (metrics.jsonl, metrics.csv) in [train] output/split_<N>/<stage>/. With
     /// `devices = ["wgpu:0", "wgpu:1"]` (top level of the config) every batch is shared over the
     /// listed devices, data-parallel; the first keeps the model.
+    ///
+    /// A stage that already holds a run is refused unless --resume (continue from its last
+    /// checkpoint) or --overwrite (train it again). Step checkpoints inside an epoch ([train]
+    /// checkpoint_every_steps, default every 10 minutes) bound what a kill costs; every
+    /// invocation is recorded in <output>/run.json.
     ///
     /// Example: rcfusion train --config configs/wrgbd.toml --splits 1-10
     Train(commands::train::TrainArgs),

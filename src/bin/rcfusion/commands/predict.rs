@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use clap::Args;
 use rcfusion::backend::{self, BackendKind};
+use rcfusion::data::depth::Intrinsics;
 use rcfusion::predict::{
     DepthInput, Pair, Predictor, pairs_in_dir, pairs_in_list, print_many, print_one,
 };
@@ -13,7 +14,7 @@ use rcfusion::predict::{
 pub struct PredictArgs {
     #[command(flatten)]
     model: super::ModelArgs,
-    /// The RGB image (any size; resized to the model's input size).
+    /// The RGB image (any size; squared and resized as the checkpoint's preprocessing did).
     #[arg(long, value_name = "PNG")]
     rgb: Option<PathBuf>,
     /// The surface-normal image of the same crop.
@@ -27,6 +28,10 @@ pub struct PredictArgs {
     /// _loc.txt beside a _depthcrop.png).
     #[arg(long, value_name = "X,Y", requires = "depth")]
     loc: Option<String>,
+    /// Raw depth's camera: the full frame's focal lengths and principal point, in pixels
+    /// (default: the checkpoint's [data] fx, fy, cx, cy).
+    #[arg(long, value_name = "FX,FY,CX,CY", conflicts_with = "normals")]
+    intrinsics: Option<String>,
     /// Or every pair in a folder (recursively): X_crop.png + X_depthcrop.png (+ X_loc.txt),
     /// or X_rgb.png + X_normals.png / X_depth.png. 16-bit depth is taken as raw.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["rgb", "normals", "depth", "list"])]
@@ -61,7 +66,13 @@ pub fn exec(args: PredictArgs) -> Result<()> {
         config.as_ref().map(super::state_dict_settings),
         args.model.classes.as_deref(),
         backend::device(kind),
-    )?;
+    )?
+    .with_intrinsics(
+        args.intrinsics
+            .as_deref()
+            .map(Intrinsics::parse)
+            .transpose()?,
+    );
     let pairs = match (&args.input_dir, &args.list) {
         (Some(dir), _) => pairs_in_dir(dir)?,
         (None, Some(list)) => pairs_in_list(list)?,

@@ -19,6 +19,9 @@ pub struct PreprocessArgs {
     /// Fail if anything is skipped.
     #[arg(long)]
     strict: bool,
+    /// Remake a processed set that was made with other settings (refused without).
+    #[arg(long)]
+    overwrite: bool,
 }
 
 pub fn exec(args: PreprocessArgs) -> Result<()> {
@@ -26,6 +29,7 @@ pub fn exec(args: PreprocessArgs) -> Result<()> {
     let options = preprocess::Options {
         strict: args.strict,
         progress: !args.json,
+        overwrite: args.overwrite,
     };
     let summary = preprocess::run(&config.data, config.model.image_size, options)?;
     if args.json {
