@@ -221,6 +221,24 @@ pub enum Network {
 }
 
 impl Network {
+    /// Draws every parameter not yet drawn, now, from the device's generator as it stands.
+    /// burn initialises a parameter at its first use; a network seeded for its initialisation
+    /// must draw before anything else draws from the same generator.
+    pub fn initialise_now(&self) {
+        struct Draw;
+        impl burn::module::ModuleVisitor for Draw {
+            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+                // `val` draws a lazily initialised parameter.
+                let _ = param.val();
+            }
+        }
+        use burn::module::Module;
+        match self {
+            Network::Fusion(net) => net.visit(&mut Draw),
+            Network::Single { net, .. } => net.visit(&mut Draw),
+        }
+    }
+
     /// Class scores `[B, K]`. `rgb` and `normals` are normalised `[B, 3, S, S]` batches; a
     /// single-modality network reads only its own.
     pub fn forward(&self, rgb: Tensor<4>, normals: Tensor<4>) -> Tensor<2> {
@@ -246,6 +264,44 @@ impl Network {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The classifier's weights of a network initialised from `seed`, with another draw from
+    /// the generator after the seed and before the weights are read.
+    fn classifier_after(seed: u64, initialise: bool) -> Vec<f32> {
+        let device = backend::device(backend::BackendKind::Flex);
+        let config = ModelConfig {
+            image_size: 32,
+            projection_dim: 8,
+            memory: 4,
+            ..ModelConfig::default()
+        };
+        device.seed(seed);
+        let network = NetworkConfig::for_modality(&config, Modality::Rgb, 3)
+            .init(&device)
+            .unwrap();
+        if initialise {
+            network.initialise_now();
+        }
+        // Whatever draws next (a dropout mask, another start's network).
+        device.seed(1000);
+        let _ = Tensor::<1>::random([16], burn::tensor::Distribution::Default, &device);
+        let Network::Single { net, .. } = network else {
+            unreachable!("an rgb config builds a single stream")
+        };
+        net.classifier.weight.val().into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    #[test]
+    fn a_network_initialised_now_draws_from_its_own_seed_not_from_what_comes_after() {
+        let device = backend::device(backend::BackendKind::Flex);
+        let _draws = backend::seed_for_test(&device, 0);
+        assert_eq!(classifier_after(1, true), classifier_after(1, true));
+        assert_ne!(classifier_after(1, true), classifier_after(2, true));
+        // Left to burn's lazy initialisation, the weights come from whatever seeded the
+        // generator last: two starts would be the same start.
+        assert_eq!(classifier_after(1, false), classifier_after(2, false));
+        assert_ne!(classifier_after(1, false), classifier_after(1, true));
+    }
 
     #[test]
     fn flop_count_matches_the_known_figures() {

@@ -251,6 +251,8 @@ pub fn train_split(
                     }
                 }
             }
+            // From this start's seed: each start of a multi-start its own initialisation.
+            network.initialise_now();
             Ok(network)
         };
         let best = match stage {

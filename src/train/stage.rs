@@ -701,17 +701,11 @@ impl StageRun<'_> {
                 );
             }
             let batch = for_stage(batch?, self.stage);
-            // Each step draws from a seed of its own, so that a resumed epoch draws what an
-            // uninterrupted one would; the first from the epoch's, which burn's lazily
-            // initialised parameters also draw from at their first use. Each device draws its
-            // own dropout masks, the main one as a single device would.
-            let step = if steps == 0 {
-                seed
-            } else {
-                step_seed(seed, steps)
-            };
+            // Each step draws its dropout masks from a seed of its own, so that a resumed epoch
+            // draws what an uninterrupted one would; each device its own, the main one as a
+            // single device would.
             for (i, device) in inputs.devices.iter().enumerate() {
-                device.seed(step.wrapping_add((i as u64) << 56));
+                device.seed(step_seed(seed, steps).wrapping_add((i as u64) << 56));
             }
             let n = batch.indices.len();
             let (stepped, loss_value, right) =

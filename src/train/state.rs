@@ -99,10 +99,9 @@ pub(super) fn epoch_seed(seed: u64, stage: Stage, epoch: usize) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((stage as u64) << 32) ^ epoch as u64
 }
 
-/// The generator seed of a training step after the first (`step`, 0-based, of the epoch whose
-/// seed is `epoch_seed`; the first draws from `epoch_seed` itself): the dropout masks of a step
-/// depend on where it is alone, so a run resumed from a step checkpoint draws what an
-/// uninterrupted one would.
+/// The generator seed of a training step (`step`, 0-based, of the epoch whose seed is
+/// `epoch_seed`): the dropout masks of a step depend on where it is alone, so a run resumed from
+/// a step checkpoint draws what an uninterrupted one would.
 pub(super) fn step_seed(epoch_seed: u64, step: usize) -> u64 {
     // splitmix64's finaliser: neighbouring steps get unrelated seeds.
     let mut z = epoch_seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
