@@ -288,7 +288,12 @@ mod tests {
         let Network::Single { net, .. } = network else {
             unreachable!("an rgb config builds a single stream")
         };
-        net.classifier.weight.val().into_data().try_to_vec::<f32>().unwrap()
+        net.classifier
+            .weight
+            .val()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
     }
 
     #[test]
