@@ -164,7 +164,8 @@ def case(name, size, model_cfg, classes, seed, images):
     modality = model_cfg["modality"]
     if modality == "rgbd":
         model = RCFusion(size, model_cfg["projection_dim"], model_cfg["memory"], classes,
-                         model_cfg["fusion"], model_cfg["levels"] == "last")
+                         model_cfg["fusion"], model_cfg["levels"],
+                         model_cfg.get("gru_recurrent_activation", "sigmoid"))
         inputs = images
     else:
         model = Single(classes)
@@ -202,6 +203,32 @@ def case(name, size, model_cfg, classes, seed, images):
     }
 
 
+def keras_max_norm(w, max_value, dims):
+    """Keras 2.2.4's MaxNorm over `dims` of a kernel [inputs, outputs]:
+    w * clip(n, 0, max) / (n + K.epsilon()), with K.epsilon() = 1e-7."""
+    norms = torch.sqrt(torch.sum(w * w, dim=dims, keepdim=True))
+    return w * torch.clamp(norms, 0, max_value) / (norms + 1e-7)
+
+
+def max_norm_case():
+    """A kernel [inputs, outputs] as Keras lays it out (and burn's Linear), constrained over
+    each set of axes the authors' code uses: axis 0 (the Dense kernel, per column), axis 1
+    (the recurrent kernel, per row), axes [0, 1] (the GRU kernel, whole)."""
+    weight = torch.from_numpy(generated(7, 0, [6, 9], 0.0, 1.0))
+    # A bound between the smallest and the largest norms of every kind, so it bites somewhere
+    # and leaves something alone.
+    bound = 1.6
+    out = {"shape": [6, 9], "seed": 7, "offset": 0.0, "scale": 1.0, "max": bound,
+           "columns": rows(keras_max_norm(weight, bound, [0])),
+           "rows": rows(keras_max_norm(weight, bound, [1])),
+           "whole": rows(keras_max_norm(weight, 4.0, [0, 1])), "whole_max": 4.0}
+    norms = {"columns": weight.norm(dim=0), "rows": weight.norm(dim=1)}
+    for kind, n in norms.items():
+        assert float(n.min()) < bound < float(n.max()), (kind, n)
+    assert float(weight.norm()) > 4.0
+    return out
+
+
 def main():
     torch.set_num_threads(2)
     base = {"projection_dim": 8, "memory": 6, "fusion": "gru", "levels": "all",
@@ -214,6 +241,10 @@ def main():
     cases.append(case("fc_all_64", 64, dict(base, fusion="fc"), 5, 3, small))
     cases.append(case("gru_last_64", 64, dict(base, levels="last"), 5, 4, small))
     cases.append(case("rgb_64", 64, dict(base, modality="rgb"), 5, 5, small))
+    # The authors' released Washington variant: the eight residual levels, hard-sigmoid gates.
+    cases.append(case("authors_64", 64, dict(base, levels="residual",
+                                              gru_recurrent_activation="hard_sigmoid"), 5, 6,
+                      small))
     with open(os.path.join(OUT, "parity.json"), "w") as f:
         json.dump({
             "generator": "splitmix64(seed<<52 | index<<32 | element) >> 40, / 2^24 -> u; "
@@ -223,6 +254,9 @@ def main():
             "cases": cases,
         }, f)
     print("wrote", os.path.join(OUT, "parity.json"))
+    with open(os.path.join(OUT, "max_norm.json"), "w") as f:
+        json.dump(max_norm_case(), f)
+    print("wrote", os.path.join(OUT, "max_norm.json"))
 
 
 if __name__ == "__main__":

@@ -39,12 +39,22 @@ class Projection(nn.Module):
         return x.amax(dim=(2, 3))
 
 
-class PaperGRU(nn.Module):
-    """Equations (2)-(5): reset before the recurrent matmul, h' = (1 - z) h + z n."""
+def hard_sigmoid(x):
+    """Keras 2's hard_sigmoid: clip(0.2 x + 0.5, 0, 1)."""
+    return torch.clamp(0.2 * x + 0.5, 0.0, 1.0)
 
-    def __init__(self, d_in, units):
+
+FIRST_LEVEL = {"all": 0, "residual": 1, "last": 8}
+
+
+class PaperGRU(nn.Module):
+    """Equations (2)-(5): reset before the recurrent matmul, h' = (1 - z) h + z n; the gates
+    through the logistic sigmoid, or Keras' hard sigmoid (`gru_recurrent_activation`)."""
+
+    def __init__(self, d_in, units, gate="sigmoid"):
         super().__init__()
         self.units = units
+        self.gate = hard_sigmoid if gate == "hard_sigmoid" else torch.sigmoid
         self.weight_ih = nn.Parameter(torch.empty(3 * units, d_in))
         self.weight_hh = nn.Parameter(torch.empty(3 * units, units))
         self.bias_ih = nn.Parameter(torch.empty(3 * units))
@@ -60,8 +70,8 @@ class PaperGRU(nn.Module):
         states = []
         for t in range(seq.shape[1]):
             p = seq[:, t]
-            r = torch.sigmoid(p @ w_ir.T + b_ir + h @ w_hr.T + b_hr)
-            z = torch.sigmoid(p @ w_iz.T + b_iz + h @ w_hz.T + b_hz)
+            r = self.gate(p @ w_ir.T + b_ir + h @ w_hr.T + b_hr)
+            z = self.gate(p @ w_iz.T + b_iz + h @ w_hz.T + b_hz)
             n = torch.tanh(p @ w_in.T + b_in + (r * h) @ w_hn.T + b_hn)
             h = (1 - z) * h + z * n
             states.append(h)
@@ -86,10 +96,10 @@ def levels(net, x):
 
 
 class RCFusion(nn.Module):
-    def __init__(self, size, dim, memory, classes, fusion, last_only):
+    def __init__(self, size, dim, memory, classes, fusion, levels="all", gate="sigmoid"):
         super().__init__()
-        self.last_only = last_only
-        used = [8] if last_only else list(range(9))
+        self.first = FIRST_LEVEL[levels]
+        used = list(range(self.first, 9))
         self.rgb = stream()
         self.depth = stream()
         self.proj_rgb = nn.ModuleList(
@@ -97,15 +107,14 @@ class RCFusion(nn.Module):
         self.proj_depth = nn.ModuleList(
             Projection(LEVEL_CHANNELS[l], size // LEVEL_STRIDES[l], dim) for l in used)
         if fusion == "gru":
-            self.gru = PaperGRU(2 * dim, memory)
+            self.gru = PaperGRU(2 * dim, memory, gate)
         else:
             self.fc = nn.Linear(len(used) * 2 * dim, memory)
         self.classifier = nn.Linear(memory, classes)
 
     def forward(self, rgb, normals):
         maps_rgb, maps_depth = levels(self.rgb, rgb), levels(self.depth, normals)
-        if self.last_only:
-            maps_rgb, maps_depth = maps_rgb[-1:], maps_depth[-1:]
+        maps_rgb, maps_depth = maps_rgb[self.first:], maps_depth[self.first:]
         p_rgb = [b(m) for b, m in zip(self.proj_rgb, maps_rgb)]
         p_depth = [b(m) for b, m in zip(self.proj_depth, maps_depth)]
         seq = torch.stack([torch.cat([r, d], 1) for r, d in zip(p_rgb, p_depth)], 1)
@@ -158,7 +167,8 @@ def build(model, classes):
     """The network a `rcfusion.model` record (its `model` object) describes."""
     if model["modality"] == "rgbd":
         return RCFusion(model["image_size"], model["projection_dim"], model["memory"], classes,
-                        model["fusion"], model["levels"] == "last")
+                        model["fusion"], model["levels"],
+                        model.get("gru_recurrent_activation", "sigmoid"))
     return Single(classes)
 
 

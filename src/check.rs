@@ -14,7 +14,7 @@ use crate::backend::{self, BackendKind, DeviceSpec};
 use crate::config::Config;
 use crate::data::DataFormat;
 use crate::data::dataset::Dataset;
-use crate::data::processed::{self, ProcessedSet, Settings, Subset};
+use crate::data::processed::{self, ProcessedSet, Settings, Subset, Validation};
 use crate::data::reader;
 use crate::model::checkpoint;
 use crate::model::import::{self, TORCHVISION_RESNET18};
@@ -26,6 +26,10 @@ use crate::train;
 /// The Washington RGB-D evaluation set as distributed (`rgbd-dataset_eval`): crops,
 /// categories, instances, trials.
 pub const WASHINGTON_EVAL: [usize; 4] = [41_877, 51, 300, 10];
+
+/// The classes of OCID's ARID20 / ARID10 semantic crops (the RCFusion paper, §IV-A). Their crop
+/// counts are published nowhere we could read, so `check` compares the classes alone.
+pub const OCID_CLASSES: usize = 49;
 
 /// How one check came out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -118,7 +122,7 @@ fn classes(config: &Config, dataset: Option<&Dataset>) -> usize {
         })
         .filter(|&k| k > 0)
         .unwrap_or(match config.data.format {
-            DataFormat::Ocid => 49,
+            DataFormat::Ocid => OCID_CLASSES,
             _ => WASHINGTON_EVAL[1],
         })
 }
@@ -171,9 +175,95 @@ fn dataset_checks(config: &Config, checks: &mut Vec<Check>) -> Option<Dataset> {
             );
         }
     }
+    if data.format == DataFormat::Ocid {
+        message += &format!("; OCID's ARID20 / ARID10 crops have {OCID_CLASSES} classes");
+        if counts[1] != OCID_CLASSES {
+            status = status.max_with(Status::Warning);
+            message += " (this is not all of it)";
+        }
+    }
     checks.push(check("dataset", status, message));
     checks.push(skips_check(&set));
+    checks.push(validation_check(config, &set));
     Some(set)
+}
+
+/// `validation`: whether the subset that selects the best epoch shares frames' neighbours with
+/// training. Held-out instances (or OCID sequences) do not; a tenth of the frames of a category
+/// with fewer than three groups to hold out, or `validation = "frames"`, are near-duplicates of
+/// training frames, and their accuracy flatters the model.
+fn validation_check(config: &Config, set: &Dataset) -> Check {
+    let mode = config.train.validation;
+    let held: BTreeSet<&str> = set
+        .trials
+        .first()
+        .map(|t| t.test_instances.iter().map(String::as_str).collect())
+        .unwrap_or_default();
+    let mut groups: BTreeMap<&str, BTreeSet<&str>> = BTreeMap::new();
+    for s in set
+        .samples
+        .iter()
+        .filter(|s| !held.contains(s.instance.as_str()))
+    {
+        groups
+            .entry(s.category.as_str())
+            .or_default()
+            .insert(s.instance.as_str());
+    }
+    let unit = if config.data.format == DataFormat::Ocid {
+        "sequences"
+    } else {
+        "instances"
+    };
+    let short: Vec<&str> = groups
+        .iter()
+        .filter(|(_, g)| g.len() < 3)
+        .map(|(c, _)| *c)
+        .collect();
+    match mode {
+        Validation::None => check(
+            "validation",
+            Status::Ok,
+            "validation = \"none\": every training frame trains and the last epoch is kept",
+        ),
+        Validation::Frames => check(
+            "validation",
+            Status::Warning,
+            format!(
+                "validation = \"frames\" holds out a tenth of each category's frames, whose neighbours in their video train: near-duplicates, so validation accuracy flatters the model; \"instances\" holds out whole {unit}"
+            ),
+        ),
+        Validation::Instances if short.is_empty() => check(
+            "validation",
+            Status::Ok,
+            format!(
+                "validation = \"instances\" holds out one of the training {unit} of every category"
+            ),
+        ),
+        Validation::Instances => {
+            let shown: Vec<&str> = short.iter().take(5).copied().collect();
+            let more = if short.len() > 5 {
+                format!(" and {} more", short.len() - 5)
+            } else {
+                String::new()
+            };
+            check(
+                "validation",
+                Status::Warning,
+                format!(
+                    "{} of {} categories ({}{more}) have fewer than three training {unit} to hold one out, so their validation frames are a tenth of frames whose neighbours train: near-duplicates, which flatter validation accuracy{}",
+                    short.len(),
+                    groups.len(),
+                    shown.join(", "),
+                    if unit == "sequences" {
+                        " (crops listed without a sequence folder carry no sequence)"
+                    } else {
+                        ""
+                    }
+                ),
+            )
+        }
+    }
 }
 
 impl Status {

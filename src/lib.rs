@@ -11,6 +11,8 @@
 //! - [`eval`], [`predict`], [`serve`], [`export`] — test accuracy with the paper's figures;
 //!   classifying new pairs; the same kept loaded behind HTTP or JSON lines; the network out to
 //!   ONNX and PyTorch;
+//! - [`recorded`], [`sweep`] — a configuration trained as a recorded run; the paper's grid
+//!   search, one recorded run per grid point;
 //! - [`check`], [`bench`](mod@bench), [`demo`] — the preflight before a run; timing the real
 //!   code paths; the whole pipeline on synthetic data.
 //!
@@ -35,8 +37,10 @@ pub mod kernels;
 pub mod model;
 pub mod predict;
 pub mod progress;
+pub mod recorded;
 pub mod runs;
 pub mod serve;
+pub mod sweep;
 pub mod train;
 
 /// The tool's version.

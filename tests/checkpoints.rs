@@ -17,7 +17,7 @@ fn trained(dir: &Path) -> PathBuf {
         &config,
         "seed = 2\n[model]\nimage_size = 64\nprojection_dim = 8\nmemory = 4\nfrom_scratch = true\n\
          [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
-         [train]\nstages = [\"rgb\"]\nepochs = 1\nbatch_size = 8\noutput = \"runs\"\n",
+         [train]\nstages = [\"rgb\"]\nepochs = 1\nbatch_size = 8\nmulti_start = 1\nvalidation = \"instances\"\noutput = \"runs\"\n",
     )
     .unwrap();
     let c = config.to_str().unwrap();

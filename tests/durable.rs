@@ -128,7 +128,7 @@ fn every_file_is_synced_before_it_is_renamed_into_place_and_its_folder_after() {
         dir.join("c.toml"),
         "seed = 3\n[model]\nimage_size = 32\nprojection_dim = 8\nmemory = 4\nfrom_scratch = true\n\
          [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
-         [train]\nstages = [\"rgb\"]\nepochs = 1\nbatch_size = 2\noutput = \"runs\"\n\
+         [train]\nstages = [\"rgb\"]\nepochs = 1\nbatch_size = 2\nmulti_start = 1\nvalidation = \"instances\"\noutput = \"runs\"\n\
          checkpoint_every_steps = 2\n",
     )
     .unwrap();

@@ -33,7 +33,8 @@ fn config(dir: &Path, image_size: usize, train: &str) -> String {
              from_scratch = true\n\
              [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
              [data.augment]\nflip_horizontal = true\nflip_vertical = true\nrotate90 = true\nscale = [0.8, 1.25]\n\
-             [train]\noutput = \"runs\"\n{train}"
+             [train]\noutput = \"runs\"\n{}",
+            common::in_tuned_regime(train)
         ),
     )
     .unwrap();
@@ -89,7 +90,14 @@ fn fusion_beats_each_modality_and_predict_answers() {
         "fusion must win clearly: {report}"
     );
     assert!(report["mean"]["rgbd"].is_number() && report["std"]["rgbd"].is_number());
-    assert!(dir.path().join("runs/eval.md").is_file());
+    assert_eq!(report["std_definition"], "population", "{report}");
+    // One split: no sample standard deviation.
+    assert!(report["sample_std"]["rgbd"].is_null(), "{report}");
+    let table = std::fs::read_to_string(dir.path().join("runs/eval.md")).unwrap();
+    assert!(
+        table.contains("mean ± std (population, ÷ n)") && table.contains("sample std (÷ n − 1)"),
+        "{table}"
+    );
 
     // The figures and reports beside the table.
     let runs = dir.path().join("runs");
@@ -394,7 +402,7 @@ fn a_list_dataset_with_one_split_trains_and_evaluates() {
          [model]\nimage_size = 32\nprojection_dim = 8\nmemory = 4\nfrom_scratch = true\n\
          [data]\nformat = \"list\"\nroot = \".\"\nlist = \"list.csv\"\nprocessed = \"processed\"\n\
          [data.augment]\nflip_horizontal = true\nflip_vertical = true\nrotate90 = true\nscale = [0.8, 1.25]\n\
-         [train]\nepochs = 1\nbatch_size = 8\nfreeze_backbones = true\noutput = \"runs\"\n",
+         [train]\nepochs = 1\nbatch_size = 8\nmulti_start = 1\nvalidation = \"instances\"\nfusion_init = \"stages\"\nfreeze_backbones = true\noutput = \"runs\"\n",
     )
     .unwrap();
     let c = path.to_str().unwrap();

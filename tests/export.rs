@@ -94,6 +94,8 @@ fn onnx_runtime_reproduces_predict_on_every_variant() {
         "gru_last_64",
         "rgb_64",
         "depth_64",
+        // The authors' variant: residual levels, and the GRU as ONNX's with HardSigmoid gates.
+        "authors_64",
     ] {
         let case = variant(name);
         let dir = tempfile::tempdir().unwrap();
@@ -213,6 +215,7 @@ fn safetensors_holds_the_readme_names_and_imports_back_bit_for_bit() {
         "gru_last_64",
         "rgb_64",
         "depth_64",
+        "authors_64",
     ] {
         let case = variant(name);
         let dir = tempfile::tempdir().unwrap();

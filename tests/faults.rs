@@ -24,7 +24,7 @@ fn prepare(dir: &Path, output: &Path) -> PathBuf {
             "seed = 3\n[model]\nimage_size = 64\nprojection_dim = 8\nmemory = 4\nfrom_scratch = true\n\
              [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
              [data.augment]\nflip_horizontal = true\nscale = [0.8, 1.25]\n\
-             [train]\nstages = [\"rgb\", \"depth\"]\nepochs = 3\nbatch_size = 8\noutput = {:?}\n",
+             [train]\nstages = [\"rgb\", \"depth\"]\nepochs = 3\nbatch_size = 8\nmulti_start = 1\nvalidation = \"instances\"\noutput = {:?}\n",
             output.to_str().unwrap()
         ),
     )

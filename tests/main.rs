@@ -24,5 +24,6 @@ mod readers;
 mod real_weights;
 mod resume;
 mod serve;
+mod sweep;
 mod tune;
 mod wgpu;

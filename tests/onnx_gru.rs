@@ -162,6 +162,7 @@ fn check(name: &str, hidden: usize, batch_first: bool) {
             paper_bias(&b[3 * h..], h, &device),
         ),
         units: h,
+        hard_sigmoid_gates: false,
     };
     let x3: Tensor<3> = Tensor::from_data(
         TensorData::new(x.values.clone(), [x.dims[0], x.dims[1], x.dims[2]]),

@@ -5,8 +5,9 @@ use crate::common;
 
 use std::path::Path;
 
+use burn::module::Param;
 use burn::tensor::activation::softmax;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 use common::{Case, flat2, flat3, max_abs_diff, max_rel_diff};
 use rcfusion::backend;
 use rcfusion::backend::BackendKind;
@@ -15,6 +16,7 @@ use rcfusion::kernels::plan::{Form, Pass};
 use rcfusion::kernels::tune::{self, Policy};
 use rcfusion::model::Network;
 use rcfusion::predict::import_network;
+use rcfusion::train::{NormAxes, max_norm};
 
 const TOLERANCE: f64 = 1e-4;
 
@@ -133,6 +135,17 @@ fn res5_only_fusion_matches_pytorch_on_flex() {
     );
 }
 
+/// The authors' released Washington network: the eight residual levels (no conv1) and Keras'
+/// hard-sigmoid gates.
+#[test]
+fn authors_residual_levels_and_hard_sigmoid_gates_match_pytorch_on_flex() {
+    check_case(
+        "authors_64",
+        BackendKind::Flex,
+        tempfile::tempdir().unwrap().path(),
+    );
+}
+
 #[test]
 fn single_modality_matches_pytorch_on_flex() {
     check_case(
@@ -182,4 +195,45 @@ fn a_changed_weight_breaks_parity() {
     );
     let d = max_abs_diff(&values(logits), &flat2(&case.expected.logits));
     assert!(d > 1e-3, "perturbation went unnoticed ({d:e})");
+}
+
+/// The max-norm constraint over each set of axes the authors' code uses, against Keras'
+/// `MaxNorm` as PyTorch computes it (`scripts/make_parity_fixtures.py`).
+#[test]
+fn the_max_norm_axes_match_keras_max_norm() {
+    #[derive(serde::Deserialize)]
+    struct MaxNormCase {
+        shape: [usize; 2],
+        seed: u64,
+        offset: f64,
+        scale: f64,
+        max: f64,
+        whole_max: f64,
+        columns: Vec<Vec<f64>>,
+        rows: Vec<Vec<f64>>,
+        whole: Vec<Vec<f64>>,
+    }
+    let path = common::fixtures().join("parity/max_norm.json");
+    let case: MaxNormCase = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let [inputs, outputs] = case.shape;
+    let weights = common::generated(case.seed, 0, inputs * outputs, case.offset, case.scale);
+    // The constraint runs on a training step's (autodiff) weights.
+    let device = backend::device(BackendKind::Flex).autodiff();
+    for (axes, max, expected) in [
+        (NormAxes::Columns, case.max, &case.columns),
+        (NormAxes::Rows, case.max, &case.rows),
+        (NormAxes::Whole, case.whole_max, &case.whole),
+    ] {
+        let weight =
+            Tensor::<2>::from_data(TensorData::new(weights.clone(), [inputs, outputs]), &device);
+        let found = values(max_norm(Param::from_tensor(weight), max, axes).val());
+        let d = max_abs_diff(&found, &flat2(expected));
+        assert!(d < TOLERANCE, "{axes:?}: off by {d:e}");
+        // The bound bites: the comparison is not of an untouched matrix.
+        let moved = found
+            .iter()
+            .zip(&weights)
+            .any(|(a, b)| (a - b).abs() > 1e-3);
+        assert!(moved, "{axes:?} left every weight as it was");
+    }
 }

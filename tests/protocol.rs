@@ -9,6 +9,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use common::{failure, ok, rcfusion};
+use rcfusion::backend::{self, BackendKind};
+use rcfusion::model::resnet::ResNet18;
+use rcfusion::model::{Network, checkpoint, import};
 
 /// A small synthetic set in `dir/raw` and a config `dir/c.toml` over it: `model` and `train`
 /// are added to their sections.
@@ -33,7 +36,8 @@ fn setup(dir: &Path, model: &str, train: &str) -> String {
         format!(
             "seed = 2\n[model]\nimage_size = 32\nprojection_dim = 8\nmemory = 4\n{model}\n\
              [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
-             [train]\nstages = [\"rgb\"]\nepochs = 2\nbatch_size = 8\noutput = \"runs\"\n{train}\n"
+             [train]\nstages = [\"rgb\"]\nepochs = 2\nbatch_size = 8\noutput = \"runs\"\n{}\n",
+            common::in_tuned_regime(train)
         ),
     )
     .unwrap();
@@ -55,11 +59,22 @@ fn a_stream_without_weights_is_refused_unless_from_scratch_says_so() {
     );
     assert!(!dir.path().join("runs/split_1/rgb/best.bpk").exists());
 
-    // The fusion stage needs both streams: from their stages, or from weights.
+    // The fusion stage needs both streams: from their stages (fusion_init = "stages"), or
+    // from weights ("imagenet").
     let fusion = std::fs::read_to_string(&c)
         .unwrap()
         .replace("stages = [\"rgb\"]", "stages = [\"fusion\"]");
-    std::fs::write(&c, fusion).unwrap();
+    std::fs::write(&c, &fusion).unwrap();
+    let err = failure(rcfusion(&["train", "--config", &c]));
+    assert!(
+        err.contains("split 1 fusion") && err.contains("rgb/best.bpk, which does not exist"),
+        "{err}"
+    );
+    std::fs::write(
+        &c,
+        fusion.replace("fusion_init = \"stages\"", "fusion_init = \"imagenet\""),
+    )
+    .unwrap();
     let err = failure(rcfusion(&["train", "--config", &c]));
     assert!(
         err.contains("split 1 fusion") && err.contains("the RGB stream"),
@@ -334,4 +349,87 @@ fn two_splits_train_side_by_side_into_one_folder_and_evaluate() {
         .collect();
     assert_eq!(splits, [1, 2]);
     assert!(report["mean"]["rgb"].is_number());
+}
+
+/// A torchvision-layout ResNet-18 state dict (`conv1.weight`, `layer1.0.bn1.running_mean`, …,
+/// and its `fc`) written by PyTorch's parity script, as a user's ImageNet file stands.
+fn torchvision_file(dir: &Path) -> std::path::PathBuf {
+    let case = common::case("rgb_64");
+    let dict: Vec<(String, Vec<usize>, Vec<f32>)> = case
+        .state_dict()
+        .into_iter()
+        .filter_map(|(name, shape, values)| {
+            let name = name.strip_prefix("backbone.")?.to_string();
+            Some((name, shape, values))
+        })
+        .collect();
+    let path = dir.join("resnet18.safetensors");
+    common::write_safetensors(&dict, &path);
+    path
+}
+
+/// `fusion_init = "imagenet"` trains the fusion stage with no stage checkpoint anywhere, its
+/// streams started from the torchvision file (kept there by freezing them, so the trained
+/// checkpoint shows what the first step started from); `"stages"` without the stages' checkpoints
+/// is refused naming the missing one, and a resume under the other setting is refused.
+#[test]
+fn the_fusion_stage_starts_its_streams_from_imagenet_or_from_the_stages() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw");
+    common::synth(&raw, 2, 3, 3);
+    let weights = torchvision_file(dir.path());
+    let config = |init: &str| {
+        let path = dir.path().join(format!("{init}.toml"));
+        std::fs::write(
+            &path,
+            format!(
+                "seed = 2\n[model]\nimage_size = 32\nprojection_dim = 8\nmemory = 4\n\
+                 rgb_weights = {w:?}\ndepth_weights = {w:?}\n\
+                 [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
+                 [train]\nstages = [\"fusion\"]\nfusion_init = \"{init}\"\nfreeze_backbones = true\n\
+                 epochs = 1\nbatch_size = 8\nmulti_start = 1\noutput = \"runs\"\n",
+                w = weights.to_str().unwrap()
+            ),
+        )
+        .unwrap();
+        path.to_str().unwrap().to_string()
+    };
+    let (imagenet, stages) = (config("imagenet"), config("stages"));
+    ok(rcfusion(&["preprocess", "--config", &imagenet]));
+
+    let err = failure(rcfusion(&["train", "--config", &stages]));
+    assert!(
+        err.contains("fusion_init = \"stages\"")
+            && err.contains("split_1/rgb/best.bpk")
+            && err.contains("does not exist"),
+        "{err}"
+    );
+
+    ok(rcfusion(&["train", "--config", &imagenet]));
+    let runs = dir.path().join("runs/split_1");
+    assert!(!runs.join("rgb").exists() && !runs.join("depth").exists());
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(runs.join("fusion/state.json")).unwrap())
+            .unwrap();
+    assert_eq!(state["fusion_init"], "imagenet", "{state}");
+    let device = backend::device(BackendKind::Flex);
+    let (network, _) = checkpoint::load(&runs.join("fusion/best.bpk"), &device).unwrap();
+    let Network::Fusion(net) = network else {
+        panic!("a fusion checkpoint holds a fusion network")
+    };
+    let mut file = ResNet18::new(&device);
+    import::load_backbone(&mut file, &weights).unwrap();
+    let values = |w: burn::tensor::Tensor<4>| w.into_data().try_to_vec::<f32>().unwrap();
+    let want = values(file.conv1.weight.val());
+    for (which, stream) in [("rgb", &net.rgb), ("depth", &net.depth)] {
+        assert_eq!(values(stream.conv1.weight.val()), want, "{which} conv1");
+        assert_eq!(
+            values(stream.layer4[1].conv2.weight.val()),
+            values(file.layer4[1].conv2.weight.val()),
+            "{which} layer4.1.conv2"
+        );
+    }
+    // The trained stage cannot be resumed as if its streams had come from the stages.
+    let err = failure(rcfusion(&["train", "--config", &stages, "--resume"]));
+    assert!(err.contains("fusion_init"), "{err}");
 }

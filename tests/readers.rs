@@ -86,6 +86,108 @@ fn ocid_crops_train_on_arid20_and_test_on_arid10() {
     assert_eq!(train.len() + val.len(), 6);
 }
 
+/// An OCID tree: `sequences` × `frames` crops of class 3 in ARID20, each sequence in its own
+/// folder (or all in one when `folders` is false), two test crops; returns the root.
+fn ocid_tree(dir: &Path, sequences: usize, frames: usize, folders: bool) -> std::path::PathBuf {
+    let root = dir.join("ocid");
+    let mut lists = [String::new(), String::new()];
+    for (k, tree, n) in [(0, "ARID20_crops", sequences), (1, "ARID10_crops", 1)] {
+        for seq in 0..n {
+            for f in 0..frames.min(if k == 1 { 2 } else { frames }) {
+                let rel = if folders {
+                    format!("floor/top/seq{seq:02}/rgb_{f}.png")
+                } else {
+                    format!("seq{seq:02}_rgb_{f}.png")
+                };
+                png(
+                    &root.join(tree).join("squared_rgb").join(&rel),
+                    [seq as u8 * 30, f as u8, 0],
+                    8,
+                    8,
+                );
+                png(
+                    &root.join(tree).join("surfnorm++").join(&rel),
+                    [128, 128, 255],
+                    8,
+                    8,
+                );
+                lists[k].push_str(&format!("{rel} 3\n"));
+            }
+        }
+    }
+    let split_dir = root.join("split_files_and_labels");
+    std::fs::create_dir_all(&split_dir).unwrap();
+    std::fs::write(split_dir.join("arid20_clean_sync_instances.txt"), &lists[0]).unwrap();
+    std::fs::write(split_dir.join("arid10_clean_sync_instances.txt"), &lists[1]).unwrap();
+    root
+}
+
+/// `check` on `c` (untimed), and its check named `name`.
+fn checked(c: &Config, name: &str) -> (rcfusion::check::Report, rcfusion::check::Check) {
+    let report = rcfusion::check::run(c, rcfusion::check::Options { timing: false });
+    let found = report
+        .checks
+        .iter()
+        .find(|k| k.name == name)
+        .unwrap()
+        .clone();
+    (report, found)
+}
+
+/// Validation by instances on OCID holds out one whole ARID20 sequence: none of its frames
+/// trains. Crops listed without sequence folders make `check` warn of near-duplicates.
+#[test]
+fn ocid_validation_holds_out_whole_sequences() {
+    let dir = tempfile::tempdir().unwrap();
+    ocid_tree(dir.path(), 4, 5, true);
+    let ocid = "format = \"ocid\"\nroot = \"ocid\"\n[train]\nvalidation = \"instances\"\n";
+    let c = write_config(dir.path(), ocid);
+    run(&c).unwrap();
+    let set = ProcessedSet::open(&dir.path().join("out")).unwrap();
+    let val = set.subset(1, Subset::Validation, 0).unwrap();
+    let train = set.subset(1, Subset::Train, 0).unwrap();
+    let sequence = |i: usize| set.samples[i].instance.clone();
+    let held: std::collections::BTreeSet<String> = val.iter().map(|&i| sequence(i)).collect();
+    assert_eq!(held.len(), 1, "{held:?}");
+    assert_eq!(val.len(), 5, "one sequence's five frames");
+    assert!(
+        held.iter()
+            .next()
+            .unwrap()
+            .starts_with("train/3/floor/top/seq"),
+        "{held:?}"
+    );
+    assert!(train.iter().all(|&i| !held.contains(&sequence(i))));
+    assert_eq!(train.len(), 15);
+    let (_, validation) = checked(&c, "validation");
+    assert_eq!(
+        validation.status,
+        rcfusion::check::Status::Ok,
+        "{}",
+        validation.message
+    );
+
+    let flat = tempfile::tempdir().unwrap();
+    ocid_tree(flat.path(), 4, 5, false);
+    let c = write_config(flat.path(), ocid);
+    let (report, validation) = checked(&c, "validation");
+    assert_eq!(validation.status, rcfusion::check::Status::Warning);
+    assert!(
+        validation.message.contains("near-duplicates")
+            && validation.message.contains("without a sequence folder"),
+        "{}",
+        validation.message
+    );
+    let dataset = report.checks.iter().find(|c| c.name == "dataset").unwrap();
+    assert!(
+        dataset
+            .message
+            .contains("have 49 classes (this is not all of it)"),
+        "{}",
+        dataset.message
+    );
+}
+
 /// A generic list over a synthetic Washington set's raw files.
 fn synthetic_list(dir: &Path, sep: &str, extra: &str) -> String {
     let spec = SynthSpec {
@@ -235,4 +337,68 @@ fn list_locations_back_project_raw_depth_as_washington_does() {
         washington,
         "without x, y the crops are back-projected from the frame's corner"
     );
+}
+
+/// `scripts/jhuit50_list.py` over a made-up tree: each object's fixed-viewpoint frames train and
+/// its free-motion frames test, and a frame without its depth frame is reported and left out.
+#[test]
+fn the_jhuit50_list_script_splits_fixed_viewpoints_from_free_motion() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("jhuit50");
+    for object in ["drill", "hammer"] {
+        for (sequence, frames) in [("fixed_30", 3), ("fixed_60", 2), ("free_1", 2)] {
+            for f in 0..frames {
+                let stem = root.join(object).join(sequence).join(format!("{f:04}"));
+                png(
+                    &stem.with_file_name(format!("{f:04}_rgb.png")),
+                    [40, 80, f as u8],
+                    12,
+                    10,
+                );
+                std::fs::create_dir_all(stem.parent().unwrap()).unwrap();
+                image::ImageBuffer::<image::Luma<u16>, _>::from_fn(12, 10, |x, y| {
+                    image::Luma([700 + (x + y) as u16])
+                })
+                .save(stem.with_file_name(format!("{f:04}_depth.png")))
+                .unwrap();
+            }
+        }
+    }
+    png(&root.join("drill/free_1/0009_rgb.png"), [1, 2, 3], 12, 10);
+    let list = dir.path().join("jhuit50/list.csv");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/jhuit50_list.py");
+    let out = std::process::Command::new("python3")
+        .arg(&script)
+        .args(["--root", root.to_str().unwrap(), "--rgb", "**/*_rgb.png"])
+        .args(["--depth-from", "_rgb.png", "--depth-to", "_depth.png"])
+        .args(["--label-part", "0", "--test-pattern", "/free_"])
+        .args(["--out", list.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("skipped:") && err.contains("0009_rgb.png"),
+        "{err}"
+    );
+    assert!(
+        err.contains("10 train and 4 test frames of 2 objects (1 skipped)"),
+        "{err}"
+    );
+
+    let c = write_config(
+        dir.path(),
+        "format = \"list\"\nlist = \"jhuit50/list.csv\"\nroot = \"jhuit50\"\nlist_group = \"split\"\nlist_depth = \"raw\"\n",
+    );
+    let summary = run(&c).unwrap();
+    assert_eq!(
+        (summary.samples, summary.classes, summary.splits),
+        (14, 2, 1)
+    );
+    let set = ProcessedSet::open(&dir.path().join("out")).unwrap();
+    let test = set.subset(1, Subset::Test, 0).unwrap();
+    assert_eq!(test.len(), 4);
+    let train = set.subset(1, Subset::Train, 0).unwrap().len()
+        + set.subset(1, Subset::Validation, 0).unwrap().len();
+    assert_eq!(train, 10);
 }

@@ -46,7 +46,8 @@ fn prepare_with(dir: &Path, train: &str) -> String {
             "seed = 5\n[model]\nimage_size = 64\nprojection_dim = 8\nmemory = 4\nfrom_scratch = true\n\
          [data]\nroot = \"raw\"\nprocessed = \"processed\"\n\
          [data.augment]\nflip_horizontal = true\nflip_vertical = true\nrotate90 = true\nscale = [0.8, 1.25]\n\
-         [train]\nstages = [\"rgb\"]\noutput = \"runs\"\n{train}"
+         [train]\nstages = [\"rgb\"]\noutput = \"runs\"\n{}",
+            common::in_tuned_regime(train)
         ),
     )
     .unwrap();
@@ -197,7 +198,7 @@ fn resume_after_a_kill_reaches_the_uninterrupted_result() {
     };
     let err = resumed();
     assert!(
-        err.contains("model.dropout: 0.4 → 0.1")
+        err.contains("model.dropout: 0.0 → 0.1")
             && err.contains("train.epochs: 4 → 5")
             && err.contains("run.json"),
         "{err}"
@@ -205,7 +206,7 @@ fn resume_after_a_kill_reaches_the_uninterrupted_result() {
     std::fs::remove_file(straight.path().join("runs/run.json")).unwrap();
     let err = resumed();
     assert!(
-        err.contains("dropout: 0.4 → 0.1") && err.contains("epoch_4.bpk"),
+        err.contains("dropout: 0.0 → 0.1") && err.contains("epoch_4.bpk"),
         "{err}"
     );
 }

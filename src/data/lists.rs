@@ -57,6 +57,17 @@ fn existing(
     (kept.into_iter().step_by(every_nth.max(1)).collect(), found)
 }
 
+/// The group an OCID crop belongs to: `<split>/<label>/<sequence>`, the sequence being the
+/// folder its relative path names (OCID records each sequence in a folder of its own), so that
+/// validation by instances holds out whole sequences and never a frame beside its neighbours;
+/// `<split>/<label>` for a crop listed without a folder, which carries no sequence.
+fn ocid_group(split: &str, label: &str, rel: &str) -> String {
+    match rel.rsplit_once('/') {
+        Some((folder, _)) if !folder.is_empty() => format!("{split}/{label}/{folder}"),
+        _ => format!("{split}/{label}"),
+    }
+}
+
 /// The RCFusion authors' OCID crops: an RGB tree and a surface-normal tree with the same
 /// relative paths, and `relpath label` lists for train (ARID20) and test (ARID10).
 pub fn read_ocid(data: &DataConfig) -> Result<Dataset> {
@@ -91,7 +102,7 @@ pub fn read_ocid(data: &DataConfig) -> Result<Dataset> {
             candidates.push(RawSample {
                 id: id_from_path(&format!("{split}__"), rel),
                 category: label.to_string(),
-                instance: format!("{split}/{label}"),
+                instance: ocid_group(split, label, rel),
                 video: None,
                 frame: None,
                 rgb,

@@ -127,36 +127,75 @@ pub fn per_class_accuracy(
     })
 }
 
-/// A confusion matrix, each row normalised by its class's test count: row = true class,
-/// column = predicted class, darker = more.
+/// A confusion matrix (rows: true class, columns: predicted), shaded by each row's fractions.
 pub fn confusion_matrix(
     path: &Path,
     title: &str,
     classes: &[String],
     matrix: &[Vec<usize>],
 ) -> Result<()> {
-    let k = classes.len();
+    let shade: Vec<Vec<f64>> = matrix
+        .iter()
+        .map(|row| {
+            let total = row.iter().sum::<usize>().max(1) as f64;
+            row.iter().map(|&count| count as f64 / total).collect()
+        })
+        .collect();
+    let text: Vec<Vec<String>> = matrix
+        .iter()
+        .map(|row| {
+            row.iter()
+                .map(|&c| if c > 0 { c.to_string() } else { String::new() })
+                .collect()
+        })
+        .collect();
+    heat_map(
+        path,
+        title,
+        classes,
+        classes,
+        &shade,
+        &text,
+        "rows: true class, columns: predicted",
+    )
+}
+
+/// A grid of cells shaded by `shade` (0 white … 1 dark blue), each with its `text` where
+/// there is room, row labels on the left, column labels below, `caption` under it all.
+pub fn heat_map(
+    path: &Path,
+    title: &str,
+    rows: &[String],
+    columns: &[String],
+    shade: &[Vec<f64>],
+    text: &[Vec<String>],
+    caption: &str,
+) -> Result<()> {
+    let k = rows.len().max(columns.len());
     let cell = (480 / k.max(1)).clamp(14, 60);
-    let name_width = classes.iter().map(|c| c.len()).max().unwrap_or(4) as i32 * 7 + 16;
-    let grid = (cell * k) as i32;
+    let width =
+        |labels: &[String]| labels.iter().map(|c| c.len()).max().unwrap_or(4) as i32 * 7 + 16;
+    let (row_width, column_height) = (width(rows), width(columns));
+    let (grid_w, grid_h) = ((cell * columns.len()) as i32, (cell * rows.len()) as i32);
     let size = (
-        (name_width + grid + 40).max(title.len() as i32 * 10 + 20) as u32,
-        (name_width + grid + 70) as u32,
+        (row_width + grid_w + 40)
+            .max(title.len() as i32 * 10 + 20)
+            .max(caption.len() as i32 * 7 + 20) as u32,
+        (column_height + grid_h + 70) as u32,
     );
     write_svg(path, size, |root| {
-        let (left, top) = (name_width, 40);
+        let (left, top) = (row_width, 40);
         root.draw(&Text::new(
             title,
             (size.0 as i32 / 2, 20),
             label_style(18, Pos::new(HPos::Center, VPos::Center)),
         ))
         .map_err(plot_error)?;
-        for (i, row) in matrix.iter().enumerate() {
-            let total = row.iter().sum::<usize>().max(1) as f64;
-            for (j, &count) in row.iter().enumerate() {
-                let f = count as f64 / total;
-                let shade = |full: f64, dark: f64| (full - (full - dark) * f).round() as u8;
-                let color = RGBColor(shade(255.0, 8.0), shade(255.0, 48.0), shade(255.0, 107.0));
+        for (i, (row, words)) in shade.iter().zip(text).enumerate() {
+            for (j, (&f, word)) in row.iter().zip(words).enumerate() {
+                let f = f.clamp(0.0, 1.0);
+                let tone = |full: f64, dark: f64| (full - (full - dark) * f).round() as u8;
+                let color = RGBColor(tone(255.0, 8.0), tone(255.0, 48.0), tone(255.0, 107.0));
                 let x = left + (j * cell) as i32;
                 let y = top + (i * cell) as i32;
                 root.draw(&Rectangle::new(
@@ -164,11 +203,11 @@ pub fn confusion_matrix(
                     color.filled(),
                 ))
                 .map_err(plot_error)?;
-                if cell >= 28 && count > 0 {
+                if cell >= 28 && !word.is_empty() {
                     let ink = if f > 0.5 { WHITE } else { BLACK };
                     let centre = (x + cell as i32 / 2, y + cell as i32 / 2);
                     root.draw(&Text::new(
-                        count.to_string(),
+                        word.as_str(),
                         centre,
                         label_style(12, Pos::new(HPos::Center, VPos::Center)).color(&ink),
                     ))
@@ -177,31 +216,34 @@ pub fn confusion_matrix(
             }
         }
         root.draw(&Rectangle::new(
-            [(left, top), (left + grid, top + grid)],
+            [(left, top), (left + grid_w, top + grid_h)],
             BLACK.stroke_width(1),
         ))
         .map_err(plot_error)?;
-        let rows = label_style(11, Pos::new(HPos::Right, VPos::Center));
-        let columns = label_style(11, Pos::new(HPos::Right, VPos::Center))
+        let row_style = label_style(11, Pos::new(HPos::Right, VPos::Center));
+        let column_style = label_style(11, Pos::new(HPos::Right, VPos::Center))
             .transform(FontTransform::Rotate270);
-        for (i, class) in classes.iter().enumerate() {
+        for (i, label) in rows.iter().enumerate() {
             let middle = (i * cell + cell / 2) as i32;
-            root.draw(&Text::new(class.as_str(), (left - 4, top + middle), &rows))
-                .map_err(plot_error)?;
             root.draw(&Text::new(
-                class.as_str(),
-                (left + middle, top + grid + 4),
-                &columns,
+                label.as_str(),
+                (left - 4, top + middle),
+                &row_style,
+            ))
+            .map_err(plot_error)?;
+        }
+        for (j, label) in columns.iter().enumerate() {
+            let middle = (j * cell + cell / 2) as i32;
+            root.draw(&Text::new(
+                label.as_str(),
+                (left + middle, top + grid_h + 4),
+                &column_style,
             ))
             .map_err(plot_error)?;
         }
         let axes = label_style(12, Pos::new(HPos::Left, VPos::Center));
-        root.draw(&Text::new(
-            "rows: true class, columns: predicted",
-            (4, size.1 as i32 - 12),
-            &axes,
-        ))
-        .map_err(plot_error)?;
+        root.draw(&Text::new(caption, (4, size.1 as i32 - 12), &axes))
+            .map_err(plot_error)?;
         Ok(())
     })
 }

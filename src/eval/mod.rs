@@ -132,11 +132,28 @@ pub struct SplitResult {
     pub accuracy: BTreeMap<&'static str, f64>,
 }
 
+/// What `EvalReport::std` is: the paper does not say which one its Table I gives.
+pub const STD_DEFINITION: &str = "population";
+
+/// The mean, the population and the sample standard deviation of `values` (not empty).
+pub fn spread(values: &[f64]) -> (f64, f64, Option<f64>) {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let squares = values.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>();
+    let sample = (values.len() > 1).then(|| (squares / (n - 1.0)).sqrt());
+    (mean, (squares / n).sqrt(), sample)
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
     pub splits: Vec<SplitResult>,
     pub mean: BTreeMap<&'static str, f64>,
+    /// The population standard deviation over the splits (dividing by n): [`STD_DEFINITION`].
     pub std: BTreeMap<&'static str, f64>,
+    /// Which standard deviation `std` is.
+    pub std_definition: &'static str,
+    /// The sample standard deviation (dividing by n − 1); none from a single split.
+    pub sample_std: BTreeMap<&'static str, Option<f64>>,
     /// How the evaluated checkpoints were selected, as their training states record it: each
     /// `[train] validation` setting that occurs (`none`: the last epoch, no model selection).
     pub validation: BTreeSet<&'static str>,
@@ -312,6 +329,7 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
     }
     let mut mean = BTreeMap::new();
     let mut std = BTreeMap::new();
+    let mut sample_std = BTreeMap::new();
     for stage in Stage::ALL {
         let values: Vec<f64> = results
             .iter()
@@ -320,15 +338,17 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
         if values.is_empty() {
             continue;
         }
-        let m = values.iter().sum::<f64>() / values.len() as f64;
-        let var = values.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / values.len() as f64;
+        let (m, population, sample) = spread(&values);
         mean.insert(column(stage), m);
-        std.insert(column(stage), var.sqrt());
+        std.insert(column(stage), population);
+        sample_std.insert(column(stage), sample);
     }
     let report = EvalReport {
         splits: results,
         mean,
         std,
+        std_definition: STD_DEFINITION,
+        sample_std,
         validation,
         checkpoints,
     };
@@ -466,7 +486,19 @@ pub fn table(report: &EvalReport) -> String {
             )
         })
         .collect();
-    let _ = writeln!(s, "| mean ± std | {} |", cells.join(" | "));
+    let _ = writeln!(
+        s,
+        "| mean ± std (population, ÷ n) | {} |",
+        cells.join(" | ")
+    );
+    let cells: Vec<String> = columns
+        .iter()
+        .map(|c| match report.sample_std[c] {
+            Some(v) => format!("{:.1}", 100.0 * v),
+            None => "–".into(),
+        })
+        .collect();
+    let _ = writeln!(s, "| sample std (÷ n − 1) | {} |", cells.join(" | "));
     if report.validation.contains(Validation::None.name()) {
         let _ = writeln!(
             s,
@@ -499,5 +531,14 @@ mod tests {
             "{table}"
         );
         assert!(table.contains("| bowl | – | – |"), "{table}");
+    }
+
+    #[test]
+    fn the_spread_gives_the_population_and_the_sample_deviation() {
+        // 2, 4, 4, 4, 5, 5, 7, 9: mean 5, squares 32, population √(32/8) = 2, sample √(32/7).
+        let (mean, population, sample) = spread(&[2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]);
+        assert_eq!((mean, population), (5.0, 2.0));
+        assert!((sample.unwrap() - (32.0f64 / 7.0).sqrt()).abs() < 1e-12);
+        assert_eq!(spread(&[0.9]), (0.9, 0.0, None));
     }
 }

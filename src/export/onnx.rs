@@ -139,6 +139,15 @@ fn ints(name: &str, values: &[usize]) -> AttributeProto {
     }
 }
 
+fn strings(name: &str, values: &[&str]) -> AttributeProto {
+    AttributeProto {
+        name: Some(name.into()),
+        r#type: Some(AttributeType::Strings as i32),
+        strings: values.iter().map(|v| v.as_bytes().to_vec()).collect(),
+        ..Default::default()
+    }
+}
+
 fn float(name: &str, value: f32) -> AttributeProto {
     AttributeProto {
         name: Some(name.into()),
@@ -368,12 +377,17 @@ impl Builder {
             .collect();
         let b = self.constant("gru_b", &[1, 6 * m], &b);
         let (states, last) = (self.fresh("gru_y"), self.fresh("gru_h"));
+        let mut attribute = vec![int("hidden_size", m as i64), int("linear_before_reset", 0)];
+        if gru.hard_sigmoid_gates {
+            // ONNX's HardSigmoid defaults (alpha 0.2, beta 0.5) are Keras' hard sigmoid.
+            attribute.push(strings("activations", &["HardSigmoid", "Tanh"]));
+        }
         self.nodes.push(NodeProto {
             input: vec![sequence.into(), w, r, b],
             output: vec![states, last.clone()],
             name: Some(format!("GRU_{}", self.nodes.len())),
             op_type: Some("GRU".into()),
-            attribute: vec![int("hidden_size", m as i64), int("linear_before_reset", 0)],
+            attribute,
         });
         let axes = self.axes(&[0]);
         Ok(self.node("Squeeze", &[&last, &axes], &[]))
@@ -383,9 +397,7 @@ impl Builder {
 fn fusion(g: &mut Builder, net: &RcFusion, rgb: &str, depth: &str) -> Result<String> {
     let project = |g: &mut Builder, stream: &ResNet18, blocks: &[ProjectionBlock], x: &str| {
         let mut maps = g.levels(stream, x)?;
-        if net.last_only {
-            maps.drain(..maps.len() - 1);
-        }
+        maps.drain(..net.first_level);
         blocks
             .iter()
             .zip(&maps)

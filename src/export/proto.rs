@@ -73,6 +73,7 @@ pub enum AttributeType {
     Int = 2,
     String = 3,
     Ints = 7,
+    Strings = 8,
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -89,6 +90,8 @@ pub struct AttributeProto {
     pub s: Option<Vec<u8>>,
     #[prost(int64, repeated, packed = "false", tag = "8")]
     pub ints: Vec<i64>,
+    #[prost(bytes = "vec", repeated, tag = "9")]
+    pub strings: Vec<Vec<u8>>,
 }
 
 /// `TensorProto.DataType`.

@@ -20,11 +20,54 @@ pub enum Fusion {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Levels {
-    /// All nine levels (conv1 and the eight residual blocks).
+    /// All nine levels (conv1 and the eight residual blocks): the paper's.
     #[default]
     All,
+    /// The eight residual blocks without conv1: the authors' released Washington script.
+    Residual,
     /// "RCFusion - res5": only the last residual block.
     Last,
+}
+
+impl Levels {
+    /// The first of the nine stream levels (0 = conv1 … 8 = layer4.1) that feeds the fusion;
+    /// every deeper one does too.
+    pub fn first(self) -> usize {
+        match self {
+            Levels::All => 0,
+            Levels::Residual => 1,
+            Levels::Last => 8,
+        }
+    }
+
+    /// The stream levels that feed the fusion, shallow to deep.
+    pub fn used(self) -> std::ops::Range<usize> {
+        self.first()..9
+    }
+}
+
+/// The activation of the GRU's reset and update gates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GateActivation {
+    /// The logistic sigmoid of the paper's equations (2) and (3).
+    #[default]
+    Sigmoid,
+    /// Keras 2's `hard_sigmoid`, clip(0.2 x + 0.5, 0, 1): the default `recurrent_activation` of
+    /// the Keras 2.2.4 GRU the authors' code uses.
+    HardSigmoid,
+}
+
+/// How the GRU's recurrent weights W_h{r,z,n} are initialised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RecurrentInit {
+    /// Xavier (Glorot) uniform, as the paper initialises everything not pretrained.
+    #[default]
+    Xavier,
+    /// A random matrix with orthonormal rows: Keras' `recurrent_initializer="orthogonal"`, the
+    /// authors' code's default.
+    Orthogonal,
 }
 
 /// Which inputs the network sees.
@@ -61,7 +104,8 @@ pub struct ModelConfig {
     pub fusion: Fusion,
     pub levels: Levels,
     pub modality: Modality,
-    /// Dropout probability on the fused state before the classifier (training only).
+    /// Dropout probability on the fused state before the classifier (training only). The paper
+    /// has none, nor does the authors' Keras model (its dropout is inside the GRU).
     pub dropout: f64,
     /// S: input images are S×S; a multiple of 32, at least 32.
     pub image_size: usize,
@@ -71,6 +115,11 @@ pub struct ModelConfig {
     /// Recurrent dropout of the GRU: one mask per sequence on the state it reads (training
     /// only; the authors' code used 0.4).
     pub gru_recurrent_dropout: f64,
+    /// The reset and update gates' activation: `sigmoid` (the paper) or `hard_sigmoid` (the
+    /// authors' Keras GRU).
+    pub gru_recurrent_activation: GateActivation,
+    /// The recurrent weights' initialisation: `xavier` (the paper) or `orthogonal` (Keras).
+    pub gru_recurrent_init: RecurrentInit,
     /// torchvision ResNet-18 state dict for the RGB stream (`resnet18-f37072fd.pth`).
     pub rgb_weights: Option<PathBuf>,
     /// torchvision ResNet-18 state dict for the depth stream.
@@ -88,10 +137,12 @@ impl Default for ModelConfig {
             fusion: Fusion::Gru,
             levels: Levels::All,
             modality: Modality::Rgbd,
-            dropout: 0.4,
+            dropout: 0.0,
             image_size: 224,
             gru_dropout: 0.0,
             gru_recurrent_dropout: 0.0,
+            gru_recurrent_activation: GateActivation::Sigmoid,
+            gru_recurrent_init: RecurrentInit::Xavier,
             rgb_weights: None,
             depth_weights: None,
             from_scratch: false,

@@ -5,7 +5,7 @@ use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
-use super::config::{Fusion, Levels, ModelConfig};
+use super::config::{Fusion, ModelConfig};
 use super::gru::PaperGru;
 use super::projection::{ProjectionBlock, XAVIER};
 use super::resnet::{FEATURE_DIM, LEVEL_CHANNELS, LEVEL_STRIDES, ResNet18};
@@ -47,26 +47,26 @@ pub struct RcFusion {
     pub gru_input_dropout: Dropout,
     pub gru_recurrent_dropout: Dropout,
     pub classifier: Linear,
-    /// "RCFusion - res5": only the deepest level feeds the fusion.
-    pub last_only: bool,
+    /// The first of the nine stream levels that feeds the fusion ([`super::Levels::first`]):
+    /// 0 all, 1 the residual blocks, 8 "RCFusion - res5".
+    pub first_level: usize,
 }
 
 impl RcFusion {
     pub fn new(config: &ModelConfig, classes: usize, device: &Device) -> Self {
-        let last_only = config.levels == Levels::Last;
-        let used: Vec<usize> = if last_only { vec![8] } else { (0..9).collect() };
+        let used = config.levels.used();
         let d = config.projection_dim;
         let m = config.memory;
         let projections = || -> Vec<ProjectionBlock> {
-            used.iter()
-                .map(|&l| {
+            used.clone()
+                .map(|l| {
                     let height = config.image_size / LEVEL_STRIDES[l];
                     ProjectionBlock::new(LEVEL_CHANNELS[l], height, d, device)
                 })
                 .collect()
         };
         let (gru, fc) = match config.fusion {
-            Fusion::Gru => (Some(PaperGru::new(2 * d, m, device)), None),
+            Fusion::Gru => (Some(PaperGru::new(2 * d, config, device)), None),
             Fusion::Fc => (None, Some(classifier(used.len() * 2 * d, m, device))),
         };
         Self {
@@ -80,7 +80,7 @@ impl RcFusion {
             gru_input_dropout: DropoutConfig::new(config.gru_dropout).init(),
             gru_recurrent_dropout: DropoutConfig::new(config.gru_recurrent_dropout).init(),
             classifier: classifier(m, classes, device),
-            last_only,
+            first_level: config.levels.first(),
         }
     }
 
@@ -88,9 +88,7 @@ impl RcFusion {
     pub fn trace(&self, rgb: Tensor<4>, normals: Tensor<4>) -> FusionTrace {
         let project = |stream: &ResNet18, blocks: &[ProjectionBlock], x: Tensor<4>| {
             let mut maps = stream.levels(x);
-            if self.last_only {
-                maps.drain(..maps.len() - 1);
-            }
+            maps.drain(..self.first_level);
             blocks
                 .iter()
                 .zip(maps)

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::backend;
 
-pub use config::{Fusion, Levels, Modality, ModelConfig};
+pub use config::{Fusion, GateActivation, Levels, Modality, ModelConfig, RecurrentInit};
 pub use fusion::{FusionTrace, RcFusion, SingleStream};
 
 /// What it takes to build a network: the `[model]` settings and the number of classes.
@@ -118,6 +118,8 @@ impl NetworkConfig {
                         "levels",
                         "gru_dropout",
                         "gru_recurrent_dropout",
+                        "gru_recurrent_activation",
+                        "gru_recurrent_init",
                     ] {
                         map.remove(key);
                     }
@@ -148,13 +150,10 @@ impl NetworkConfig {
         }
         let d = m.projection_dim as f64;
         let (mem, k) = (m.memory as f64, self.num_classes as f64);
-        let levels: Vec<usize> = match m.levels {
-            Levels::All => (0..9).collect(),
-            Levels::Last => vec![8],
-        };
+        let levels = m.levels.used();
         let projections: f64 = levels
-            .iter()
-            .map(|&l| {
+            .clone()
+            .map(|l| {
                 let h = m.image_size / resnet::LEVEL_STRIDES[l];
                 let kernel = projection::spatial_kernel(h);
                 let out = ((h - kernel) / kernel + 1) as f64;

@@ -1,5 +1,6 @@
-//! `[train]`: the stages, the optimizer and the schedule, with the paper's values as defaults
-//! (Section IV.C).
+//! `[train]`: the stages, the optimizer and the schedule. The defaults are `configs/wrgbd.toml`'s:
+//! the paper's values (Section IV.C) where it gives them, the authors' released Washington script
+//! where the paper is silent; docs/protocol.md sources each one.
 
 use std::path::PathBuf;
 
@@ -9,7 +10,70 @@ use serde::{Deserialize, Serialize};
 use crate::data::processed::Validation;
 use crate::runs::Stage;
 
-/// `[train]`. Defaults follow the paper (Section IV.C).
+/// Where the fusion stage starts its two ResNet-18 streams.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FusionInit {
+    /// From `[model] rgb_weights` / `depth_weights` (torchvision's ImageNet ResNet-18): the
+    /// paper's end-to-end training. The `rgb` and `depth` stages are then only the single-stream
+    /// baselines, in any order or not at all.
+    #[default]
+    Imagenet,
+    /// From the split's `rgb` and `depth` stage checkpoints, which must exist (or be trained
+    /// first in the same run): the authors' released code.
+    Stages,
+}
+
+impl FusionInit {
+    pub fn name(self) -> &'static str {
+        match self {
+            FusionInit::Imagenet => "imagenet",
+            FusionInit::Stages => "stages",
+        }
+    }
+}
+
+/// Over which axes of a weight matrix `[inputs, outputs]` the max-norm constraint bounds the
+/// norm (Keras' `MaxNorm(axis=…)`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NormAxes {
+    /// Each output unit's incoming weights (Keras `axis=0`).
+    Columns,
+    /// Each input's outgoing weights (Keras `axis=1`).
+    Rows,
+    /// The whole matrix as one vector (Keras `axis=[0, 1]`).
+    Whole,
+    /// Not constrained.
+    None,
+}
+
+/// `[train.max_norm_axes]`: which weights `max_norm` bounds, and over which axes. The
+/// defaults are the authors' code's (the paper names no layers): the GRU's input kernel as a
+/// whole, its recurrent kernel per row, the classifier not at all.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MaxNormAxes {
+    /// The GRU's input weights W_i{r,z,n} `[2D, 3M]`.
+    pub gru_input: NormAxes,
+    /// The GRU's recurrent weights W_h{r,z,n} `[M, 3M]`.
+    pub gru_recurrent: NormAxes,
+    /// The classifier's weights `[M, K]` (or `[512, K]` in a single-stream stage).
+    pub classifier: NormAxes,
+}
+
+impl Default for MaxNormAxes {
+    fn default() -> Self {
+        Self {
+            gru_input: NormAxes::Whole,
+            gru_recurrent: NormAxes::Rows,
+            classifier: NormAxes::None,
+        }
+    }
+}
+
+/// `[train]`. Defaults: `configs/wrgbd.toml`'s (the paper's, else the authors' Washington
+/// script's; docs/protocol.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
@@ -24,16 +88,20 @@ pub struct TrainConfig {
     /// Fraction of the epochs after which the learning rate is multiplied by `lr_decay`.
     pub lr_decay_at: f64,
     pub lr_decay: f64,
-    /// Max-norm weight constraint on the GRU and classifier weights, applied after each step.
+    /// Max-norm weight constraint, applied after each step to the weights `max_norm_axes` names.
     pub max_norm: Option<f64>,
+    pub max_norm_axes: MaxNormAxes,
     /// Rescales the gradients so that their global L2 norm (over all trained parameters) is at
     /// most this, before each step.
     pub clip_grad_norm: Option<f64>,
     /// Initialisations of the non-pretrained parts tried for one epoch each; the best on
     /// validation goes on (the paper's multi-start). 1 trains a single initialisation.
     pub multi_start: usize,
+    /// Where the fusion stage starts its streams: `imagenet` (the paper) or `stages` (the
+    /// authors' code).
+    pub fusion_init: FusionInit,
     /// In the fusion stage, train only the projection blocks, fusion and classifier, keeping
-    /// the streams the rgb and depth stages fine-tuned (the authors' released code).
+    /// the streams as they start (the authors' released code, with `fusion_init = "stages"`).
     pub freeze_backbones: bool,
     /// From the learning-rate decay on, leave the projection blocks as they are (the authors'
     /// released code sets their learning rate to 0 after half the epochs).
@@ -57,21 +125,23 @@ impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             stages: Stage::ALL.to_vec(),
-            epochs: 10,
+            epochs: 30,
             batch_size: 64,
             learning_rate: 1e-3,
-            momentum: 0.9,
-            alpha: 0.99,
-            epsilon: 1e-5,
+            momentum: 0.0,
+            alpha: 0.9,
+            epsilon: 1e-7,
             weight_decay: 2e-4,
             lr_decay_at: 0.5,
             lr_decay: 0.1,
             max_norm: Some(4.0),
+            max_norm_axes: MaxNormAxes::default(),
             clip_grad_norm: None,
-            multi_start: 1,
+            multi_start: 3,
+            fusion_init: FusionInit::Imagenet,
             freeze_backbones: false,
             freeze_projections_at_decay: false,
-            validation: Validation::Instances,
+            validation: Validation::None,
             output: PathBuf::from("runs/wrgbd"),
             checkpoint_every_steps: None,
         }

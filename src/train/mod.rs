@@ -1,7 +1,8 @@
-//! `rcfusion train`: the paper's stages on one split of a processed set — `rgb` and `depth`
-//! (one ResNet-18 + classifier each), then `fusion` (RCFusion, its streams started from the
-//! stage checkpoints) — with RMSprop, a step LR decay, the max-norm constraint on the GRU and
-//! classifier weights, and model selection on the validation subset. Owns `[train]`.
+//! `rcfusion train`: the stages on one split of a processed set — `rgb` and `depth` (one
+//! ResNet-18 + classifier each: Table I's single-modality columns), and `fusion` (RCFusion, its
+//! streams started from ImageNet as the paper trains it end to end, or from the stage
+//! checkpoints as the authors' code does: `fusion_init`) — with RMSprop, a step LR decay, the
+//! max-norm constraint, and model selection on the validation subset. Owns `[train]`.
 //!
 //! - `config`, the `[train]` section;
 //! - `stage`, one stage's epochs, multi-start and checkpoints;
@@ -21,8 +22,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 
-pub use config::{STEP_CHECKPOINT_INTERVAL, TrainConfig};
-pub use step::{Stepper, Trainable, synthetic_steps};
+pub use config::{FusionInit, MaxNormAxes, NormAxes, STEP_CHECKPOINT_INTERVAL, TrainConfig};
+pub use step::{Stepper, Trainable, max_norm, synthetic_steps};
 
 use crate::backend::{self, DeviceSpec};
 use crate::data::DataConfig;
@@ -90,14 +91,34 @@ fn stream_from_stage(path: &Path, device: &Device) -> Result<ResNet18> {
 }
 
 /// Refuses a stage whose network would start a stream from random weights, unless
-/// `[model] from_scratch` allows it. A fusion stream starts from its stage's checkpoint when
-/// there is one (or will be: the stage runs first), else from its state dict.
+/// `[model] from_scratch` allows it, and a fusion stage under `fusion_init = "stages"` whose
+/// stage checkpoints neither exist nor are trained before it in this run.
 pub fn check_pretrained(setup: &Setup, split: u32, stage: Stage) -> Result<()> {
     let model = setup.model;
+    let runs = RunDir::new(&setup.train.output);
+    if stage == Stage::Fusion && setup.train.fusion_init == FusionInit::Stages {
+        let stages = &setup.train.stages;
+        let fusion_at = stages.iter().position(|&s| s == Stage::Fusion);
+        for stream in [Stage::Rgb, Stage::Depth] {
+            let path = runs.best_checkpoint(split, stream);
+            let trained_before = stages
+                .iter()
+                .position(|&s| s == stream)
+                .is_some_and(|at| Some(at) < fusion_at);
+            if !trained_before && !path.is_file() {
+                bail!(
+                    "split {split} fusion: train.fusion_init = \"stages\" starts the {} stream from {}, which does not exist: train the {} stage first (list it before \"fusion\" in train.stages), or set fusion_init = \"imagenet\" to start both streams from [model]'s ImageNet weights",
+                    stream.name(),
+                    path.display(),
+                    stream.name()
+                );
+            }
+        }
+        return Ok(());
+    }
     if model.from_scratch {
         return Ok(());
     }
-    let runs = RunDir::new(&setup.train.output);
     let streams = match stage {
         Stage::Rgb => vec![Stage::Rgb],
         Stage::Depth => vec![Stage::Depth],
@@ -108,10 +129,7 @@ pub fn check_pretrained(setup: &Setup, split: u32, stage: Stage) -> Result<()> {
             Stage::Depth => (&model.depth_weights, "depth_weights", "depth"),
             _ => (&model.rgb_weights, "rgb_weights", "RGB"),
         };
-        let from_stage = stage == Stage::Fusion
-            && (setup.train.stages.contains(&stream)
-                || runs.best_checkpoint(split, stream).is_file());
-        if weights.is_none() && !from_stage {
+        if weights.is_none() {
             bail!(
                 "split {split} {}: the {name} stream would start from random weights. The paper starts \
                  both streams from ImageNet: get torchvision's {TORCHVISION_RESNET18} (published by \
@@ -134,6 +152,17 @@ pub enum Existing {
     Resume,
     /// Remove what it holds and train it again from the start (`--overwrite`).
     Overwrite,
+}
+
+impl Existing {
+    /// What `--resume` and `--overwrite` (which clap keeps apart) ask for.
+    pub fn from_flags(resume: bool, overwrite: bool) -> Self {
+        match (resume, overwrite) {
+            (true, _) => Existing::Resume,
+            (_, true) => Existing::Overwrite,
+            _ => Existing::Refuse,
+        }
+    }
 }
 
 /// The files of an earlier run in a stage folder, by name (temporary files of killed writers
@@ -238,17 +267,23 @@ pub fn train_split(
         let network_config =
             NetworkConfig::for_modality(setup.model, stage.modality(), set.classes.len());
         // Start `start`'s network: fresh non-pretrained parts (initialisation draws from the
-        // device's generator), streams from their weights or their stage's checkpoint.
+        // device's generator), streams from their ImageNet weights or, for a fusion stage under
+        // `fusion_init = "stages"`, their stage's checkpoint.
         let build = |start: usize| -> Result<Network> {
             device.seed(init_seed(setup.seed, stage, start));
             let mut network = network_config.init_with_backbones(&device)?;
-            if let Network::Fusion(net) = &mut network {
+            if let Network::Fusion(net) = &mut network
+                && setup.train.fusion_init == FusionInit::Stages
+            {
                 for (which, stream) in [(Stage::Rgb, &mut net.rgb), (Stage::Depth, &mut net.depth)]
                 {
                     let path = runs.best_checkpoint(split, which);
-                    if path.is_file() {
-                        *stream = stream_from_stage(&path, &device)?;
-                    }
+                    *stream = stream_from_stage(&path, &device).with_context(|| {
+                        format!(
+                            "train.fusion_init = \"stages\": cannot start the {} stream",
+                            which.name()
+                        )
+                    })?;
                 }
             }
             // From this start's seed: each start of a multi-start its own initialisation.

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 
-use super::config::STEP_CHECKPOINT_INTERVAL;
+use super::config::{FusionInit, STEP_CHECKPOINT_INTERVAL};
 use super::state::{
     SavedStart, StageState, Starting, StepPoint, epoch_seed, param_ids, read_state, step_seed,
     with_param_ids,
@@ -279,14 +279,29 @@ impl StageRun<'_> {
     ) -> Result<Resumed<M>> {
         let t = self.setup.train;
         let state_path = self.state_path();
+        let fusion_init = (self.stage == Stage::Fusion).then_some(t.fusion_init);
         let state = if self.resume && state_path.is_file() {
             read_state(&state_path)?
         } else {
             StageState {
                 validation: t.validation,
+                fusion_init,
                 ..StageState::default()
             }
         };
+        // A fusion state from before the setting started its streams from the stages.
+        let started = state
+            .fusion_init
+            .or((self.stage == Stage::Fusion).then_some(FusionInit::Stages));
+        if started != fusion_init {
+            bail!(
+                "cannot resume {}: {} started its streams with fusion_init = \"{}\", the config says \"{}\"; restore it, or train without --resume",
+                self.label(),
+                state_path.display(),
+                started.map_or("", FusionInit::name),
+                t.fusion_init.name()
+            );
+        }
         if state.validation != t.validation {
             bail!(
                 "cannot resume {}: {} was trained with validation = \"{}\", the config says \"{}\"; restore it, or train without --resume",

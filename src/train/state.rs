@@ -9,6 +9,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
+use super::config::FusionInit;
 use crate::data::processed::Validation;
 use crate::runs::{EpochMetrics, Stage};
 
@@ -22,6 +23,11 @@ pub struct StageState {
     /// How the validation subset was chosen.
     #[serde(default)]
     pub validation: Validation,
+    /// Where a fusion stage started its streams (none for the single-stream stages, and in
+    /// states written before the setting existed, which started them from the stage
+    /// checkpoints).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fusion_init: Option<FusionInit>,
     pub history: Vec<EpochMetrics>,
     /// Weights and optimizer state after the last finished epoch (file names in the stage folder).
     pub weights: Option<String>,

@@ -9,6 +9,7 @@ use burn::nn::loss::{CrossEntropyLoss, CrossEntropyLossConfig};
 use burn::optim::{GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 
+use super::config::{MaxNormAxes, NormAxes};
 use super::rmsprop::RmsProp;
 use super::{Setup, TrainConfig};
 use crate::backend;
@@ -17,11 +18,22 @@ use crate::inference::int_values;
 use crate::kernels::tune;
 use crate::model::{Modality, Network, NetworkConfig, RcFusion, SingleStream, random_inputs};
 
-/// Rescales each column (one output unit's incoming weights) to norm at most `max`.
-fn max_norm(weight: Param<Tensor<2>>, max: f64) -> Param<Tensor<2>> {
+/// Rescales `weight` `[inputs, outputs]` so that its norm over `axes` is at most `max`.
+/// Keras' `MaxNorm` multiplies by clip(n, 0, max) / (n + 1e-7), which also shrinks a weight
+/// under the bound by up to 1e-7 / n; this leaves such a weight as it is.
+pub fn max_norm(weight: Param<Tensor<2>>, max: f64, axes: NormAxes) -> Param<Tensor<2>> {
+    if axes == NormAxes::None {
+        return weight;
+    }
     weight.map(|w| {
         let w = w.detach();
-        let norms = w.clone().powf_scalar(2.0).sum_dim(0).sqrt();
+        let squares = w.clone().powf_scalar(2.0);
+        let norms = match axes {
+            NormAxes::Rows => squares.sum_dim(1),
+            NormAxes::Whole => squares.sum().unsqueeze::<2>(),
+            _ => squares.sum_dim(0),
+        }
+        .sqrt();
         let scale = norms
             .add_scalar(1e-7)
             .recip()
@@ -31,15 +43,16 @@ fn max_norm(weight: Param<Tensor<2>>, max: f64) -> Param<Tensor<2>> {
     })
 }
 
-fn constrain_linear(mut l: Linear, max: f64) -> Linear {
-    l.weight = max_norm(l.weight, max);
+fn constrain_linear(mut l: Linear, max: f64, axes: NormAxes) -> Linear {
+    l.weight = max_norm(l.weight, max, axes);
     l
 }
 
 /// What the training loop needs from a network.
 pub trait Trainable: Module + Sized {
     fn logits(&self, batch: &Batch) -> Tensor<2>;
-    fn constrain(self, max: f64) -> Self;
+    /// Applies the max-norm constraint `max` over `axes` (after a step).
+    fn constrain(self, max: f64, axes: &MaxNormAxes) -> Self;
     /// Keeps the streams fixed (`freeze_backbones`).
     fn freeze_backbones(self) -> Self;
     fn into_network(self, modality: Modality) -> Network;
@@ -65,13 +78,13 @@ impl Trainable for RcFusion {
         self.forward(batch.rgb.clone(), batch.normals.clone())
     }
 
-    fn constrain(mut self, max: f64) -> Self {
+    fn constrain(mut self, max: f64, axes: &MaxNormAxes) -> Self {
         if let Some(mut gru) = self.gru.take() {
-            gru.input = constrain_linear(gru.input, max);
-            gru.hidden = constrain_linear(gru.hidden, max);
+            gru.input = constrain_linear(gru.input, max, axes.gru_input);
+            gru.hidden = constrain_linear(gru.hidden, max, axes.gru_recurrent);
             self.gru = Some(gru);
         }
-        self.classifier = constrain_linear(self.classifier, max);
+        self.classifier = constrain_linear(self.classifier, max, axes.classifier);
         self
     }
 
@@ -105,8 +118,8 @@ impl Trainable for SingleStream {
         self.forward(batch.rgb.clone())
     }
 
-    fn constrain(mut self, max: f64) -> Self {
-        self.classifier = constrain_linear(self.classifier, max);
+    fn constrain(mut self, max: f64, axes: &MaxNormAxes) -> Self {
+        self.classifier = constrain_linear(self.classifier, max, axes.classifier);
         self
     }
 
@@ -188,6 +201,7 @@ pub struct Stepper {
     /// Autodiff devices, the model's own first.
     devices: Vec<Device>,
     max_norm: Option<f64>,
+    max_norm_axes: MaxNormAxes,
     clip_grad_norm: Option<f64>,
     /// Leave the projection blocks as they are (their learning rate at 0).
     pub hold_projections: bool,
@@ -250,6 +264,7 @@ impl Stepper {
             loss: CrossEntropyLossConfig::new().init(&devices[0]),
             devices,
             max_norm: t.max_norm,
+            max_norm_axes: t.max_norm_axes,
             clip_grad_norm: t.clip_grad_norm,
             hold_projections: false,
         }
@@ -272,7 +287,7 @@ impl Stepper {
         }
         let mut model = self.optim.step(lr, model, grads);
         if let Some(m) = self.max_norm {
-            model = model.constrain(m);
+            model = model.constrain(m, &self.max_norm_axes);
         }
         Ok((model, value, correct))
     }
@@ -489,16 +504,28 @@ pub(super) mod tests {
     }
 
     #[test]
-    fn the_max_norm_constraint_caps_columns_and_keeps_weights_trainable() {
+    fn the_max_norm_constraint_caps_its_axes_and_keeps_weights_trainable() {
         let device = backend::device(crate::backend::BackendKind::Flex).autodiff();
-        let weight = Tensor::<2>::from_data([[3.0f32, 0.1], [4.0, 0.2]], &device).require_grad();
-        let constrained = max_norm(Param::from_tensor(weight), 2.0).val();
-        assert!(constrained.is_require_grad());
-        let v: Vec<f32> = constrained.into_data().try_to_vec().unwrap();
-        // Column 0 had norm 5 → scaled to 2; column 1 is within the bound.
-        let expected = [1.2f32, 0.1, 1.6, 0.2];
-        for (a, b) in v.iter().zip(expected) {
-            assert!((a - b).abs() < 1e-5, "{v:?}");
+        // Rows [3, 0.1] and [4, 0.2]: column norms 5 and 0.22, row norms 3.0017 and 4.005,
+        // whole 5.005.
+        let cases = [
+            // Column 0 scaled to 2; column 1 within the bound.
+            (NormAxes::Columns, [1.2f32, 0.1, 1.6, 0.2]),
+            // Each row scaled to norm 2.
+            (NormAxes::Rows, [1.99889, 0.06663, 1.997505, 0.099875]),
+            // The whole matrix scaled by 2 / 5.004997.
+            (NormAxes::Whole, [1.198801, 0.039960, 1.598402, 0.079920]),
+            (NormAxes::None, [3.0, 0.1, 4.0, 0.2]),
+        ];
+        for (axes, expected) in cases {
+            let weight =
+                Tensor::<2>::from_data([[3.0f32, 0.1], [4.0, 0.2]], &device).require_grad();
+            let constrained = max_norm(Param::from_tensor(weight), 2.0, axes).val();
+            assert!(constrained.is_require_grad(), "{axes:?}");
+            let v: Vec<f32> = constrained.into_data().try_to_vec().unwrap();
+            for (a, b) in v.iter().zip(expected) {
+                assert!((a - b).abs() < 1e-5, "{axes:?}: {v:?}");
+            }
         }
     }
 

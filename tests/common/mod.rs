@@ -8,6 +8,39 @@ use std::process::{Command, Output};
 use rcfusion::model::ModelConfig;
 use serde::Deserialize;
 
+/// `[train]` keys, with the regime these tests' thresholds and expectations were set under
+/// added where `train` does not set the key: the PyTorch reading of RMSprop, one start, model
+/// selection on a held-out instance, the fusion stage's streams from the stage checkpoints, and
+/// max-norm on every column of the GRU and the classifier. The crate's defaults are the paper's
+/// run (docs/protocol.md), which is not what a two-minute synthetic test is tuned for.
+pub fn in_tuned_regime(train: &str) -> String {
+    let regime = [
+        ("momentum", "0.9"),
+        ("alpha", "0.99"),
+        ("epsilon", "1e-5"),
+        ("multi_start", "1"),
+        ("validation", "\"instances\""),
+        ("fusion_init", "\"stages\""),
+        (
+            "max_norm_axes",
+            "{ gru_input = \"columns\", gru_recurrent = \"columns\", classifier = \"columns\" }",
+        ),
+    ];
+    let mut keys = train.to_string();
+    if !keys.is_empty() && !keys.ends_with('\n') {
+        keys.push('\n');
+    }
+    for (key, value) in regime {
+        let set = train
+            .lines()
+            .any(|line| line.split('=').next().is_some_and(|k| k.trim() == key));
+        if !set {
+            keys.push_str(&format!("{key} = {value}\n"));
+        }
+    }
+    keys
+}
+
 /// The binary, on the default convolution plans: tuning would time plans against each other
 /// and let the winners' rounding differ from one process to the next (tests/tune.rs tests it
 /// with a cache of its own).

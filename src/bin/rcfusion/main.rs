@@ -102,6 +102,21 @@ enum Command {
     ///
     /// Example: rcfusion train --config configs/wrgbd.toml --splits 1-10
     Train(commands::train::TrainArgs),
+    /// The paper's grid search: train the fusion network at every point of a grid over
+    /// [model] / [train] keys and rank the points by validation accuracy.
+    ///
+    /// Every point trains with validation = "instances" (one training instance per category
+    /// held out for model selection; the test instances are never read) in its own folder,
+    /// [train] output/sweep/<key=value,...>/, on every split given. sweep.json, sweep.md
+    /// (validation accuracy per point, mean ± std over the splits) and sweep.svg (a heat map
+    /// over the first two axes) go into [train] output/sweep/, and the best point is printed.
+    /// An unknown key or a value its key does not take is refused before anything trains.
+    /// --resume keeps finished points; --overwrite trains them again; without either, a
+    /// point that holds a run is refused. --slurm writes an array job, one point per task.
+    ///
+    /// Example: rcfusion sweep --config configs/wrgbd.toml --grid
+    /// model.projection_dim=128,256,512,1024 --grid model.memory=25,50,100 --splits 1
+    Sweep(commands::sweep::SweepArgs),
     /// Test accuracy of every trained stage per split, with mean ± std (the paper's Table I).
     ///
     /// Prints the table and writes eval.md and eval.json into [train] output, with figures:
@@ -177,6 +192,7 @@ fn main() -> ExitCode {
         Command::Synth(args) => commands::synth::exec(args),
         Command::Preprocess(args) => commands::preprocess::exec(args),
         Command::Train(args) => commands::train::exec(args),
+        Command::Sweep(args) => commands::sweep::exec(args),
         Command::Eval(args) => commands::eval::exec(args),
         Command::Demo(args) => commands::demo::exec(args),
         Command::Check(args) => commands::check::exec(args),

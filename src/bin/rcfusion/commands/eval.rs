@@ -17,7 +17,7 @@ pub struct EvalArgs {
     /// Splits to evaluate: 3, 1-10 or 1,4,7.
     #[arg(long, default_value = "1")]
     splits: String,
-    /// Print {"splits": [{"split", "rgb", "depth", "rgbd"}], "mean": {...}, "std": {...}}.
+    /// Print {"splits": [{"split", "rgb", "depth", "rgbd"}], "mean": {...}, "std": {...} (population), "std_definition", "sample_std": {...}}.
     #[arg(long)]
     json: bool,
     /// Write only the table (eval.md, eval.json), none of the figures.

@@ -9,6 +9,7 @@ pub mod import;
 pub mod predict;
 pub mod preprocess;
 pub mod serve;
+pub mod sweep;
 pub mod synth;
 pub mod train;
 
