@@ -175,9 +175,12 @@ fn dataset_checks(config: &Config, checks: &mut Vec<Check>) -> Option<Dataset> {
             );
         }
     }
-    if data.format == DataFormat::Ocid {
-        message += &format!("; OCID's ARID20 / ARID10 crops have {OCID_CLASSES} classes");
-        if counts[1] != OCID_CLASSES {
+    let published = data
+        .expected_classes
+        .or((data.format == DataFormat::Ocid).then_some(OCID_CLASSES));
+    if let Some(classes) = published {
+        message += &format!("; the dataset is published with {classes} classes");
+        if counts[1] != classes {
             status = status.max_with(Status::Warning);
             message += " (this is not all of it)";
         }

@@ -126,7 +126,8 @@ impl Config {
     /// folder, the weights' paths) and which stages a command trains or how often it saves
     /// step checkpoints do not change a stage's result, and are left out.
     pub fn result_differences(&self, recorded: &Config) -> Vec<String> {
-        const NOT_RESULTS: [&str; 9] = [
+        const NOT_RESULTS: [&str; 10] = [
+            "data.expected_classes",
             "data.root",
             "data.processed",
             "data.splits",

@@ -118,3 +118,23 @@ fn every_bad_config_is_refused_with_its_file_and_key() {
         );
     }
 }
+
+/// A config that sets nothing trains the paper's run: the crate's `[train]` and `[model]`
+/// defaults are `configs/wrgbd.toml`'s, where its run folder and weight paths aside.
+#[test]
+fn the_crate_defaults_are_the_paper_run_of_wrgbd_toml() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/wrgbd.toml");
+    let paper = Config::load(&path).unwrap();
+    let defaults = Config::default();
+    let train = rcfusion::train::TrainConfig {
+        output: paper.train.output.clone(),
+        ..defaults.train
+    };
+    assert_eq!(train, paper.train);
+    let model = rcfusion::model::ModelConfig {
+        rgb_weights: paper.model.rgb_weights.clone(),
+        depth_weights: paper.model.depth_weights.clone(),
+        ..defaults.model
+    };
+    assert_eq!(model, paper.model);
+}

@@ -182,7 +182,7 @@ fn ocid_validation_holds_out_whole_sequences() {
     assert!(
         dataset
             .message
-            .contains("have 49 classes (this is not all of it)"),
+            .contains("published with 49 classes (this is not all of it)"),
         "{}",
         dataset.message
     );
@@ -388,7 +388,17 @@ fn the_jhuit50_list_script_splits_fixed_viewpoints_from_free_motion() {
 
     let c = write_config(
         dir.path(),
-        "format = \"list\"\nlist = \"jhuit50/list.csv\"\nroot = \"jhuit50\"\nlist_group = \"split\"\nlist_depth = \"raw\"\n",
+        "format = \"list\"\nlist = \"jhuit50/list.csv\"\nroot = \"jhuit50\"\nlist_group = \"split\"\nlist_depth = \"raw\"\nexpected_classes = 50\n",
+    );
+    let (_, dataset) = checked(&c, "dataset");
+    assert_eq!(dataset.status, rcfusion::check::Status::Warning);
+    assert!(
+        dataset.message.contains("2 categories")
+            && dataset
+                .message
+                .contains("published with 50 classes (this is not all of it)"),
+        "{}",
+        dataset.message
     );
     let summary = run(&c).unwrap();
     assert_eq!(

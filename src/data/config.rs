@@ -113,6 +113,9 @@ pub struct DataConfig {
     pub list_depth: ListDepth,
     /// `format = "list"`: whether the fourth column is a split name or an instance id.
     pub list_group: ListGroup,
+    /// The classes the dataset is published with, for `check` to compare (JHUIT-50's 50 in
+    /// `configs/jhuit50.toml`; OCID's 49 and Washington's counts `check` knows by the format).
+    pub expected_classes: Option<usize>,
 }
 
 impl Default for DataConfig {
@@ -136,6 +139,7 @@ impl Default for DataConfig {
             list: None,
             list_depth: ListDepth::Raw,
             list_group: ListGroup::Split,
+            expected_classes: None,
         }
     }
 }
