@@ -246,7 +246,7 @@ mod tests {
                 "devices = [\"ndarray\", \"flex\"]",
                 "must be of backend flex",
             ),
-            ("devices = [\"flex\", \"cuda\"]", "unknown device `cuda`"),
+            ("devices = [\"flex\", \"tpu\"]", "unknown device `tpu`"),
             (
                 "devices = [\"flex\", \"wgpu:x\"]",
                 "`x` is not an adapter index",
@@ -263,7 +263,11 @@ mod tests {
 
     #[test]
     fn unknown_backend_is_an_error() {
-        let err = Config::parse("backend = \"cuda\"\n", "x.toml", Path::new(".")).unwrap_err();
-        assert!(format!("{err:#}").contains("backend"));
+        let err = Config::parse("backend = \"tpu\"\n", "x.toml", Path::new(".")).unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(
+            msg.contains("unknown backend `tpu`") && msg.contains("x.toml"),
+            "{msg}"
+        );
     }
 }

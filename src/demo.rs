@@ -69,7 +69,12 @@ fn predict_first_test_pair(config: &Config) -> Result<()> {
         anyhow::bail!("test pair {} has no raw depth crop", sample.id);
     };
     let checkpoint = RunDir::new(&config.train.output).best_checkpoint(1, Stage::Fusion);
-    let predictor = Predictor::open(&checkpoint, None, None, backend::device(config.backend))?;
+    let predictor = Predictor::open(
+        &checkpoint,
+        None,
+        None,
+        backend::open(backend::DeviceSpec::of(config.backend))?,
+    )?;
     let pair = Pair {
         rgb: Some(crops.rgb.clone()),
         depth: Some(DepthInput::raw(depth, None)?),

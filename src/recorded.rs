@@ -11,17 +11,24 @@ use crate::train::{self, Existing};
 /// Trains `splits` of `config` under `existing`, recording the invocation (`argv`, the
 /// command line) in the run folder's `run.json`; `report` hears each stage's best validation
 /// accuracy (none without validation) as it finishes. Every split is checked before the first
-/// trains, so a long run cannot stop on a refusal after hours.
+/// trains, so a long run cannot stop on a refusal after hours. `break_lock` first removes the
+/// splits' locks left by holders elsewhere ([`RunDir::break_lock`]).
 pub fn train(
     config: &Config,
     splits: &[u32],
     existing: Existing,
+    break_lock: bool,
     argv: Vec<String>,
     mut report: impl FnMut(u32, Stage, Option<f64>),
 ) -> Result<()> {
     let setup = config.training();
     setup.check()?;
     let runs = RunDir::new(&config.train.output);
+    if break_lock {
+        for &split in splits {
+            runs.break_lock(split)?;
+        }
+    }
     for &split in splits {
         train::check_existing(&setup, split, existing)?;
         if existing == Existing::Resume {

@@ -255,13 +255,13 @@ impl RunDir {
                         .with_context(|| format!("cannot remove the stale {}", path.display()))?;
                 }
                 Some(h) => bail!(
-                    "split {split} is being trained by process {} on {} ({} holds it); wait for it, or remove the file if that process is gone",
+                    "split {split} is being trained by process {} on {} ({} holds it); wait for it, or, if that process is gone (its node died, say), pass --break-lock",
                     h.pid,
                     h.host,
                     path.display()
                 ),
                 None => bail!(
-                    "{} is not a lock this tool wrote; remove it if no `rcfusion train` of split {split} is running",
+                    "{} is not a lock this tool wrote; if no `rcfusion train` of split {split} is running, pass --break-lock",
                     path.display()
                 ),
             }
@@ -270,6 +270,34 @@ impl RunDir {
             "cannot take {}: another process took it at the same time",
             path.display()
         )
+    }
+}
+
+impl RunDir {
+    /// Removes split `split`'s lock, left by a holder that cannot be checked from here (a
+    /// process on another host sharing the folder), saying whose it was. A holder on this host
+    /// that is still running keeps it: its training would be corrupted.
+    pub fn break_lock(&self, split: u32) -> Result<()> {
+        let path = self.split_dir(split).join("train.lock");
+        let held = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+            Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+        };
+        let holder = match serde_json::from_str::<Holder>(&held) {
+            Ok(h) if h.host == host_name() && alive(h.pid) => bail!(
+                "split {split}: not breaking {}: process {} on this host holds it and is still running; stop it first",
+                path.display(),
+                h.pid
+            ),
+            Ok(h) => format!("process {} on {}", h.pid, h.host),
+            Err(_) => "no holder this tool wrote".to_string(),
+        };
+        eprintln!(
+            "split {split}: --break-lock: removing {}, held by {holder}",
+            path.display()
+        );
+        std::fs::remove_file(&path).with_context(|| format!("cannot remove {}", path.display()))
     }
 }
 

@@ -183,6 +183,8 @@ pub struct Options {
     pub axes: Vec<Axis>,
     pub splits: Vec<u32>,
     pub existing: Existing,
+    /// Remove the points' split locks left by holders elsewhere first (`--break-lock`).
+    pub break_lock: bool,
     /// Train only this point (1-based, in [`points`]' order): one task of an array job.
     pub only_point: Option<usize>,
     /// The command line, as each point's `run.json` records it.
@@ -253,6 +255,7 @@ pub fn run(base: &Config, options: &Options) -> Result<Option<Report>> {
             config,
             &options.splits,
             options.existing,
+            options.break_lock,
             options.argv.clone(),
             |split, stage, best| {
                 if stage == Stage::Fusion {
@@ -440,10 +443,25 @@ fn heat_map(path: &Path, report: &Report) -> Result<()> {
     )
 }
 
+/// `queue_after_array`, the shell function of `scripts/slurm/train_splits.sbatch` that queues
+/// the job to run after an array, with the array's resources: one text serves both scripts.
+fn queue_after_array() -> &'static str {
+    const TEMPLATE: &str = include_str!("../scripts/slurm/train_splits.sbatch");
+    let start = TEMPLATE
+        .find("# >>> queue_after_array")
+        .expect("the train template holds queue_after_array");
+    let end = TEMPLATE[start..]
+        .find("# <<< queue_after_array")
+        .expect("queue_after_array ends")
+        + start;
+    &TEMPLATE[start..end]
+}
+
 /// The Slurm array job of a sweep: one grid point per task (`sweep --point N --resume`), then
 /// one job, once every task has succeeded, that writes the report (`sweep --resume`, which
-/// trains nothing more). `args` are the sweep's own arguments (config, grid, splits), shell
-/// quoted into the script. Returns the script's path under [`root`].
+/// trains nothing more), queued as the train template queues its eval. `args` are the sweep's
+/// own arguments (config, grid, splits), shell quoted into the script. Returns the script's
+/// path under [`root`].
 pub fn write_slurm(
     base: &Config,
     points: usize,
@@ -453,12 +471,15 @@ pub fn write_slurm(
     let quoted: Vec<String> = args.iter().map(|a| shell_quote(a)).collect();
     let args = quoted.join(" ");
     let binary = shell_quote(&rcfusion.display().to_string());
+    let path = root(base).join("sweep.sbatch");
     let script = format!(
         r#"#!/bin/bash
 # rcfusion sweep as a Slurm array job: grid point N is task N, trained with --resume, so a
-# killed task is taken up by resubmitting it; the first task queues the report, which runs
-# once every task has finished well. Submit with: sbatch {path}
-# Adjust the resources to your cluster; the tool uses every core it is given.
+# killed task is taken up by resubmitting it (sbatch --array=N {path}); the first task queues
+# the report, which runs once every task has finished well. Submit with: sbatch {path}
+# The resources given to sbatch on its command line override the lines below, and the report
+# job asks for the same unless EVAL_PARTITION, EVAL_ACCOUNT, EVAL_QOS, EVAL_CPUS, EVAL_MEM or
+# EVAL_TIME say otherwise. The tool uses every core it is given.
 #SBATCH --job-name=rcfusion-sweep
 #SBATCH --array=1-{points}
 #SBATCH --cpus-per-task=16
@@ -474,22 +495,16 @@ if [ -z "${{SLURM_ARRAY_TASK_ID:-}}" ]; then
     exit 2
 fi
 
-if [ "$SLURM_ARRAY_TASK_ID" = "${{SLURM_ARRAY_TASK_MIN:-1}}" ]; then
-    sbatch --dependency="afterok:${{SLURM_ARRAY_JOB_ID}}" --job-name=rcfusion-sweep-report \
-        --cpus-per-task="${{SLURM_CPUS_PER_TASK:-16}}" --mem=24G --time=1:00:00 \
-        --output="slurm-%x-%j.out" \
-        --wrap="$RCFUSION sweep {wrapped} --resume"
+{queue}
+if [ "$SLURM_ARRAY_TASK_ID" = "$SLURM_ARRAY_TASK_MIN" ]; then
+    queue_after_array rcfusion-sweep-report "$(printf '%q ' "$RCFUSION" sweep {args} --resume)"
 fi
 
 exec "$RCFUSION" sweep {args} --point "$SLURM_ARRAY_TASK_ID" --resume
 "#,
-        path = root(base).join("sweep.sbatch").display(),
-        wrapped = args
-            .replace('\\', "\\\\")
-            .replace('"', "\\\"")
-            .replace('$', "\\$"),
+        path = path.display(),
+        queue = queue_after_array(),
     );
-    let path = root(base).join("sweep.sbatch");
     std::fs::create_dir_all(root(base))
         .with_context(|| format!("cannot create {}", root(base).display()))?;
     atomic::write(&path, script.as_bytes())?;

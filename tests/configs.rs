@@ -95,10 +95,22 @@ fn every_bad_config_is_refused_with_its_file_and_key() {
             "[data]\nevery_nth = 0\n",
             "data.every_nth must be at least 1",
         ),
-        ("backend = \"cuda\"\n", "unknown variant `cuda`"),
+        (
+            "backend = \"cuda\"\n",
+            "built without CUDA: build it with `cargo build --release --features cuda`",
+        ),
+        (
+            "backend = \"tpu\"\n",
+            "unknown backend `tpu`: expected flex, ndarray",
+        ),
         ("[model]\nmodality = \"rgb\"\n", "modality"),
     ];
+    // A CUDA build takes the first: `backend::tests` hold what it says without a driver.
+    let cuda_built = cfg!(feature = "cuda");
     for (text, message) in cases {
+        if cuda_built && text.contains("cuda") {
+            continue;
+        }
         std::fs::write(&path, text).unwrap();
         let out = common::command()
             .args(["train", "--config", path.to_str().unwrap()])

@@ -24,6 +24,7 @@ mod readers;
 mod real_weights;
 mod resume;
 mod serve;
+mod slurm;
 mod sweep;
 mod tune;
 mod wgpu;

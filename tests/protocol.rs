@@ -312,6 +312,44 @@ fn a_split_is_never_trained_twice_at_once_and_a_dead_holder_is_taken_over() {
 }
 
 #[test]
+fn a_lock_held_on_another_host_is_broken_only_when_asked_and_never_from_a_live_holder() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = setup(dir.path(), "from_scratch = true", "");
+    ok(rcfusion(&["preprocess", "--config", &c]));
+    let held = dir.path().join("runs/split_1/train.lock");
+    std::fs::create_dir_all(held.parent().unwrap()).unwrap();
+
+    // A holder on another host sharing the folder cannot be checked for life: refused, and
+    // the message says how to break it.
+    std::fs::write(&held, "{\"pid\":4242,\"host\":\"node-elsewhere\"}").unwrap();
+    let err = failure(rcfusion(&["train", "--config", &c]));
+    assert!(
+        err.contains("process 4242 on node-elsewhere") && err.contains("--break-lock"),
+        "{err}"
+    );
+    let out = rcfusion(&["train", "--config", &c, "--break-lock"]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    ok(out);
+    assert!(
+        err.contains("--break-lock: removing") && err.contains("process 4242 on node-elsewhere"),
+        "{err}"
+    );
+    assert!(!held.exists(), "the lock is released when training ends");
+
+    // A holder on this host that still runs keeps its lock.
+    lock(dir.path(), std::process::id());
+    let err = failure(rcfusion(&[
+        "train",
+        "--config",
+        &c,
+        "--overwrite",
+        "--break-lock",
+    ]));
+    assert!(err.contains("still running; stop it first"), "{err}");
+    assert!(held.is_file());
+}
+
+#[test]
 fn two_splits_train_side_by_side_into_one_folder_and_evaluate() {
     let dir = tempfile::tempdir().unwrap();
     let c = setup(dir.path(), "from_scratch = true", "");

@@ -16,7 +16,7 @@ use crate::kernels::tune;
 
 /// Which burn backend runs the tensors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "lowercase", try_from = "String")]
 pub enum BackendKind {
     /// burn's fast pure-Rust CPU backend.
     #[default]
@@ -26,6 +26,9 @@ pub enum BackendKind {
     /// GPUs through wgpu (Vulkan, Metal, DirectX), or a software Vulkan driver.
     #[cfg(feature = "wgpu")]
     Wgpu,
+    /// NVIDIA GPUs through CUDA (the driver and NVRTC are loaded at run time).
+    #[cfg(feature = "cuda")]
+    Cuda,
 }
 
 impl BackendKind {
@@ -35,17 +38,39 @@ impl BackendKind {
             BackendKind::Ndarray => "ndarray",
             #[cfg(feature = "wgpu")]
             BackendKind::Wgpu => "wgpu",
+            #[cfg(feature = "cuda")]
+            BackendKind::Cuda => "cuda",
         }
     }
 }
 
-/// Which wgpu adapter a device names.
-#[cfg_attr(not(feature = "wgpu"), allow(dead_code))]
+impl TryFrom<String> for BackendKind {
+    type Error = String;
+
+    /// A backend by name; one this build was made without says how to build it in.
+    fn try_from(name: String) -> std::result::Result<Self, String> {
+        let built = <BackendKind as clap::ValueEnum>::value_variants();
+        if let Some(kind) = built.iter().find(|b| b.name() == name) {
+            return Ok(*kind);
+        }
+        if let Some(missing) = not_built(&name) {
+            return Err(format!("backend `{name}`: {missing}"));
+        }
+        let names: Vec<&str> = built.iter().map(|b| b.name()).collect();
+        Err(format!(
+            "unknown backend `{name}`: expected {}",
+            names.join(", ")
+        ))
+    }
+}
+
+/// Which GPU a device names.
+#[cfg_attr(not(any(feature = "wgpu", feature = "cuda")), allow(dead_code))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Adapter {
     /// The one wgpu picks (a high-power GPU where there is one).
     Default,
-    /// The n-th discrete GPU.
+    /// The n-th discrete GPU (wgpu), the GPU of CUDA index n (cuda).
     Discrete(usize),
     /// The n-th integrated GPU.
     Integrated(usize),
@@ -54,7 +79,7 @@ pub enum Adapter {
 }
 
 /// One entry of `devices`: `flex`, `ndarray`, `wgpu` (the default adapter), `wgpu:N` (the N-th
-/// discrete GPU), `wgpu:integrated:N` or `wgpu:cpu`.
+/// discrete GPU), `wgpu:integrated:N`, `wgpu:cpu`, `cuda` (CUDA device 0) or `cuda:N`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(try_from = "String", into = "String")]
 pub struct DeviceSpec {
@@ -77,17 +102,20 @@ impl TryFrom<String> for DeviceSpec {
     type Error = String;
 
     fn try_from(text: String) -> std::result::Result<Self, String> {
-        #[cfg(feature = "wgpu")]
+        #[cfg(any(feature = "wgpu", feature = "cuda"))]
         let index = |n: &str| {
             n.parse::<usize>()
                 .map_err(|_| format!("device `{text}`: `{n}` is not an adapter index"))
         };
         let unknown = || {
             format!(
-                "unknown device `{text}`: expected flex, ndarray, wgpu, wgpu:N, wgpu:integrated:N or wgpu:cpu"
+                "unknown device `{text}`: expected flex, ndarray, wgpu, wgpu:N, wgpu:integrated:N, wgpu:cpu, cuda or cuda:N"
             )
         };
         let parts: Vec<&str> = text.split(':').collect();
+        if let Some(missing) = not_built(parts[0]) {
+            return Err(format!("device `{text}`: {missing}"));
+        }
         let backend = <BackendKind as clap::ValueEnum>::value_variants()
             .iter()
             .copied()
@@ -101,6 +129,8 @@ impl TryFrom<String> for DeviceSpec {
             (BackendKind::Wgpu, ["integrated", n]) => Adapter::Integrated(index(n)?),
             #[cfg(feature = "wgpu")]
             (BackendKind::Wgpu, [n]) => Adapter::Discrete(index(n)?),
+            #[cfg(feature = "cuda")]
+            (BackendKind::Cuda, [n]) => Adapter::Discrete(index(n)?),
             _ => return Err(unknown()),
         };
         Ok(Self { backend, adapter })
@@ -125,6 +155,76 @@ impl std::fmt::Display for DeviceSpec {
     }
 }
 
+/// Why a backend this build was made without is missing, and how to build it in: none for a
+/// backend that is built in or unknown.
+pub fn not_built(name: &str) -> Option<&'static str> {
+    match name {
+        #[cfg(not(feature = "wgpu"))]
+        "wgpu" => Some("this rcfusion was built without wgpu: build it with `--features wgpu`"),
+        #[cfg(not(feature = "cuda"))]
+        "cuda" => Some(
+            "this rcfusion was built without CUDA: build it with `cargo build --release --features cuda`",
+        ),
+        _ => None,
+    }
+}
+
+/// Whether `spec`'s device can be opened here, checked before the backend is reached (a CUDA
+/// device without its driver or GPU panics inside it): the CUDA driver and NVRTC libraries
+/// load, and the device index is one the driver has.
+pub fn available(spec: DeviceSpec) -> Result<()> {
+    match spec.backend {
+        #[cfg(feature = "cuda")]
+        BackendKind::Cuda => cuda::available(match spec.adapter {
+            Adapter::Discrete(n) => n,
+            _ => 0,
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// The device `spec` names, once [`available`] says it can be opened.
+pub fn open(spec: DeviceSpec) -> Result<Device> {
+    available(spec).map_err(|e| anyhow::anyhow!("device {spec}: {e}"))?;
+    Ok(of(spec))
+}
+
+#[cfg(feature = "cuda")]
+mod cuda {
+    use anyhow::{Result, bail};
+    use cudarc::driver::result;
+
+    pub fn available(index: usize) -> Result<()> {
+        // SAFETY: both only try to load the shared libraries (dlopen) and drop them; no symbol
+        // is called, so no signature can be wrong. Held by the unit test
+        // `a_cuda_device_is_checked_before_the_backend_is_reached` (built with `cuda`).
+        let (driver, nvrtc) = unsafe {
+            (
+                cudarc::driver::sys::is_culib_present(),
+                cudarc::nvrtc::sys::is_culib_present(),
+            )
+        };
+        if !driver {
+            bail!(
+                "no CUDA driver found (libcuda.so could not be loaded): install NVIDIA's driver, or use backend = \"flex\" or \"wgpu\""
+            );
+        }
+        if !nvrtc {
+            bail!(
+                "the CUDA driver is here but NVRTC (libnvrtc.so, which compiles the kernels) could not be loaded: install the CUDA toolkit's runtime libraries or add them to LD_LIBRARY_PATH"
+            );
+        }
+        result::init().map_err(|e| anyhow::anyhow!("the CUDA driver does not start: {e}"))?;
+        let count = result::device::get_count()
+            .map_err(|e| anyhow::anyhow!("the CUDA driver cannot count its devices: {e}"))?;
+        let count = usize::try_from(count).unwrap_or(0);
+        if index >= count {
+            bail!("no CUDA device {index}: the driver sees {count}");
+        }
+        Ok(())
+    }
+}
+
 /// The inference device for `kind`. Training asks for `.autodiff()` on top of it.
 pub fn device(kind: BackendKind) -> Device {
     of(DeviceSpec::of(kind))
@@ -142,6 +242,11 @@ pub fn of(spec: DeviceSpec) -> Device {
             Adapter::Discrete(n) => DeviceKind::DiscreteGpu(n),
             Adapter::Integrated(n) => DeviceKind::IntegratedGpu(n),
             Adapter::Cpu => DeviceKind::Cpu,
+        }),
+        #[cfg(feature = "cuda")]
+        BackendKind::Cuda => Device::cuda(match spec.adapter {
+            Adapter::Discrete(n) => n,
+            _ => 0,
         }),
     }
 }
@@ -246,6 +351,50 @@ mod tests {
     use std::time::Duration;
 
     use super::*;
+
+    #[test]
+    fn a_backend_this_build_lacks_says_how_to_build_it_in() {
+        let missing =
+            |text: &str| -> Option<String> { DeviceSpec::try_from(text.to_string()).err() };
+        #[cfg(not(feature = "cuda"))]
+        {
+            for text in ["cuda", "cuda:1"] {
+                let err = missing(text).expect("no CUDA in this build");
+                assert!(err.contains("--features cuda"), "{err}");
+            }
+            let err = BackendKind::try_from("cuda".to_string()).unwrap_err();
+            assert!(err.contains("built without CUDA"), "{err}");
+        }
+        #[cfg(feature = "cuda")]
+        {
+            let spec = DeviceSpec::try_from("cuda:1".to_string()).unwrap();
+            assert_eq!(spec.adapter, Adapter::Discrete(1));
+            assert_eq!(spec.to_string(), "cuda:1");
+        }
+        let err = missing("tpu").unwrap();
+        assert!(err.contains("unknown device `tpu`"), "{err}");
+        let err = BackendKind::try_from("tpu".to_string()).unwrap_err();
+        assert!(
+            err.contains("unknown backend `tpu`: expected flex, ndarray"),
+            "{err}"
+        );
+    }
+
+    /// Without the driver, or with a device index the driver lacks, a CUDA device is refused
+    /// with the reason before burn's CUDA backend is reached (where it would panic).
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn a_cuda_device_is_checked_before_the_backend_is_reached() {
+        let spec = DeviceSpec::try_from("cuda:64".to_string()).unwrap();
+        let err = format!("{:#}", open(spec).unwrap_err());
+        assert!(
+            err.starts_with("device cuda:64: ")
+                && (err.contains("no CUDA driver found")
+                    || err.contains("NVRTC")
+                    || err.contains("no CUDA device 64")),
+            "{err}"
+        );
+    }
 
     #[test]
     fn work_runs_on_a_pool_thread_from_outside_the_pool_and_within_it() {

@@ -412,7 +412,7 @@ pub fn run(
                 seed: config.seed,
                 prefetch: 2,
             };
-            let device = backend::device(config.backend);
+            let device = backend::open(backend::DeviceSpec::of(config.backend))?;
             let mut epoch = 0;
             let timed = time(steps, indices.len(), false, || {
                 epoch += 1;
@@ -486,7 +486,7 @@ fn infer(config: &Config, classes: usize, timing: Timing) -> Result<(Timed, Opti
         steps,
         profile,
     } = timing;
-    let device = backend::device(config.backend);
+    let device = backend::open(backend::DeviceSpec::of(config.backend))?;
     let network_config = NetworkConfig::new(config.model.clone(), classes);
     let network = network_config.init(&device)?;
     let [rgb, normals] = random_inputs(batch, config.model.image_size, &device);

@@ -41,7 +41,7 @@ pub struct ServeFigures {
 }
 
 fn predictor(config: &Config, classes: usize) -> Result<Predictor> {
-    let device = backend::device(config.backend);
+    let device = backend::open(backend::DeviceSpec::of(config.backend))?;
     let network = NetworkConfig::new(config.model.clone(), classes);
     let info = CheckpointInfo {
         network: network.clone(),

@@ -193,7 +193,7 @@ pub struct Setup<'a> {
 /// evaluated splits).
 pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<EvalReport> {
     let set = ProcessedSet::open(setup.processed)?;
-    let device = backend::device(setup.backend);
+    let device = backend::open(backend::DeviceSpec::of(setup.backend))?;
     let runs = RunDir::new(setup.output);
     let mut validation = BTreeSet::new();
     let k = set.classes.len();

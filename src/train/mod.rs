@@ -217,6 +217,10 @@ pub fn train_split(
     existing: Existing,
 ) -> Result<Vec<(Stage, Option<f64>)>> {
     setup.check()?;
+    // A device that cannot be opened is said before anything is removed or locked.
+    for &spec in &setup.devices {
+        backend::available(spec).map_err(|e| anyhow::anyhow!("device {spec}: {e}"))?;
+    }
     let set = ProcessedSet::open(&setup.data.processed)?;
     if set.settings.image_size != setup.model.image_size {
         bail!(

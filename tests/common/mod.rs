@@ -1,6 +1,8 @@
 //! Test support: the parity fixtures written by `scripts/make_parity_fixtures.py`, their weight
 //! generator, and PyTorch-named state dicts built from them.
 
+pub mod slurm;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

@@ -3,7 +3,7 @@
 //! batch norms. Laid out as burn's `examples/custom-*-kernel` are:
 //!
 //! - this file: the operations ([`KernelOps`]), each with a default body made of burn's own
-//!   operations, which ndarray and wgpu use;
+//!   operations, which ndarray and the GPU backends (wgpu, CUDA) use;
 //! - `flex.rs` — flex's forward, on the kernels;
 //! - `autodiff.rs` — the backward passes on an autodiff device.
 //!
@@ -16,7 +16,7 @@
 mod autodiff;
 mod flex;
 
-#[cfg(feature = "wgpu")]
+#[cfg(any(feature = "wgpu", feature = "cuda"))]
 use burn::backend::Cube;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{
@@ -103,8 +103,14 @@ pub(crate) fn max_pool2d_grad_by_indices<B: Backend>(
     .x_grad
 }
 
-#[cfg_attr(feature = "wgpu", backend_extension(Flex, NdArray, Cube, Autodiff))]
-#[cfg_attr(not(feature = "wgpu"), backend_extension(Flex, NdArray, Autodiff))]
+#[cfg_attr(
+    any(feature = "wgpu", feature = "cuda"),
+    backend_extension(Flex, NdArray, Cube, Autodiff)
+)]
+#[cfg_attr(
+    not(any(feature = "wgpu", feature = "cuda")),
+    backend_extension(Flex, NdArray, Autodiff)
+)]
 /// Operations flex computes with this crate's kernels; the default bodies are burn's own.
 pub trait KernelOps: Backend {
     /// `conv2d(x, weight)` with no bias.
@@ -217,5 +223,5 @@ pub trait KernelOps: Backend {
 }
 
 impl KernelOps for NdArray {}
-#[cfg(feature = "wgpu")]
+#[cfg(any(feature = "wgpu", feature = "cuda"))]
 impl KernelOps for Cube {}

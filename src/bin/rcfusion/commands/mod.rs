@@ -62,7 +62,7 @@ impl ModelArgs {
             &self.checkpoint,
             config.map(state_dict_settings),
             self.classes.as_deref(),
-            &rcfusion::backend::device(backend),
+            &rcfusion::backend::open(rcfusion::backend::DeviceSpec::of(backend))?,
         )
     }
 }

@@ -65,7 +65,7 @@ pub fn exec(args: PredictArgs) -> Result<()> {
         &args.model.checkpoint,
         config.as_ref().map(super::state_dict_settings),
         args.model.classes.as_deref(),
-        backend::device(kind),
+        backend::open(backend::DeviceSpec::of(kind))?,
     )?
     .with_intrinsics(
         args.intrinsics

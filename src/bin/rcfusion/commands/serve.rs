@@ -70,7 +70,7 @@ pub fn exec(args: ServeArgs) -> Result<()> {
             &model.checkpoint,
             config.as_ref().map(super::state_dict_settings),
             model.classes.as_deref(),
-            backend::device(kind),
+            backend::open(backend::DeviceSpec::of(kind))?,
         )
     });
     if args.stdio {

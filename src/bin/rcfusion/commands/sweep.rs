@@ -31,6 +31,9 @@ pub struct SweepArgs {
     /// Train every point again from the start, replacing what it holds.
     #[arg(long)]
     overwrite: bool,
+    /// Remove the points' `train.lock` files first, as `train --break-lock` does.
+    #[arg(long)]
+    break_lock: bool,
     /// Train only grid point N (1-based, the first axis varying slowest): one task of the
     /// array job --slurm writes.
     #[arg(long, value_name = "N")]
@@ -75,6 +78,7 @@ pub fn exec(args: SweepArgs) -> Result<()> {
         axes,
         splits,
         existing: Existing::from_flags(args.resume, args.overwrite),
+        break_lock: args.break_lock,
         only_point: args.point,
         argv: std::env::args().collect(),
     };

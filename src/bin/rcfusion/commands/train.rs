@@ -26,6 +26,11 @@ pub struct TrainArgs {
     /// and metrics. Without --resume or --overwrite, a stage that holds any is refused.
     #[arg(long)]
     overwrite: bool,
+    /// Remove the splits' `train.lock` files first, saying whose they were: for a holder on
+    /// another host sharing the folder that is known to be gone (a node that died), whose life
+    /// cannot be checked from here. A holder on this host that still runs keeps its lock.
+    #[arg(long)]
+    break_lock: bool,
 }
 
 pub fn exec(args: TrainArgs) -> Result<()> {
@@ -41,6 +46,7 @@ pub fn exec(args: TrainArgs) -> Result<()> {
         &config,
         &splits,
         existing,
+        args.break_lock,
         std::env::args().collect(),
         |split, stage, best| match best {
             Some(best) => println!(
