@@ -128,12 +128,29 @@ fn classes(config: &Config, dataset: Option<&Dataset>) -> usize {
 }
 
 /// `dataset`: what the reader finds; `skips`: what `preprocess` would skip and why.
+/// What to download and unpack as the dataset root of a `format`, as README says at length.
+fn where_to_get(format: DataFormat) -> &'static str {
+    match format {
+        DataFormat::Wrgbd => {
+            "download the RGB-D Object Dataset's evaluation set (rgbd-dataset_eval, the cropped objects) and the ten trials' testinstance_ids.txt, and unpack both there (README, \"Washington RGB-D\")"
+        }
+        DataFormat::Ocid => {
+            "unpack the RCFusion authors' OCID crops there (ARID20_crops/, ARID10_crops/, split_files_and_labels/; README, \"OCID\")"
+        }
+        DataFormat::List => "the list's image paths are read against this folder",
+    }
+}
+
 fn dataset_checks(config: &Config, checks: &mut Vec<Check>) -> Option<Dataset> {
     let data = &config.data;
     let set = match reader::read(data) {
         Ok(set) => set,
         Err(e) => {
-            checks.push(check("dataset", Status::Fail, format!("{e:#}")));
+            let mut message = format!("{e:#}");
+            if !data.root.is_dir() {
+                message += &format!(": {}", where_to_get(data.format));
+            }
+            checks.push(check("dataset", Status::Fail, message));
             return None;
         }
     };

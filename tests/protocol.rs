@@ -210,7 +210,12 @@ fn check_passes_a_runnable_config_and_explains_a_broken_one() {
     let (can_start, by_name) = checks(&String::from_utf8(out.stdout).unwrap());
     assert!(!can_start);
     assert_eq!(by_name["dataset"].0, "fail");
-    assert!(by_name["dataset"].1.contains("nowhere"), "{by_name:?}");
+    assert!(
+        by_name["dataset"].1.contains("nowhere")
+            && by_name["dataset"].1.contains("rgbd-dataset_eval")
+            && by_name["dataset"].1.contains("testinstance_ids.txt"),
+        "{by_name:?}"
+    );
     assert_eq!(by_name["weights"].0, "fail");
     assert!(by_name["weights"].1.contains("missing.pth"), "{by_name:?}");
     assert_eq!(by_name["output"].0, "fail");
