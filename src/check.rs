@@ -578,7 +578,8 @@ fn devices_check(config: &Config) -> Check {
 
 /// A device that has no adapter panics inside its backend; that is caught and reported.
 fn probe_device(spec: DeviceSpec) -> std::result::Result<(), String> {
-    backend::available(spec).map_err(|e| format!("{e:#}"))?;
+    // The caller names the device; the reason alone is said here.
+    backend::available(spec).map_err(|e| e.root_cause().to_string())?;
     let outcome = std::panic::catch_unwind(|| {
         let device = backend::of(spec);
         let x = burn::tensor::Tensor::<1>::from_floats([1.0, 2.0, 3.0], &device);

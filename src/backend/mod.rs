@@ -171,21 +171,22 @@ pub fn not_built(name: &str) -> Option<&'static str> {
 
 /// Whether `spec`'s device can be opened here, checked before the backend is reached (a CUDA
 /// device without its driver or GPU panics inside it): the CUDA driver and NVRTC libraries
-/// load, and the device index is one the driver has.
+/// load, and the device index is one the driver has. The error names the device; its root
+/// cause is the reason alone.
 pub fn available(spec: DeviceSpec) -> Result<()> {
     match spec.backend {
         #[cfg(feature = "cuda")]
-        BackendKind::Cuda => cuda::available(match spec.adapter {
-            Adapter::Discrete(n) => n,
-            _ => 0,
-        }),
+        BackendKind::Cuda => {
+            use anyhow::Context;
+            cuda::available(cuda::index(spec)).with_context(|| format!("device {spec}"))
+        }
         _ => Ok(()),
     }
 }
 
 /// The device `spec` names, once [`available`] says it can be opened.
 pub fn open(spec: DeviceSpec) -> Result<Device> {
-    available(spec).map_err(|e| anyhow::anyhow!("device {spec}: {e}"))?;
+    available(spec)?;
     Ok(of(spec))
 }
 
@@ -193,6 +194,16 @@ pub fn open(spec: DeviceSpec) -> Result<Device> {
 mod cuda {
     use anyhow::{Result, bail};
     use cudarc::driver::result;
+
+    use super::{Adapter, DeviceSpec};
+
+    /// The CUDA index a `cuda` / `cuda:N` device names.
+    pub fn index(spec: DeviceSpec) -> usize {
+        match spec.adapter {
+            Adapter::Discrete(n) => n,
+            _ => 0,
+        }
+    }
 
     pub fn available(index: usize) -> Result<()> {
         // SAFETY: both only try to load the shared libraries (dlopen) and drop them; no symbol
@@ -244,10 +255,7 @@ pub fn of(spec: DeviceSpec) -> Device {
             Adapter::Cpu => DeviceKind::Cpu,
         }),
         #[cfg(feature = "cuda")]
-        BackendKind::Cuda => Device::cuda(match spec.adapter {
-            Adapter::Discrete(n) => n,
-            _ => 0,
-        }),
+        BackendKind::Cuda => Device::cuda(cuda::index(spec)),
     }
 }
 

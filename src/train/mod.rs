@@ -219,7 +219,7 @@ pub fn train_split(
     setup.check()?;
     // A device that cannot be opened is said before anything is removed or locked.
     for &spec in &setup.devices {
-        backend::available(spec).map_err(|e| anyhow::anyhow!("device {spec}: {e}"))?;
+        backend::available(spec)?;
     }
     let set = ProcessedSet::open(&setup.data.processed)?;
     if set.settings.image_size != setup.model.image_size {

@@ -22,12 +22,38 @@ use rcfusion::config::Config;
 use rcfusion::model::Network;
 use rcfusion::model::checkpoint::CheckpointInfo;
 use rcfusion::predict::{StateDictSettings, open_network};
+use rcfusion::train::Existing;
 
 /// What a `--config` says about a PyTorch state dict: its `[model]` and `[data]` sections.
 fn state_dict_settings(config: &Config) -> StateDictSettings<'_> {
     StateDictSettings {
         model: &config.model,
         data: &config.data,
+    }
+}
+
+/// What a training command (`train`, `sweep`) does with what an earlier run left behind.
+#[derive(Args)]
+pub struct ExistingArgs {
+    /// Continue from the last checkpoint (an epoch's, or a step checkpoint inside one);
+    /// finished stages and grid points are kept. Refused where the config changed in a key
+    /// that changes the result.
+    #[arg(long, conflicts_with = "overwrite")]
+    resume: bool,
+    /// Train again from the start, replacing the checkpoints, state and metrics there.
+    /// Without --resume or --overwrite, a stage that holds any is refused.
+    #[arg(long)]
+    overwrite: bool,
+    /// Remove the splits' `train.lock` files first, saying whose they were: for a holder on
+    /// another host sharing the folder that is known to be gone (a node that died), whose life
+    /// cannot be checked from here. A holder on this host that still runs keeps its lock.
+    #[arg(long)]
+    pub break_lock: bool,
+}
+
+impl ExistingArgs {
+    pub fn existing(&self) -> Existing {
+        Existing::from_flags(self.resume, self.overwrite)
     }
 }
 

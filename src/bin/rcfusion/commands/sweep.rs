@@ -7,7 +7,9 @@ use clap::Args;
 use rcfusion::config::Config;
 use rcfusion::runs::parse_splits;
 use rcfusion::sweep::{self, Axis, Options};
-use rcfusion::train::{self, Existing};
+use rcfusion::train;
+
+use super::ExistingArgs;
 
 #[derive(Args)]
 pub struct SweepArgs {
@@ -25,15 +27,8 @@ pub struct SweepArgs {
     /// Print sweep.json.
     #[arg(long)]
     json: bool,
-    /// Keep finished points and continue interrupted ones.
-    #[arg(long, conflicts_with = "overwrite")]
-    resume: bool,
-    /// Train every point again from the start, replacing what it holds.
-    #[arg(long)]
-    overwrite: bool,
-    /// Remove the points' `train.lock` files first, as `train --break-lock` does.
-    #[arg(long)]
-    break_lock: bool,
+    #[command(flatten)]
+    existing: ExistingArgs,
     /// Train only grid point N (1-based, the first axis varying slowest): one task of the
     /// array job --slurm writes.
     #[arg(long, value_name = "N")]
@@ -77,8 +72,8 @@ pub fn exec(args: SweepArgs) -> Result<()> {
     let options = Options {
         axes,
         splits,
-        existing: Existing::from_flags(args.resume, args.overwrite),
-        break_lock: args.break_lock,
+        existing: args.existing.existing(),
+        break_lock: args.existing.break_lock,
         only_point: args.point,
         argv: std::env::args().collect(),
     };
