@@ -21,7 +21,7 @@ use crate::model::import::{self, TORCHVISION_RESNET18};
 use crate::model::resnet::ResNet18;
 use crate::model::{Modality, NetworkConfig};
 use crate::runs::Stage;
-use crate::train;
+use crate::{progress, train};
 
 /// The Washington RGB-D evaluation set as distributed (`rgbd-dataset_eval`): crops,
 /// categories, instances, trials.
@@ -76,10 +76,13 @@ impl std::fmt::Display for Report {
 }
 
 /// What `check` may skip.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Options {
     /// Time one training step to estimate an epoch.
     pub timing: bool,
+    /// The splits the run will train (checked against the dataset's trials); none: every
+    /// trial for the disk estimate, split 1 for the epoch estimate.
+    pub splits: Option<Vec<u32>>,
 }
 
 /// Runs every check on `config`.
@@ -88,18 +91,73 @@ pub fn run(config: &Config, options: Options) -> Report {
     let dataset = dataset_checks(config, &mut checks);
     checks.extend(weights_checks(config));
     checks.push(processed_check(config, dataset.as_ref()));
+    if let Some(splits) = &options.splits {
+        checks.push(splits_check(config, splits, dataset.as_ref()));
+    }
     let network = NetworkConfig::for_modality(
         &config.model,
         Modality::Rgbd,
         classes(config, dataset.as_ref()),
     );
-    checks.push(output_check(config, &network, dataset.as_ref()));
+    checks.push(output_check(
+        config,
+        &network,
+        dataset.as_ref(),
+        options.splits.as_ref().map(Vec::len),
+    ));
     checks.push(devices_check(config));
     if options.timing {
-        checks.push(timing_check(config, &network, dataset.as_ref()));
+        let split = options.splits.as_ref().and_then(|s| s.first().copied());
+        checks.push(timing_check(
+            config,
+            &network,
+            dataset.as_ref(),
+            split.unwrap_or(1),
+        ));
     }
     let ok = checks.iter().all(|c| c.status != Status::Fail);
     Report { ok, checks }
+}
+
+/// `splits`: every split asked for is one of the dataset's trials.
+fn splits_check(config: &Config, splits: &[u32], dataset: Option<&Dataset>) -> Check {
+    let list: Vec<String> = splits.iter().map(u32::to_string).collect();
+    let Some(dataset) = dataset else {
+        return check(
+            "splits",
+            Status::Warning,
+            format!(
+                "splits {} cannot be checked without the dataset",
+                list.join(", ")
+            ),
+        );
+    };
+    let trials = dataset.trials.len();
+    let missing: Vec<String> = splits
+        .iter()
+        .filter(|&&s| s == 0 || s as usize > trials)
+        .map(u32::to_string)
+        .collect();
+    if missing.is_empty() {
+        check(
+            "splits",
+            Status::Ok,
+            format!(
+                "splits {} of the dataset's {trials} trials",
+                list.join(", ")
+            ),
+        )
+    } else {
+        check(
+            "splits",
+            Status::Fail,
+            format!(
+                "split {} not among the {trials} trials of {} (splits are numbered from 1)",
+                missing.join(", "),
+                config.data.root.display()
+            ),
+        )
+    }
 }
 
 fn check(name: &'static str, status: Status, message: impl Into<String>) -> Check {
@@ -469,7 +527,12 @@ fn processed_check(config: &Config, dataset: Option<&Dataset>) -> Check {
 }
 
 /// `output`: the run folder writable, and room for what the run writes there.
-fn output_check(config: &Config, network: &NetworkConfig, dataset: Option<&Dataset>) -> Check {
+fn output_check(
+    config: &Config,
+    network: &NetworkConfig,
+    dataset: Option<&Dataset>,
+    splits: Option<usize>,
+) -> Check {
     let out = &config.train.output;
     // The folder, or the nearest one above it that `train` would create it in: nothing is
     // created, and a probe file is written and removed.
@@ -503,7 +566,8 @@ fn output_check(config: &Config, network: &NetworkConfig, dataset: Option<&Datas
             checkpoint::stage_bytes(&network, config.train.optimizer_state_copies())
         })
         .sum();
-    let splits = dataset.map_or(WASHINGTON_EVAL[3], |d| d.trials.len().max(1));
+    let splits =
+        splits.unwrap_or_else(|| dataset.map_or(WASHINGTON_EVAL[3], |d| d.trials.len().max(1)));
     let needed = stage_bytes * splits as u64;
     let gb = |b: u64| b as f64 / 1e9;
     match free_bytes(existing) {
@@ -597,22 +661,28 @@ fn probe_device(spec: DeviceSpec) -> std::result::Result<(), String> {
 }
 
 /// `epoch`: one timed training step of the fusion network at the configured batch, scaled to
-/// split 1's training subset.
-fn timing_check(config: &Config, network: &NetworkConfig, dataset: Option<&Dataset>) -> Check {
+/// `split`'s training subset.
+fn timing_check(
+    config: &Config,
+    network: &NetworkConfig,
+    dataset: Option<&Dataset>,
+    split: u32,
+) -> Check {
     let batch = config.train.batch_size;
     let pairs = ProcessedSet::open(&config.data.processed)
         .ok()
         .and_then(|set| {
-            set.subset_with(1, Subset::Train, config.seed, config.train.validation)
+            set.subset_with(split, Subset::Train, config.seed, config.train.validation)
                 .ok()
         })
-        .map(|ix| (ix.len(), "split 1's training pairs"))
+        .map(|ix| (ix.len(), format!("split {split}'s training pairs")))
         .or(dataset.map(|d| {
             (
                 d.samples.len(),
-                "all pairs, an upper bound until preprocessed",
+                "all pairs, an upper bound until preprocessed".to_string(),
             )
         }));
+    let job = progress::Job::spinner("check: timing a training step", "steps");
     let start = Instant::now();
     let rate = train::synthetic_steps(
         &config.training(),
@@ -627,6 +697,8 @@ fn timing_check(config: &Config, network: &NetworkConfig, dataset: Option<&Datas
         step()?;
         Ok(batch as f64 / started.elapsed().as_secs_f64())
     });
+    job.inc(2);
+    job.finish();
     match (rate, pairs) {
         (Ok(rate), Some((n, what))) => {
             let seconds = n as f64 / rate;

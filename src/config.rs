@@ -95,16 +95,16 @@ impl Config {
 
     /// What `train` reads of this configuration.
     pub fn training(&self) -> train::Setup<'_> {
+        // `train` records the text itself, and says why where it cannot be written.
+        let text = self.to_toml().ok();
         train::Setup {
             model: &self.model,
             data: &self.data,
             train: &self.train,
             devices: self.training_devices(),
             seed: self.seed,
-            // `train` records the text itself, and says why where it cannot be written.
-            config_digest: self
-                .to_toml()
-                .map_or_else(|_| "unknown".into(), |text| digest(&text)),
+            config_digest: text.as_deref().map_or_else(|| "unknown".into(), digest),
+            config_text: text.unwrap_or_default(),
         }
     }
 
@@ -126,7 +126,7 @@ impl Config {
     /// folder, the weights' paths) and which stages a command trains or how often it saves
     /// step checkpoints do not change a stage's result, and are left out.
     pub fn result_differences(&self, recorded: &Config) -> Vec<String> {
-        const NOT_RESULTS: [&str; 10] = [
+        const NOT_RESULTS: [&str; 11] = [
             "data.expected_classes",
             "data.root",
             "data.processed",
@@ -137,6 +137,7 @@ impl Config {
             "train.output",
             "train.stages",
             "train.checkpoint_every_steps",
+            "train.tensorboard",
         ];
         crate::diff::records(recorded, self, &NOT_RESULTS)
     }

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
+use crate::backend::BackendKind;
 use crate::config::Config;
 use crate::data::dataset::DepthSource;
 use crate::data::preprocess;
@@ -17,9 +18,13 @@ use crate::{backend, eval, train};
 
 const SYNTHETIC_CONFIG: &str = include_str!("../configs/synthetic.toml");
 
-/// Runs the demo in `out` (reusing what an earlier run left there) and prints the table.
-pub fn run(out: &Path) -> Result<()> {
+/// Runs the demo in `out` (reusing what an earlier run left there) on `backend` (the built-in
+/// config's where none is given) and prints the table.
+pub fn run(out: &Path, backend: Option<BackendKind>) -> Result<()> {
     let mut config = Config::parse(SYNTHETIC_CONFIG, "configs/synthetic.toml", out)?;
+    if let Some(kind) = backend {
+        config.backend = kind;
+    }
     config.data.root = out.join("dataset");
     config.data.processed = out.join("processed");
     config.train.output = out.join("runs");
@@ -38,7 +43,7 @@ pub fn run(out: &Path) -> Result<()> {
     let summary = preprocess::run(&config.data, config.model.image_size, options)?;
     println!("preprocess: {summary}");
     train::install_interrupt_handler()?;
-    train::train_split(&config.training(), 1, true, train::Existing::Resume)?;
+    train::train_split(&config.training(), 1, &train::say, train::Existing::Resume)?;
     let report = eval::evaluate(&config.evaluation(), &[1], &eval::Figures::default())?;
     predict_first_test_pair(&config)?;
     let runs = RunDir::new(&config.train.output);

@@ -9,8 +9,9 @@ use crate::runs::{Invocation, RunDir, Stage};
 use crate::train::{self, Existing};
 
 /// Trains `splits` of `config` under `existing`, recording the invocation (`argv`, the
-/// command line) in the run folder's `run.json`; `report` hears each stage's best validation
-/// accuracy (none without validation) as it finishes. Every split is checked before the first
+/// command line) in the run folder's `run.json`; `observer` hears the steps, epochs and
+/// stages as they finish. Returns each split's stages with their best validation accuracy
+/// (none without validation). Every split is checked before the first
 /// trains, so a long run cannot stop on a refusal after hours. `break_lock` first removes the
 /// splits' locks left by holders elsewhere ([`RunDir::break_lock`]).
 pub fn train(
@@ -19,8 +20,8 @@ pub fn train(
     existing: Existing,
     break_lock: bool,
     argv: Vec<String>,
-    mut report: impl FnMut(u32, Stage, Option<f64>),
-) -> Result<()> {
+    observer: train::Observer,
+) -> Result<Vec<(u32, Stage, Option<f64>)>> {
     let setup = config.training();
     setup.check()?;
     let runs = RunDir::new(&config.train.output);
@@ -44,23 +45,25 @@ pub fn train(
         setup.devices.iter().map(|d| d.to_string()).collect(),
     );
     let recorded = runs.record(invocation)?;
-    let result: Result<()> = (|| {
+    let result: Result<Vec<_>> = (|| {
+        let mut results = Vec::new();
         for &split in splits {
-            for (stage, best) in train::train_split(&setup, split, true, existing)? {
-                report(split, stage, best);
+            for (stage, best) in train::train_split(&setup, split, observer, existing)? {
+                results.push((split, stage, best));
             }
         }
-        Ok(())
+        Ok(results)
     })();
     let status = match &result {
-        Ok(()) => "finished".to_string(),
+        Ok(_) => "finished".to_string(),
         Err(_) if train::interrupted() => "interrupted".to_string(),
         Err(e) => format!("failed: {e:#}"),
     };
     // The run's own error says more than a failure to record it.
     let settled = runs.settle(&recorded, status);
-    result?;
-    settled
+    let results = result?;
+    settled?;
+    Ok(results)
 }
 
 /// Refuses to resume `split` with a config that changes the result from the one its latest

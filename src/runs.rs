@@ -105,6 +105,38 @@ impl RunDir {
     pub fn report_dir(&self) -> PathBuf {
         self.root.join("report")
     }
+
+    /// The splits with at least one trained stage (a `best.bpk`), in ascending order; none
+    /// where the folder does not exist.
+    pub fn trained_splits(&self) -> Result<Vec<u32>> {
+        let entries = match std::fs::read_dir(&self.root) {
+            Ok(entries) => entries,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => {
+                return Err(e).with_context(|| format!("cannot read {}", self.root.display()));
+            }
+        };
+        let mut splits = Vec::new();
+        for entry in entries {
+            let entry = entry.with_context(|| format!("cannot read {}", self.root.display()))?;
+            let name = entry.file_name();
+            let Some(split) = name
+                .to_str()
+                .and_then(|n| n.strip_prefix("split_"))
+                .and_then(|n| n.parse::<u32>().ok())
+            else {
+                continue;
+            };
+            if Stage::ALL
+                .iter()
+                .any(|&stage| self.best_checkpoint(split, stage).is_file())
+            {
+                splits.push(split);
+            }
+        }
+        splits.sort_unstable();
+        Ok(splits)
+    }
 }
 
 /// One epoch's figures, as written to `metrics.jsonl` and `metrics.csv`.
@@ -117,26 +149,31 @@ pub struct EpochMetrics {
     /// None with `validation = "none"`.
     pub validation_accuracy: Option<f64>,
     pub pairs_per_s: f64,
+    /// The mean cross-entropy on the validation subset; none with `validation = "none"` (and
+    /// in records written before it was measured).
+    #[serde(default)]
+    pub validation_loss: Option<f64>,
 }
 
 /// `metrics.jsonl` and `metrics.csv` in a stage folder from the epochs so far.
 pub fn write_metrics(stage_dir: &Path, history: &[EpochMetrics]) -> Result<()> {
     let mut jsonl = String::new();
     let mut csv = String::from(
-        "epoch,learning_rate,train_loss,train_accuracy,validation_accuracy,pairs_per_s\n",
+        "epoch,learning_rate,train_loss,train_accuracy,validation_accuracy,pairs_per_s,validation_loss\n",
     );
+    let optional = |v: Option<f64>| v.map_or(String::new(), |v| v.to_string());
     for m in history {
         jsonl.push_str(&serde_json::to_string(m)?);
         jsonl.push('\n');
         csv.push_str(&format!(
-            "{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{}\n",
             m.epoch,
             m.learning_rate,
             m.train_loss,
             m.train_accuracy,
-            m.validation_accuracy
-                .map_or(String::new(), |v| v.to_string()),
-            m.pairs_per_s
+            optional(m.validation_accuracy),
+            m.pairs_per_s,
+            optional(m.validation_loss)
         ));
     }
     atomic::write(&stage_dir.join("metrics.jsonl"), jsonl.as_bytes())?;
@@ -186,8 +223,8 @@ struct Holder {
     host: String,
 }
 
-/// The machine's name, as locks record it.
-fn host_name() -> String {
+/// The machine's name, as locks and TensorBoard's file names record it.
+pub(crate) fn host_name() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
         .ok()
         .or_else(|| std::env::var("HOSTNAME").ok())

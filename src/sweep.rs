@@ -20,7 +20,7 @@ use crate::data::processed::Validation;
 use crate::eval::{self, charts};
 use crate::runs::Stage;
 use crate::train::{self, Existing, FusionInit};
-use crate::{atomic, recorded};
+use crate::{atomic, progress, recorded};
 
 /// One axis of the grid: a dotted `[model]` or `[train]` key and the values it takes.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -249,23 +249,24 @@ pub fn run(base: &Config, options: &Options) -> Result<Option<Report>> {
         if options.only_point.is_some_and(|n| n != i + 1) {
             continue;
         }
-        eprintln!("grid point {} of {}: {}", i + 1, points.len(), point.name());
-        let mut validation = Vec::new();
-        recorded::train(
+        progress::say(format_args!(
+            "grid point {} of {}: {}",
+            i + 1,
+            points.len(),
+            point.name()
+        ));
+        let trained = recorded::train(
             config,
             &options.splits,
             options.existing,
             options.break_lock,
             options.argv.clone(),
-            |split, stage, best| {
-                if stage == Stage::Fusion {
-                    validation.push((split, best));
-                }
-            },
+            &train::say,
         )?;
-        let validation: Vec<f64> = validation
+        let validation: Vec<f64> = trained
             .into_iter()
-            .map(|(split, best)| {
+            .filter(|&(_, stage, _)| stage == Stage::Fusion)
+            .map(|(split, _, best)| {
                 best.with_context(|| {
                     format!(
                         "grid point {}: split {split} has no validation accuracy",
@@ -275,12 +276,12 @@ pub fn run(base: &Config, options: &Options) -> Result<Option<Report>> {
             })
             .collect::<Result<_>>()?;
         let (mean, std, sample_std) = eval::spread(&validation);
-        eprintln!(
+        progress::say(format_args!(
             "grid point {}: validation accuracy {:.1} ± {:.1}%",
             point.name(),
             100.0 * mean,
             100.0 * std
-        );
+        ));
         results.push(PointResult {
             point: point.name(),
             settings: point

@@ -98,22 +98,27 @@ fn predict_json_gives_pytorch_probabilities_for_imported_weights_and_native_chec
     // The same weights as a native checkpoint need nothing but the images.
     let out_dir = tempfile::tempdir().unwrap();
     let native = out_dir.path().join("rcfusion.bpk");
-    let out = rcfusion(&[
-        "import",
-        "--weights",
-        &files.weights,
-        "--config",
-        &files.config,
-        "--classes",
-        &files.classes,
-        "--out",
-        native.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let import = |flag: &str, out: &Path| {
+        stdout_json(&rcfusion(&[
+            "import",
+            flag,
+            &files.weights,
+            "--config",
+            &files.config,
+            "--classes",
+            &files.classes,
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ]))
+    };
+    let said = import("--checkpoint", &native);
+    assert_eq!(said["out"], native.to_str().unwrap());
+    assert_eq!(said["classes"], case.classes.len());
+    assert_eq!(said["modality"], "rgbd");
+    // --weights, as import called it before, still works.
+    let alias = out_dir.path().join("alias.bpk");
+    assert_eq!(import("--weights", &alias)["out"], alias.to_str().unwrap());
     let from_native = stdout_json(&rcfusion(&[
         "predict",
         "--checkpoint",

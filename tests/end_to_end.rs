@@ -346,10 +346,16 @@ fn ten_split_eval_gives_ten_rows_with_mean_and_std() {
     );
     ok(rcfusion(&["preprocess", "--config", &c]));
     ok(rcfusion(&["train", "--config", &c, "--splits", "1-10"]));
-    let report: serde_json::Value = serde_json::from_str(&ok(rcfusion(&[
-        "eval", "--config", &c, "--splits", "1-10", "--json",
-    ])))
-    .unwrap();
+    // Without --splits, every trained split is evaluated, and listed.
+    let out = rcfusion(&["eval", "--config", &c, "--json"]);
+    let listed = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(
+        listed.contains(
+            "evaluating splits 1, 2, 3, 4, 5, 6, 7, 8, 9, 10: every split with a trained stage"
+        ),
+        "{listed}"
+    );
+    let report: serde_json::Value = serde_json::from_str(&ok(out)).unwrap();
     let splits = report["splits"].as_array().unwrap();
     assert_eq!(splits.len(), 10);
     assert!(

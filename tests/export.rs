@@ -21,19 +21,7 @@ use rcfusion::predict::import_network;
 /// The interpreter with `onnxruntime`, `onnx` and numpy, or `None` (a failure in CI) where there is
 /// none.
 pub fn python() -> Option<PathBuf> {
-    let path = std::env::var_os("RCFUSION_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-data/venv/bin/python")
-        });
-    if path.is_file() {
-        return Some(path);
-    }
-    common::missing_input(&format!(
-        "no ONNX Runtime at {} (run .ci/run to install it)",
-        path.display()
-    ));
-    None
+    common::venv_python("onnxruntime, onnx")
 }
 
 /// A parity case by name; `depth_64` is `rgb_64`'s network read as a depth-only model (the
@@ -103,6 +91,22 @@ fn onnx_runtime_reproduces_predict_on_every_variant() {
         let onnx = dir.path().join("model.onnx");
         let said = export(&checkpoint, "onnx", &onnx);
         assert!(said.contains("wrote"), "{said}");
+        // --json says the same of the file, which it writes again.
+        let said: serde_json::Value = serde_json::from_str(&ok(rcfusion(&[
+            "export",
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+            "--format",
+            "onnx",
+            "--out",
+            onnx.to_str().unwrap(),
+            "--json",
+        ])))
+        .unwrap();
+        assert_eq!(said["format"], "onnx");
+        assert_eq!(said["out"], onnx.to_str().unwrap());
+        assert_eq!(said["classes"], case.classes.len());
+        assert_eq!(said["bytes"], std::fs::metadata(&onnx).unwrap().len());
 
         // predict's answers, pair by pair.
         let pairs: Vec<(PathBuf, PathBuf)> = (0..2)

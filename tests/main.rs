@@ -16,6 +16,7 @@ mod import_errors;
 mod layout;
 mod loader;
 mod middlebury;
+mod observe;
 mod onnx_gru;
 mod parity;
 mod preprocess;

@@ -124,7 +124,13 @@ fn ocid_tree(dir: &Path, sequences: usize, frames: usize, folders: bool) -> std:
 
 /// `check` on `c` (untimed), and its check named `name`.
 fn checked(c: &Config, name: &str) -> (rcfusion::check::Report, rcfusion::check::Check) {
-    let report = rcfusion::check::run(c, rcfusion::check::Options { timing: false });
+    let report = rcfusion::check::run(
+        c,
+        rcfusion::check::Options {
+            timing: false,
+            splits: None,
+        },
+    );
     let found = report
         .checks
         .iter()

@@ -282,6 +282,67 @@ fn a_request_matches_predict_json_for_normals_and_raw_depth() {
     // The corner matters: without it the answer differs.
     let at_origin = model.predict(&["--rgb", s(rgb), "--depth", s(&depth), "--loc", "1,1"]);
     assert!(max_diff(&at_origin, &expected) > 1e-4);
+
+    // The request log: a line per request, inference with its pairs and times.
+    let log = server.log.lock().unwrap().clone();
+    assert!(
+        log.iter()
+            .any(|l| l.starts_with("GET /v2/models/{name} 200: ") && l.ends_with(" ms in all")),
+        "{log:#?}"
+    );
+    let inferred: Vec<&String> = log
+        .iter()
+        .filter(|l| l.starts_with("POST /v2/models/{name}/infer 200: 1 pair, queue "))
+        .collect();
+    assert_eq!(inferred.len(), 2, "{log:#?}");
+    assert!(
+        inferred.iter().all(|l| l.contains(" ms, inference ")),
+        "{inferred:?}"
+    );
+}
+
+#[test]
+fn the_request_log_is_a_json_object_per_request_with_its_pairs_and_times() {
+    let model = Model::new("gru_all_64");
+    let server = Server::start(&model, &["--log-format", "json"]);
+    let pairs = [
+        (model.rgb[0].as_path(), model.normals[0].as_path()),
+        (model.rgb[1].as_path(), model.normals[1].as_path()),
+    ];
+    let (status, _) = server.infer(&normals_request(&pairs, 1));
+    assert_eq!(status, 200);
+    let (status, _) = server.post("/v2/models/rcfusion/infer", "{not json");
+    assert_eq!(status, 400);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let lines: Vec<Value> = loop {
+        let lines: Vec<Value> = server
+            .log
+            .lock()
+            .unwrap()
+            .iter()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .filter(|v: &Value| v["route"] == "/v2/models/{name}/infer")
+            .collect();
+        if lines.len() == 2 || Instant::now() > deadline {
+            break lines;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_eq!(lines.len(), 2, "{lines:?}");
+    let (answered, refused) = (&lines[0], &lines[1]);
+    assert_eq!(answered["method"], "POST");
+    assert_eq!(answered["status"], 200);
+    assert_eq!(answered["pairs"], 2);
+    assert!(answered["queue_wait_ms"].as_f64().unwrap() >= 0.0);
+    let inference = answered["inference_ms"].as_f64().unwrap();
+    let total = answered["total_ms"].as_f64().unwrap();
+    assert!(inference > 0.0 && total >= inference, "{answered}");
+    assert!(answered["time"].as_str().unwrap().ends_with('Z'));
+    assert_eq!(refused["status"], 400);
+    assert!(
+        refused["pairs"].is_null() && refused["inference_ms"].is_null(),
+        "{refused}"
+    );
 }
 
 /// With tuning on, the server times its plans while it warms up (at batch 1 and at

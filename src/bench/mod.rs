@@ -56,6 +56,8 @@ pub struct Report {
     /// What ran it: the training devices for the train modes, else the backend's device.
     pub devices: Vec<String>,
     pub batch: usize,
+    /// The classifier's width of the benchmarked network (`--num-classes`).
+    pub num_classes: usize,
     /// Median over the timed steps (pairs, or crops for `preprocess`, per second).
     pub pairs_per_s: f64,
     pub min_pairs_per_s: f64,
@@ -438,6 +440,7 @@ pub fn run(
         backend: config.backend,
         devices: devices.iter().map(|d| d.to_string()).collect(),
         batch,
+        num_classes: classes,
         pairs_per_s,
         min_pairs_per_s: min,
         max_pairs_per_s: max,

@@ -4,6 +4,7 @@
 
 pub mod charts;
 pub mod embedding;
+mod html;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
@@ -17,6 +18,7 @@ use crate::backend::{self, BackendKind};
 use crate::data::processed::{ProcessedSet, Subset, Validation};
 use crate::inference::{Inference, infer};
 use crate::model::checkpoint;
+use crate::progress::Job;
 use crate::runs::{RunDir, Stage, read_metrics, recorded_validation};
 
 /// Column names of the table, per stage.
@@ -190,7 +192,7 @@ pub struct Setup<'a> {
 /// Evaluates every stage checkpoint found for `splits`: writes `eval.json` and `eval.md` to the
 /// run folder, and with `figures` each split's `report/` (report.json, training curves, t-SNE)
 /// and the run's `report/` (per-class accuracy, confusion matrices and Table III over the
-/// evaluated splits).
+/// evaluated splits, and `index.html`, all of it on one page).
 pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<EvalReport> {
     let set = ProcessedSet::open(setup.processed)?;
     let device = backend::open(backend::DeviceSpec::of(setup.backend))?;
@@ -259,7 +261,12 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
                 config_digest: info.provenance.as_ref().map(|p| p.config_digest.clone()),
             });
             let embed = figures.enabled && figures.tsne_points > 0;
-            let inference = infer(&network, &set, &test, setup.batch_size, &device, embed)?;
+            let job = Job::new(
+                format!("eval split {split} {}", stage.name()),
+                test.len() as u64,
+                "pairs",
+            );
+            let inference = infer(&network, &set, &test, setup.batch_size, &device, embed, job)?;
             let acc = inference.accuracy(&set);
             accuracy_by_stage.insert(column(stage), acc);
             if let Some(v) = recorded_validation(&runs.state(split, stage))? {
@@ -285,12 +292,17 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
                     .iter()
                     .map(|&i| set.samples[i].label)
                     .collect();
-                if let Some(e) = embedding::tsne(
+                let job =
+                    Job::spinner(format!("t-SNE split {split} {}", stage.name()), "embedding");
+                let embedded = embedding::tsne(
                     &inference.features,
                     &labels,
                     figures.tsne_points,
                     setup.seed,
-                ) {
+                );
+                job.inc(1);
+                job.finish();
+                if let Some(e) = embedded {
                     let labels: Vec<usize> = e.rows.iter().map(|&r| labels[r]).collect();
                     charts::embedding(
                         &report_dir.join(format!("tsne_{}.svg", column(stage))),
@@ -361,6 +373,13 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
     atomic::write(&out.join("eval.md"), table(&report).as_bytes())?;
     if figures.enabled {
         write_run_report(&runs.report_dir(), &set.classes, &summed, splits)?;
+        html::write(&html::Page {
+            runs: &runs,
+            report: &report,
+            classes: &set.classes,
+            summed: &summed,
+            splits,
+        })?;
     }
     Ok(report)
 }

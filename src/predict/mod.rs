@@ -22,6 +22,7 @@ use crate::data::processed::Settings;
 use crate::model::checkpoint::{self, CheckpointInfo};
 use crate::model::{Modality, ModelConfig};
 use crate::model::{Network, NetworkConfig, import};
+use crate::progress::Job;
 
 mod output;
 mod pairs;
@@ -310,18 +311,19 @@ impl Predictor {
 
     /// Predicts one pair. A single-modality network needs only its own image.
     pub fn predict(&self, pair: &Pair, top_k: usize) -> Result<Prediction> {
-        self.predict_many(std::slice::from_ref(pair), top_k, 1)
+        self.predict_many(std::slice::from_ref(pair), top_k, 1, &Job::hidden())
             .pop()
             .expect("one answer per pair")
     }
 
     /// Predicts many pairs, `batch` at a time (images decoded in parallel); a pair that cannot
-    /// be read gets its error and the others still get answers.
+    /// be read gets its error and the others still get answers; `job` counts the pairs done.
     pub fn predict_many(
         &self,
         pairs: &[Pair],
         top_k: usize,
         batch: usize,
+        job: &Job,
     ) -> Vec<Result<Prediction>> {
         let mut answers = Vec::with_capacity(pairs.len());
         for chunk in pairs.chunks(batch.max(1)) {
@@ -339,6 +341,7 @@ impl Predictor {
                     Err(e) => Err(anyhow::anyhow!("{e:#}")),
                 }));
             }
+            job.inc(chunk.len() as u64);
         }
         answers
     }

@@ -23,8 +23,13 @@ pub struct Batching {
     pub max_wait: Duration,
 }
 
-/// What a job's sender gets back: one prediction per pair, or why there are none.
-pub type Answer = Result<Vec<Prediction>, String>;
+/// What a job's sender gets back: one prediction per pair, or why there are none, and how
+/// long the job waited in the queue and its batch ran the network.
+pub struct Answer {
+    pub predictions: Result<Vec<Prediction>, String>,
+    pub queue_wait: Duration,
+    pub inference: Duration,
+}
 
 /// Pairs to run, and where their answers go.
 pub struct Job {
@@ -240,11 +245,12 @@ fn run_batch(predictor: &Predictor, mut batch: Vec<Job>, max_batch: usize, metri
     }
     let inputs: Vec<&PreparedPair> = batch.iter().flat_map(|job| &job.pairs).collect();
     let rows = forward(predictor, &inputs, max_batch, metrics);
+    let inference = started.elapsed();
     drop(inputs);
     let classes = &predictor.info().classes;
     let mut rows = rows.map(Vec::into_iter);
     for job in batch {
-        let answer = match &mut rows {
+        let predictions = match &mut rows {
             Ok(rows) => Ok(rows
                 .by_ref()
                 .take(job.pairs.len())
@@ -253,7 +259,11 @@ fn run_batch(predictor: &Predictor, mut batch: Vec<Job>, max_batch: usize, metri
             Err(e) => Err(e.clone()),
         };
         // A caller that has gone away no longer wants its answer.
-        let _ = job.reply.send(answer);
+        let _ = job.reply.send(Answer {
+            predictions,
+            queue_wait: started.duration_since(job.queued),
+            inference,
+        });
     }
 }
 

@@ -2,7 +2,7 @@
 //! their bodies) for the one model `rcfusion`, and `/metrics`.
 
 use std::sync::{Arc, OnceLock};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use axum::Router;
@@ -16,6 +16,7 @@ use http_body_util::BodyExt;
 use serde_json::{Value, json};
 use tokio::sync::oneshot;
 
+use super::LogFormat;
 use super::batcher::{Job, Queue, Refused};
 use super::metrics::{Metrics, Route, RouteStatus};
 use super::oip::{self, Asked, MODEL_NAME};
@@ -48,6 +49,57 @@ pub struct Shared {
     pub default_top_k: usize,
     /// The largest request body, in bytes.
     pub max_body: usize,
+    pub log_format: Option<LogFormat>,
+}
+
+/// What the infer route learnt of its request, for the request log.
+#[derive(Debug, Clone, Copy, Default)]
+struct Served {
+    pairs: Option<usize>,
+    queue_wait: Option<Duration>,
+    inference: Option<Duration>,
+}
+
+fn milliseconds(d: Duration) -> f64 {
+    (d.as_secs_f64() * 1e4).round() / 10.0
+}
+
+/// One request's line of the log.
+fn log_line(
+    format: LogFormat,
+    method: &str,
+    route: &str,
+    status: u16,
+    served: Served,
+    total: Duration,
+) -> String {
+    match format {
+        LogFormat::Json => json!({
+            "time": chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Millis, true),
+            "method": method,
+            "route": route,
+            "status": status,
+            "pairs": served.pairs,
+            "queue_wait_ms": served.queue_wait.map(milliseconds),
+            "inference_ms": served.inference.map(milliseconds),
+            "total_ms": milliseconds(total),
+        })
+        .to_string(),
+        LogFormat::Text => {
+            let mut parts = Vec::new();
+            if let Some(pairs) = served.pairs {
+                parts.push(format!("{pairs} pair{}", if pairs == 1 { "" } else { "s" }));
+            }
+            if let Some(wait) = served.queue_wait {
+                parts.push(format!("queue {:.1} ms", milliseconds(wait)));
+            }
+            if let Some(inference) = served.inference {
+                parts.push(format!("inference {:.1} ms", milliseconds(inference)));
+            }
+            parts.push(format!("{:.1} ms in all", milliseconds(total)));
+            format!("{method} {route} {status}: {}", parts.join(", "))
+        }
+    }
 }
 
 /// An error answer: `{"error": "..."}` with its status.
@@ -77,16 +129,33 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .with_state(shared)
 }
 
-/// Counts every request by route and status, and times it.
+/// Counts every request by route and status, times it, and logs it.
 async fn track(State(shared): State<Arc<Shared>>, request: Request, next: Next) -> Response {
     let route = request
         .extensions()
         .get::<MatchedPath>()
         .map_or("unmatched", MatchedPath::as_str)
         .to_string();
+    let method = request.method().clone();
     let start = Instant::now();
     let response = next.run(request).await;
     let status = response.status().as_u16();
+    if let Some(format) = shared.log_format
+        && crate::progress::talking()
+    {
+        let served = response.extensions().get::<Served>().copied();
+        eprintln!(
+            "{}",
+            log_line(
+                format,
+                method.as_str(),
+                &route,
+                status,
+                served.unwrap_or_default(),
+                start.elapsed()
+            )
+        );
+    }
     shared
         .metrics
         .request_seconds
@@ -159,8 +228,23 @@ async fn infer(
     State(shared): State<Arc<Shared>>,
     Path(name): Path<String>,
     body: Body,
+) -> Response {
+    let mut served = Served::default();
+    let mut response = infer_pairs(&shared, &name, body, &mut served)
+        .await
+        .unwrap_or_else(IntoResponse::into_response);
+    response.extensions_mut().insert(served);
+    response
+}
+
+/// The infer route: `served` learns the pairs and the times as they become known.
+async fn infer_pairs(
+    shared: &Shared,
+    name: &str,
+    body: Body,
+    served: &mut Served,
 ) -> Result<Response, Failure> {
-    let loaded = model(&shared, &name)?;
+    let loaded = model(shared, name)?;
     let body = read_body(body, shared.max_body).await?;
     let asked = Asked {
         modality: loaded.spec.modality,
@@ -169,6 +253,7 @@ async fn infer(
     };
     let parsed = oip::parse(&body, asked).map_err(bad_request)?;
     drop(body);
+    served.pairs = Some(parsed.pairs.len());
     let slot = shared.queue.reserve(parsed.pairs.len()).map_err(refused)?;
     let spec = loaded.spec.clone();
     let pairs = parsed.pairs;
@@ -188,14 +273,16 @@ async fn infer(
         .queue
         .submit(Job::new(prepared, parsed.top_k, reply), slot)
         .map_err(refused)?;
+    let answer = answer.await.map_err(|_| {
+        Failure(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "inference stopped".into(),
+        )
+    })?;
+    served.queue_wait = Some(answer.queue_wait);
+    served.inference = Some(answer.inference);
     let predictions = answer
-        .await
-        .map_err(|_| {
-            Failure(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                "inference stopped".into(),
-            )
-        })?
+        .predictions
         .map_err(|e| Failure(StatusCode::INTERNAL_SERVER_ERROR, e))?;
     Ok(axum::Json(oip::answer(
         parsed.id,
@@ -269,6 +356,7 @@ mod tests {
             metrics,
             default_top_k: 5,
             max_body: 1 << 20,
+            log_format: None,
         }))
     }
 

@@ -26,8 +26,18 @@ use metrics::Metrics;
 pub use oip::MODEL_NAME;
 pub use stdio::run_stdio;
 
+/// How `serve` logs its HTTP requests on stderr: a line each (none with `-q`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum LogFormat {
+    /// `POST /v2/models/{name}/infer 200: 4 pairs, queue 1.2 ms, inference 35.0 ms, 40.1 ms in all`.
+    #[default]
+    Text,
+    /// One JSON object: {"time", "method", "route", "status", "pairs", "queue_wait_ms",
+    /// "inference_ms", "total_ms"}.
+    Json,
+}
+
 /// How the server batches and what it accepts.
-#[derive(Debug, Clone)]
 pub struct Options {
     pub batching: Batching,
     /// The most pairs waiting for inference; a request that does not fit gets 503.
@@ -36,6 +46,9 @@ pub struct Options {
     pub max_body: usize,
     /// Classes listed when a request does not say `top_k`.
     pub top_k: usize,
+    /// The request log's format; none logs nothing (`bench --mode serve`, whose clients would
+    /// time the log).
+    pub log_format: Option<LogFormat>,
 }
 
 /// Opens the model on the inference thread (a device and its network stay on the thread that
@@ -115,10 +128,13 @@ pub async fn serve_http(
         metrics: metrics.clone(),
         default_top_k: options.top_k,
         max_body: options.max_body,
+        log_format: options.log_format,
     });
     let (loaded_tx, loaded_rx) = oneshot::channel();
     let worker = inference_thread(open, jobs, options.batching, metrics, loaded_tx);
-    eprintln!("listening on http://{address} (ready once the model is loaded)");
+    crate::progress::say(format_args!(
+        "listening on http://{address} (ready once the model is loaded)"
+    ));
 
     let load_failed = Arc::new(tokio::sync::Notify::new());
     let load_error: Arc<OnceLock<anyhow::Error>> = Arc::new(OnceLock::new());
@@ -129,7 +145,9 @@ pub async fn serve_http(
             let error = match loaded_rx.await {
                 Ok(Ok((info, spec))) => {
                     let _ = shared.model.set(http::Loaded::new(&info, spec));
-                    eprintln!("ready: http://{address}/v2/models/{MODEL_NAME}");
+                    crate::progress::say(format_args!(
+                        "ready: http://{address}/v2/models/{MODEL_NAME}"
+                    ));
                     return;
                 }
                 Ok(Err(e)) => e,
@@ -142,7 +160,7 @@ pub async fn serve_http(
     let app = http::router(shared);
     let until = async move {
         tokio::select! {
-            _ = stop => eprintln!("stopping: answering the requests already accepted"),
+            _ = stop => crate::progress::say("stopping: answering the requests already accepted"),
             _ = load_failed.notified() => {}
         }
     };
@@ -161,7 +179,7 @@ pub async fn serve_http(
     {
         return Err(e.context("cannot load the model"));
     }
-    eprintln!("stopped: every accepted request was answered");
+    crate::progress::say("stopped: every accepted request was answered");
     Ok(())
 }
 

@@ -161,15 +161,17 @@ pub fn run_stdio(
         for pending in pending_rx {
             let line = match pending {
                 Pending::Ready(line) => line,
-                Pending::Waiting(id, receiver) => match receiver.blocking_recv() {
-                    Ok(Ok(mut answers)) => {
-                        let mut line = serde_json::to_value(answers.remove(0))?;
-                        line["id"] = id;
-                        line
+                Pending::Waiting(id, receiver) => {
+                    match receiver.blocking_recv().map(|a| a.predictions) {
+                        Ok(Ok(mut answers)) => {
+                            let mut line = serde_json::to_value(answers.remove(0))?;
+                            line["id"] = id;
+                            line
+                        }
+                        Ok(Err(e)) => error_line(id, e),
+                        Err(_) => error_line(id, "inference stopped"),
                     }
-                    Ok(Err(e)) => error_line(id, e),
-                    Err(_) => error_line(id, "inference stopped"),
-                },
+                }
             };
             writeln!(output, "{line}").context("cannot write to stdout")?;
             output.flush().context("cannot write to stdout")?;

@@ -116,6 +116,9 @@ pub struct TrainConfig {
     /// [`STEP_CHECKPOINT_INTERVAL`] of training, which keeps a checkpoint's cost (a second or two
     /// for the fusion network) well under 1 % of the work it saves.
     pub checkpoint_every_steps: Option<usize>,
+    /// Write TensorBoard event files into each stage folder: per step the loss, learning
+    /// rate and pairs/s, per epoch the accuracies and losses, and the config as text.
+    pub tensorboard: bool,
 }
 
 /// How much training a step checkpoint saves when `checkpoint_every_steps` is not set.
@@ -144,6 +147,7 @@ impl Default for TrainConfig {
             validation: Validation::None,
             output: PathBuf::from("runs/wrgbd"),
             checkpoint_every_steps: None,
+            tensorboard: true,
         }
     }
 }

@@ -8,13 +8,15 @@
 //! - `stage`, one stage's epochs, multi-start and checkpoints;
 //! - `state`, what `--resume` reads back;
 //! - `step`, one optimisation step, over one device or several;
-//! - `rmsprop`, the optimizer.
+//! - `rmsprop`, the optimizer;
+//! - `tensorboard`, the event files TensorBoard reads.
 
 mod config;
 mod rmsprop;
 mod stage;
 mod state;
 mod step;
+mod tensorboard;
 
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -32,7 +34,8 @@ use crate::model::checkpoint;
 use crate::model::import::TORCHVISION_RESNET18;
 use crate::model::resnet::ResNet18;
 use crate::model::{Modality, ModelConfig, Network, NetworkConfig, RcFusion, SingleStream};
-use crate::runs::{RunDir, Stage};
+use crate::progress;
+use crate::runs::{EpochMetrics, RunDir, Stage};
 use stage::StageRun;
 use state::init_seed;
 
@@ -49,6 +52,8 @@ pub struct Setup<'a> {
     /// The digest of the whole configuration ([`crate::config::digest`]), which the stage
     /// checkpoints carry.
     pub config_digest: String,
+    /// The whole configuration as TOML, as the TensorBoard logs show it.
+    pub config_text: String,
 }
 
 impl Setup<'_> {
@@ -61,6 +66,94 @@ impl Setup<'_> {
             );
         }
         Ok(())
+    }
+}
+
+/// What training says while it runs, for whoever watches (the command line prints it).
+#[derive(Debug, Clone, Copy)]
+pub enum Event<'a> {
+    /// One optimisation step: `step` counts the stage's steps from 1 over its epochs
+    /// (TensorBoard's step); `start` is the multi-start's initialisation (from 1) while several
+    /// are tried.
+    Step {
+        split: u32,
+        stage: Stage,
+        epoch: usize,
+        start: Option<usize>,
+        step: u64,
+        loss: f64,
+        learning_rate: f64,
+        pairs_per_s: f64,
+    },
+    /// A finished epoch, as `metrics.jsonl` records it, of `epochs`.
+    Epoch {
+        split: u32,
+        stage: Stage,
+        epochs: usize,
+        metrics: &'a EpochMetrics,
+    },
+    /// A finished stage (or one found finished by `--resume`) and its best validation
+    /// accuracy (none without validation).
+    Stage {
+        split: u32,
+        stage: Stage,
+        best: Option<f64>,
+    },
+}
+
+/// Hears training's [`Event`]s.
+pub type Observer<'a> = &'a (dyn Fn(&Event) + Sync);
+
+/// The events as lines: per epoch on stderr, per step too with `-v`, neither with `-q`; each
+/// finished stage's result on stdout.
+pub fn say(event: &Event) {
+    match *event {
+        Event::Step {
+            split,
+            stage,
+            epoch,
+            start,
+            step,
+            loss,
+            learning_rate,
+            pairs_per_s,
+        } if progress::verbose() => {
+            let start = start.map_or(String::new(), |s| format!(" start {s}"));
+            eprintln!(
+                "split {split} {}{start} epoch {epoch} step {step}: loss {loss}, learning rate {learning_rate}, {pairs_per_s:.1} pairs/s",
+                stage.name()
+            );
+        }
+        Event::Step { .. } => {}
+        Event::Epoch {
+            split,
+            stage,
+            epochs,
+            metrics: m,
+        } => {
+            let validation = m.validation_accuracy.map_or("no validation".into(), |v| {
+                format!("validation {:.1}%", 100.0 * v)
+            });
+            progress::say(format_args!(
+                "split {split} {} epoch {}/{epochs}: loss {:.3}, train {:.1}%, {validation}, {:.1} pairs/s",
+                stage.name(),
+                m.epoch,
+                m.train_loss,
+                100.0 * m.train_accuracy,
+                m.pairs_per_s
+            ));
+        }
+        Event::Stage { split, stage, best } => match best {
+            Some(best) => println!(
+                "split {split} {}: best validation accuracy {:.1}%",
+                stage.name(),
+                100.0 * best
+            ),
+            None => println!(
+                "split {split} {}: trained without validation; the last epoch is kept",
+                stage.name()
+            ),
+        },
     }
 }
 
@@ -209,11 +302,11 @@ pub fn check_existing(setup: &Setup, split: u32, existing: Existing) -> Result<(
 
 /// Trains the configured stages on one split; returns each stage's best validation accuracy
 /// (none with `validation = "none"`, where the last epoch is kept). `existing` says what to do
-/// with stages an earlier run left files in.
+/// with stages an earlier run left files in; `observer` hears the steps, epochs and stages.
 pub fn train_split(
     setup: &Setup,
     split: u32,
-    progress: bool,
+    observer: Observer,
     existing: Existing,
 ) -> Result<Vec<(Stage, Option<f64>)>> {
     setup.check()?;
@@ -243,12 +336,12 @@ pub fn train_split(
         if existing == Existing::Overwrite {
             let files = earlier_files(&dir)?;
             if !files.is_empty() {
-                eprintln!(
+                progress::say(format_args!(
                     "split {split} {}: --overwrite: training again from the start, replacing {} in {}",
                     stage.name(),
                     files.join(", "),
                     dir.display()
-                );
+                ));
             }
             for name in files {
                 let path = dir.join(name);
@@ -265,7 +358,7 @@ pub fn train_split(
             set: &set,
             split,
             stage,
-            progress,
+            observer,
             resume: existing == Existing::Resume,
         };
         let network_config =
@@ -298,6 +391,7 @@ pub fn train_split(
             Stage::Fusion => run.train(|start| RcFusion::from_network(build(start)?))?,
             _ => run.train(|start| SingleStream::from_network(build(start)?))?,
         };
+        observer(&Event::Stage { split, stage, best });
         results.push((stage, best));
     }
     Ok(results)

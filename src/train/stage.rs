@@ -1,6 +1,7 @@
 //! One stage of one split: its epochs, the paper's multi-start, validation-based model
 //! selection and the checkpoints `--resume` continues from.
 
+use std::cell::RefCell;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -12,10 +13,11 @@ use super::state::{
     SavedStart, StageState, Starting, StepPoint, epoch_seed, param_ids, read_state, step_seed,
     with_param_ids,
 };
-use super::{Setup, Stepper, Trainable};
+use super::tensorboard::EventWriter;
+use super::{Event, Observer, Setup, Stepper, Trainable};
 use crate::data::loader::{Batch, Loader, LoaderOptions};
 use crate::data::processed::{ProcessedSet, Subset, Validation};
-use crate::inference::accuracy;
+use crate::inference::{Validation as Validated, validate};
 use crate::model::checkpoint::{self, CheckpointInfo, Provenance};
 use crate::model::{Network, NetworkConfig};
 use crate::runs::{self, EpochMetrics, RunDir, Stage};
@@ -63,7 +65,7 @@ pub(super) struct StageRun<'a> {
     pub set: &'a ProcessedSet,
     pub split: u32,
     pub stage: Stage,
-    pub progress: bool,
+    pub observer: Observer<'a>,
     pub resume: bool,
 }
 
@@ -77,6 +79,34 @@ struct EpochInputs {
     /// (the main device without autodiff).
     devices: Vec<Device>,
     plain: Device,
+    /// Steps in an epoch.
+    steps_per_epoch: usize,
+    /// The stage's TensorBoard log (none with `tensorboard = false`), opened once the stage
+    /// knows where it resumes.
+    log: RefCell<Option<EventWriter>>,
+}
+
+impl EpochInputs {
+    /// Logs `values` at TensorBoard step `step`, where the stage logs.
+    fn log(&self, step: u64, values: &[(&str, f64)]) -> Result<()> {
+        match self.log.borrow_mut().as_mut() {
+            Some(log) => log.scalars(step as i64, values),
+            None => Ok(()),
+        }
+    }
+
+    /// Pushes the TensorBoard log to the disk.
+    fn flush_log(&self) -> Result<()> {
+        match self.log.borrow_mut().as_mut() {
+            Some(log) => log.flush(),
+            None => Ok(()),
+        }
+    }
+
+    /// The TensorBoard step of step `steps` (from 1) of epoch `epoch` (from 0).
+    fn global_step(&self, epoch: usize, steps: usize) -> u64 {
+        (epoch * self.steps_per_epoch + steps) as u64
+    }
 }
 
 /// One epoch's training figures, before validation.
@@ -92,6 +122,8 @@ struct Epoch<M> {
     figures: EpochFigures,
     /// Accuracy on the validation subset; none with `validation = "none"`.
     validation: Option<f64>,
+    /// The mean loss on the validation subset.
+    validation_loss: Option<f64>,
     /// `model` in evaluation mode, as a checkpoint holds it.
     network: Network,
 }
@@ -157,6 +189,9 @@ impl StageRun<'_> {
             Resumed::Finished(best) => return Ok(best),
             Resumed::Going(progress) => progress,
         };
+        if t.tensorboard {
+            self.open_log(&inputs, &progress.state)?;
+        }
         for epoch in progress.state.epochs_done..t.epochs {
             let lr = self.learning_rate(epoch);
             let trained = match progress.model.take() {
@@ -189,6 +224,29 @@ impl StageRun<'_> {
         Ok(progress.state.best_validation)
     }
 
+    /// Opens a new TensorBoard file in the stage folder, with the config as text. A stage
+    /// resumed past its multi-start tells TensorBoard to drop what an earlier file logged from
+    /// the first step trained again (the starts of a multi-start share steps, so a resumed
+    /// multi-start keeps what was logged).
+    fn open_log(&self, inputs: &EpochInputs, state: &StageState) -> Result<()> {
+        let multi_start = self.setup.train.multi_start > 1 && state.epochs_done == 0;
+        let resumed_at = match &state.within {
+            _ if multi_start => None,
+            Some(p) => Some(inputs.global_step(p.epoch, p.steps) + 1),
+            None if state.epochs_done > 0 => Some(inputs.global_step(state.epochs_done, 1)),
+            None => None,
+        };
+        let mut log = EventWriter::create(
+            &inputs.dir,
+            &runs::host_name(),
+            resumed_at.map(|s| s as i64),
+        )?;
+        let config = format!("```toml\n{}\n```", self.setup.config_text.trim_end());
+        log.text(0, "config", &config)?;
+        *inputs.log.borrow_mut() = Some(log);
+        Ok(())
+    }
+
     /// What every epoch reads: the stage folder (made here), the split's training and
     /// validation subsets, the loader's options and the devices.
     fn inputs(&self) -> Result<EpochInputs> {
@@ -200,8 +258,11 @@ impl StageRun<'_> {
             self.set
                 .subset_with(self.split, subset, self.setup.seed, t.validation)
         };
+        let train_ix = subset(Subset::Train)?;
         let inputs = EpochInputs {
-            train_ix: subset(Subset::Train)?,
+            steps_per_epoch: train_ix.len().div_ceil(t.batch_size),
+            log: RefCell::new(None),
+            train_ix,
             val_ix: subset(Subset::Validation)?,
             options: LoaderOptions {
                 batch_size: t.batch_size,
@@ -339,13 +400,13 @@ impl StageRun<'_> {
         let mut model = None;
         if state.epochs_done == 0 && t.multi_start > 1 {
             // The multi-start takes up its own starts and step checkpoints.
-            if self.progress && (state.starting.is_some() || state.within.is_some()) {
+            if state.starting.is_some() || state.within.is_some() {
                 let done = state.starting.as_ref().map_or(0, |s| s.scores.len());
-                eprintln!(
+                progress::say(format_args!(
                     "{}: resuming the multi-start after {done} of {} starts",
                     self.label(),
                     t.multi_start
-                );
+                ));
             }
         } else {
             let saved = match &state.within {
@@ -359,20 +420,18 @@ impl StageRun<'_> {
             if let Some((weights, optimizer, ids)) = saved {
                 let (resumed, restored) = self.restore(inputs, fresh, weights, optimizer, ids)?;
                 (model, stepper) = (Some(resumed), restored);
-                if self.progress {
-                    match &state.within {
-                        Some(p) => eprintln!(
-                            "{}: resuming epoch {} after step {}",
-                            self.label(),
-                            p.epoch + 1,
-                            p.steps
-                        ),
-                        None => eprintln!(
-                            "{}: resuming after epoch {}",
-                            self.label(),
-                            state.epochs_done
-                        ),
-                    }
+                match &state.within {
+                    Some(p) => progress::say(format_args!(
+                        "{}: resuming epoch {} after step {}",
+                        self.label(),
+                        p.epoch + 1,
+                        p.steps
+                    )),
+                    None => progress::say(format_args!(
+                        "{}: resuming after epoch {}",
+                        self.label(),
+                        state.epochs_done
+                    )),
                 }
             }
         }
@@ -421,23 +480,28 @@ impl StageRun<'_> {
             train_accuracy: trained.figures.accuracy,
             validation_accuracy: trained.validation,
             pairs_per_s: trained.figures.pairs_per_s,
+            validation_loss: trained.validation_loss,
         };
         state.history.push(m.clone());
         runs::write_metrics(&inputs.dir, &state.history)?;
-        if self.progress {
-            let validation = trained.validation.map_or("no validation".into(), |v| {
-                format!("validation {:.1}%", 100.0 * v)
-            });
-            eprintln!(
-                "{} epoch {}/{}: loss {:.3}, train {:.1}%, {validation}, {:.1} pairs/s",
-                self.label(),
-                m.epoch,
-                self.setup.train.epochs,
-                m.train_loss,
-                100.0 * m.train_accuracy,
-                m.pairs_per_s
-            );
-        }
+        let mut scalars = vec![
+            ("epoch/train_loss", m.train_loss),
+            ("epoch/train_accuracy", m.train_accuracy),
+            ("epoch/learning_rate", m.learning_rate),
+        ];
+        scalars.extend(
+            m.validation_accuracy
+                .map(|v| ("epoch/validation_accuracy", v)),
+        );
+        scalars.extend(m.validation_loss.map(|v| ("epoch/validation_loss", v)));
+        inputs.log(inputs.global_step(epoch + 1, 0), &scalars)?;
+        inputs.flush_log()?;
+        (self.observer)(&Event::Epoch {
+            split: self.split,
+            stage: self.stage,
+            epochs: self.setup.train.epochs,
+            metrics: &m,
+        });
         Ok(())
     }
 
@@ -510,15 +574,19 @@ impl StageRun<'_> {
     fn save_step<M: Trainable>(
         &self,
         saving: &mut StepSaving,
-        dir: &Path,
+        inputs: &EpochInputs,
         model: &M,
         stepper: &Stepper,
         point: StepPoint,
     ) -> Result<()> {
+        let dir = &inputs.dir;
         let network = model.valid().into_network(self.stage.modality());
         checkpoint::save(&network, saving.info, &dir.join(&point.weights))?;
         save_optimizer(stepper, &dir.join(&point.optimizer))?;
         let previous = saving.state.within.replace(point);
+        // What TensorBoard was told of the steps so far reaches the disk before the state that
+        // a resume continues after.
+        inputs.flush_log()?;
         self.write_state(saving.state)?;
         if let Some(old) = previous {
             remove_old(dir, [old.weights, old.optimizer]);
@@ -559,6 +627,7 @@ impl StageRun<'_> {
                     pairs_per_s: saved.pairs_per_s,
                 },
                 validation: saved.validation,
+                validation_loss: saved.validation_loss,
             };
             let score = epoch.score();
             starts.clone_from(&so_far.scores);
@@ -578,14 +647,15 @@ impl StageRun<'_> {
             let saving = StepSaving { state, info, start };
             let epoch = self.epoch(model, &mut stepper, inputs, 0, lr, &tag, Some(saving))?;
             let score = epoch.score();
-            if self.progress {
-                let after = epoch
-                    .validation
-                    .map_or(format!("training loss {:.3}", epoch.figures.loss), |v| {
-                        format!("validation {:.1}%", 100.0 * v)
-                    });
-                eprintln!("{}{tag}: {after} after one epoch", self.label());
-            }
+            let after = epoch
+                .validation
+                .map_or(format!("training loss {:.3}", epoch.figures.loss), |v| {
+                    format!("validation {:.1}%", 100.0 * v)
+                });
+            progress::say(format_args!(
+                "{}{tag}: {after} after one epoch",
+                self.label()
+            ));
             starts.push(score);
             let better = best.as_ref().is_none_or(|(_, _, b)| score > *b);
             if better {
@@ -602,10 +672,12 @@ impl StageRun<'_> {
             }
         }
         let (epoch, stepper, score) = best.context("multi_start must be at least 1")?;
-        if self.progress {
-            let chosen = starts.iter().position(|&v| v == score).unwrap_or(0);
-            eprintln!("{}: start {} goes on", self.label(), chosen + 1);
-        }
+        let chosen = starts.iter().position(|&v| v == score).unwrap_or(0);
+        progress::say(format_args!(
+            "{}: start {} goes on",
+            self.label(),
+            chosen + 1
+        ));
         Ok(Winner {
             epoch,
             starts,
@@ -636,6 +708,7 @@ impl StageRun<'_> {
                     accuracy: epoch.figures.accuracy,
                     pairs_per_s: epoch.figures.pairs_per_s,
                     validation: epoch.validation,
+                    validation_loss: epoch.validation_loss,
                 };
                 checkpoint::save(&epoch.network, info, &dir.join(&saved.weights))?;
                 save_optimizer(stepper, &dir.join(&saved.optimizer))?;
@@ -683,11 +756,18 @@ impl StageRun<'_> {
             .map_or((0, 0.0, 0, 0, 0.0), |p| {
                 (p.steps, p.loss_sum, p.correct, p.seen, p.seconds)
             });
-        let total_steps = inputs.train_ix.len().div_ceil(t.batch_size);
         let bar = progress::bar(
             inputs.train_ix.len() as u64,
-            self.progress,
+            true,
             "{prefix} {bar:30} {pos}/{len} {msg} eta {eta}",
+        );
+        let multi_start =
+            (t.multi_start > 1 && epoch == 0).then(|| saving.as_ref().map_or(0, |s| s.start) + 1);
+        let tags: [String; 3] = ["train/loss", "train/learning_rate", "train/pairs_per_s"].map(
+            |tag| match multi_start {
+                Some(start) => format!("start_{start}/{tag}"),
+                None => tag.to_string(),
+            },
         );
         bar.set_prefix(format!(
             "{}{tag} epoch {}/{}",
@@ -723,6 +803,7 @@ impl StageRun<'_> {
                 device.seed(step_seed(seed, steps).wrapping_add((i as u64) << 56));
             }
             let n = batch.indices.len();
+            let stepping = Instant::now();
             let (stepped, loss_value, right) =
                 stepper.step(model, &batch, lr).with_context(|| {
                     format!(
@@ -737,6 +818,26 @@ impl StageRun<'_> {
             correct += right;
             loss_sum += loss_value * n as f64;
             seen += n;
+            let step_rate = n as f64 / stepping.elapsed().as_secs_f64();
+            let global = inputs.global_step(epoch, steps);
+            inputs.log(
+                global,
+                &[
+                    (&tags[0], loss_value),
+                    (&tags[1], lr),
+                    (&tags[2], step_rate),
+                ],
+            )?;
+            (self.observer)(&Event::Step {
+                split: self.split,
+                stage: self.stage,
+                epoch: epoch + 1,
+                start: multi_start,
+                step: global,
+                loss: loss_value,
+                learning_rate: lr,
+                pairs_per_s: step_rate,
+            });
             bar.inc(n as u64);
             bar.set_message(format!(
                 "loss {:.3} acc {:.1}% {:.1} pairs/s",
@@ -751,7 +852,7 @@ impl StageRun<'_> {
             // The epoch's last step is followed by the epoch's own checkpoint.
             if let Some(saving) = saving.as_mut()
                 && due
-                && steps < total_steps
+                && steps < inputs.steps_per_epoch
             {
                 let name = match saving.start {
                     0 if t.multi_start == 1 || epoch > 0 => {
@@ -771,7 +872,7 @@ impl StageRun<'_> {
                     seen,
                     seconds: seconds(),
                 };
-                self.save_step(saving, &inputs.dir, &model, stepper, point)?;
+                self.save_step(saving, inputs, &model, stepper, point)?;
                 last_saved = Instant::now();
             }
         }
@@ -785,18 +886,20 @@ impl StageRun<'_> {
         let validation = if inputs.val_ix.is_empty() {
             None
         } else {
-            Some(accuracy(
+            Some(validate(
                 &network,
                 self.set,
                 &inputs.val_ix,
                 t.batch_size,
                 &inputs.plain,
+                format!("{}{tag} epoch {} validation", self.label(), epoch + 1),
             )?)
         };
         Ok(Epoch {
             model,
             figures,
-            validation,
+            validation: validation.map(|v: Validated| v.accuracy),
+            validation_loss: validation.map(|v| v.loss),
             network,
         })
     }

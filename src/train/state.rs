@@ -97,6 +97,9 @@ pub struct SavedStart {
     pub accuracy: f64,
     pub pairs_per_s: f64,
     pub validation: Option<f64>,
+    /// Missing from states written before it was measured.
+    #[serde(default)]
+    pub validation_loss: Option<f64>,
 }
 
 /// The generator seed of a stage's epoch: a function of the epoch alone, so a resumed run draws

@@ -90,6 +90,29 @@ pub fn missing_input(what: &str) {
     eprintln!("skipping: {what}");
 }
 
+/// The CI venv's interpreter (`target/test-data/venv`, or `RCFUSION_PYTHON`) where it can
+/// import `module`, or `None` (a failure in CI) where it cannot.
+pub fn venv_python(module: &str) -> Option<PathBuf> {
+    let path = std::env::var_os("RCFUSION_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-data/venv/bin/python")
+        });
+    let imports = path.is_file()
+        && Command::new(&path)
+            .args(["-c", &format!("import {module}")])
+            .output()
+            .is_ok_and(|o| o.status.success());
+    if imports {
+        return Some(path);
+    }
+    missing_input(&format!(
+        "no Python with `{module}` at {} (run .ci/run to install it)",
+        path.display()
+    ));
+    None
+}
+
 /// `rcfusion synth` of a small dataset of `categories` × `instances` × `frames` into `out`.
 pub fn synth(out: &Path, categories: u32, instances: u32, frames: u32) {
     ok(rcfusion(&[

@@ -10,8 +10,9 @@ use std::io::IsTerminal;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use clap::{Parser, Subcommand};
+use clap::{ArgAction, Parser, Subcommand};
 use rcfusion::kernels::tune;
+use rcfusion::progress::{self, Level};
 
 /// RCFusion: RGB-D object recognition with recurrent convolutional fusion.
 ///
@@ -23,6 +24,13 @@ use rcfusion::kernels::tune;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Say only errors and warnings on stderr: no progress bars, no per-epoch or per-job lines.
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    quiet: bool,
+    /// Say more on stderr: a line per training step (loss, learning rate, pairs/s) and per
+    /// convolution shape the tuner times.
+    #[arg(short, long, global = true, action = ArgAction::Count)]
+    verbose: u8,
 }
 
 #[derive(Subcommand)]
@@ -40,7 +48,7 @@ enum Command {
     /// Every tensor is checked: a missing, unexpected or wrongly shaped one is an error that
     /// lists them all.
     ///
-    /// Example: rcfusion import --weights rcfusion.pth --config configs/wrgbd.toml
+    /// Example: rcfusion import --checkpoint rcfusion.pth --config configs/wrgbd.toml
     /// --classes classes.txt --out rcfusion.bpk
     Import(commands::import::ImportArgs),
     /// Keep a trained model loaded and answer requests: HTTP (Open Inference Protocol) or
@@ -90,8 +98,9 @@ enum Command {
     Preprocess(commands::preprocess::PreprocessArgs),
     /// Train the configured stages (rgb, depth, fusion) on one or more splits.
     ///
-    /// Each stage keeps its validation-selected checkpoint and its per-epoch metrics
-    /// (metrics.jsonl, metrics.csv) in [train] output/split_<N>/<stage>/. With
+    /// Each stage keeps its validation-selected checkpoint, its per-epoch metrics
+    /// (metrics.jsonl, metrics.csv) and TensorBoard event files (per-step loss, learning rate
+    /// and pairs/s; `tensorboard --logdir <output>`) in [train] output/split_<N>/<stage>/. With
     /// `devices = ["wgpu:0", "wgpu:1"]` (top level of the config) every batch is shared over the
     /// listed devices, data-parallel; the first keeps the model.
     ///
@@ -119,11 +128,14 @@ enum Command {
     Sweep(commands::sweep::SweepArgs),
     /// Test accuracy of every trained stage per split, with mean ± std (the paper's Table I).
     ///
-    /// Prints the table and writes eval.md and eval.json into [train] output, with figures:
-    /// report/ there holds the per-class accuracy chart (Fig. 4), a confusion matrix per
-    /// stage and confused.md (Table III: each class's most confused class); split_<N>/report/
-    /// holds report.json (per-class accuracy and confusion counts), curves.svg (training
-    /// curves) and tsne_<stage>.svg (Fig. 5: the test features embedded by t-SNE).
+    /// Evaluates --splits, or every split with a trained stage. Prints the table and writes
+    /// eval.md and eval.json into [train] output, with figures: report/ there holds
+    /// index.html (all of it on one self-contained page: Table I, per-class accuracies, the
+    /// most-confused pairs, the figures, and how the run was made), the per-class accuracy
+    /// chart (Fig. 4), a confusion matrix per stage and confused.md (Table III: each class's
+    /// most confused class); split_<N>/report/ holds report.json (per-class accuracy and
+    /// confusion counts), curves.svg (training curves) and tsne_<stage>.svg (Fig. 5: the
+    /// test features embedded by t-SNE).
     ///
     /// Example: rcfusion eval --config configs/wrgbd.toml --splits 1-10 --json
     Eval(commands::eval::EvalArgs),
@@ -156,13 +168,26 @@ enum Command {
     ///
     /// Example: rcfusion bench --config configs/wrgbd.toml --mode tune --batch 1
     Bench(commands::bench::BenchArgs),
+    /// Print a shell completion script for rcfusion.
+    ///
+    /// Example (bash): rcfusion completions bash > ~/.local/share/bash-completion/completions/rcfusion
+    ///
+    /// Example (zsh): rcfusion completions zsh > "${fpath[1]}/_rcfusion"
+    ///
+    /// Example (fish): rcfusion completions fish > ~/.config/fish/completions/rcfusion.fish
+    Completions(commands::completions::CompletionsArgs),
 }
 
-/// Prints what the convolution-plan tuner reports on stderr; where someone watches, the count
-/// of shapes tuned goes on in place on one line.
+/// Prints what the convolution-plan tuner reports on stderr (nothing with `-q`); where someone
+/// watches, the count of shapes tuned goes on in place on one line, and with `-v` each shape
+/// timed gets its line.
 fn print_tuning(event: &tune::Event) {
     static COUNTING: AtomicBool = AtomicBool::new(false);
+    if !progress::talking() {
+        return;
+    }
     match event {
+        tune::Event::Timed { .. } if progress::verbose() => eprintln!("{event}"),
         tune::Event::Timed { .. } => {
             if std::io::stderr().is_terminal() {
                 eprint!("\r{event} ");
@@ -181,7 +206,13 @@ fn print_tuning(event: &tune::Event) {
 fn main() -> ExitCode {
     heap::heap_in_huge_pages();
     heap::keep_freed_memory();
-    let command = Cli::parse().command;
+    let cli = Cli::parse();
+    progress::set_level(match (cli.quiet, cli.verbose) {
+        (true, _) => Level::Quiet,
+        (false, 0) => Level::Normal,
+        (false, _) => Level::Verbose,
+    });
+    let command = cli.command;
     tune::set_reporter(print_tuning);
     tune::configure_from_env();
     let result = match command {
@@ -197,6 +228,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => commands::demo::exec(args),
         Command::Check(args) => commands::check::exec(args),
         Command::Bench(args) => commands::bench::exec(args),
+        Command::Completions(args) => commands::completions::exec::<Cli>(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,17 +1,15 @@
 //! `rcfusion bench`.
 
-use std::path::PathBuf;
-
 use anyhow::Result;
 use clap::Args;
 use rcfusion::bench;
-use rcfusion::config::Config;
+
+use super::ConfigArgs;
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// TOML config (backend, [model], [data]).
-    #[arg(long, value_name = "FILE")]
-    config: PathBuf,
+    #[command(flatten)]
+    config: ConfigArgs,
     #[arg(long, value_enum, default_value = "infer")]
     mode: bench::Mode,
     /// Pairs per step (infer, load); crops per run (preprocess).
@@ -21,8 +19,8 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 5)]
     steps: usize,
     /// Class count of the benchmarked network.
-    #[arg(long, default_value_t = 51)]
-    classes: usize,
+    #[arg(long, default_value_t = 51, value_name = "N")]
+    num_classes: usize,
     /// Also time each convolution of the timed steps: its pass, shape and plan, its calls
     /// and their summed wall time (infer, tune, train and train-frozen on flex); for
     /// inference, also when each of the two streams of every timed pass ended.
@@ -34,13 +32,13 @@ pub struct BenchArgs {
 }
 
 pub fn exec(args: BenchArgs) -> Result<()> {
-    let config = Config::load(&args.config)?;
+    let config = args.config.load()?;
     let report = bench::run(
         &config,
         args.mode,
         args.batch,
         args.steps,
-        args.classes,
+        args.num_classes,
         args.profile,
     )?;
     if args.json {

@@ -1,17 +1,20 @@
 //! `rcfusion check`.
 
-use std::path::PathBuf;
-
 use anyhow::{Result, bail};
 use clap::Args;
 use rcfusion::check;
-use rcfusion::config::Config;
+use rcfusion::runs::parse_splits;
+
+use super::ConfigArgs;
 
 #[derive(Args)]
 pub struct CheckArgs {
-    /// TOML config ([model], [data], [train]).
-    #[arg(long, value_name = "FILE")]
-    config: PathBuf,
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Splits the run will train (3, 1-10 or 1,4,7): checked against the dataset's trials,
+    /// and the disk and epoch estimates sized for them. Default: every trial, split 1.
+    #[arg(long, alias = "split")]
+    splits: Option<String>,
     /// Print one JSON object: {"ok", "checks": [{"name", "status", "message"}]}.
     #[arg(long)]
     json: bool,
@@ -21,9 +24,10 @@ pub struct CheckArgs {
 }
 
 pub fn exec(args: CheckArgs) -> Result<()> {
-    let config = Config::load(&args.config)?;
+    let config = args.config.load()?;
     let options = check::Options {
         timing: !args.no_timing,
+        splits: args.splits.as_deref().map(parse_splits).transpose()?,
     };
     let report = check::run(&config, options);
     if args.json {
@@ -32,7 +36,7 @@ pub fn exec(args: CheckArgs) -> Result<()> {
         println!("{report}");
     }
     if !report.ok {
-        bail!("{}: the run cannot start", args.config.display());
+        bail!("{}: the run cannot start", args.config.config.display());
     }
     Ok(())
 }

@@ -1,22 +1,22 @@
 //! `rcfusion eval`.
 
-use std::path::PathBuf;
-
-use anyhow::Result;
+use anyhow::{Result, bail};
 use clap::Args;
-use rcfusion::config::Config;
 use rcfusion::eval;
+use rcfusion::progress;
 use rcfusion::runs::RunDir;
 use rcfusion::runs::parse_splits;
 
+use super::ConfigArgs;
+
 #[derive(Args)]
 pub struct EvalArgs {
-    /// TOML config ([data] processed, [train] output).
-    #[arg(long, value_name = "FILE")]
-    config: PathBuf,
-    /// Splits to evaluate: 3, 1-10 or 1,4,7.
-    #[arg(long, default_value = "1")]
-    splits: String,
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Splits to evaluate: 3, 1-10 or 1,4,7. Default: every split with a trained stage in
+    /// [train] output (they are listed).
+    #[arg(long, alias = "split")]
+    splits: Option<String>,
     /// Print {"splits": [{"split", "rgb", "depth", "rgbd"}], "mean": {...}, "std": {...} (population), "std_definition", "sample_std": {...}}.
     #[arg(long)]
     json: bool,
@@ -29,19 +29,42 @@ pub struct EvalArgs {
 }
 
 pub fn exec(args: EvalArgs) -> Result<()> {
-    let config = Config::load(&args.config)?;
+    let config = args.config.load()?;
+    let runs = RunDir::new(&config.train.output);
+    let splits = match &args.splits {
+        Some(text) => parse_splits(text)?,
+        None => {
+            let found = runs.trained_splits()?;
+            if found.is_empty() {
+                bail!(
+                    "{}: no split has a trained stage (split_<N>/<stage>/best.bpk); train first, or point [train] output at a run",
+                    runs.root().display()
+                );
+            }
+            let list: Vec<String> = found.iter().map(u32::to_string).collect();
+            progress::say(format_args!(
+                "evaluating split{} {}: every split with a trained stage in {}",
+                if found.len() == 1 { "" } else { "s" },
+                list.join(", "),
+                runs.root().display()
+            ));
+            found
+        }
+    };
     let figures = eval::Figures {
         enabled: !args.no_figures,
         tsne_points: args.tsne_points,
     };
-    let report = eval::evaluate(&config.evaluation(), &parse_splits(&args.splits)?, &figures)?;
+    let report = eval::evaluate(&config.evaluation(), &splits, &figures)?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         print!("{}", eval::table(&report));
         if figures.enabled {
-            let runs = RunDir::new(&config.train.output);
-            println!("\nfigures: {}", runs.report_dir().display());
+            println!(
+                "\nreport: {}",
+                runs.report_dir().join("index.html").display()
+            );
         }
     }
     Ok(())

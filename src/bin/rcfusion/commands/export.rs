@@ -2,8 +2,8 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
-use clap::Args;
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
 use rcfusion::backend::BackendKind;
 use rcfusion::export::{self, Format};
 
@@ -17,12 +17,28 @@ pub struct ExportArgs {
     /// The file to write.
     #[arg(long, value_name = "FILE")]
     out: PathBuf,
+    /// Print one JSON object: {"out", "format", "modality", "classes", "image_size", "bytes"}.
+    #[arg(long)]
+    json: bool,
 }
 
 pub fn exec(args: ExportArgs) -> Result<()> {
     let config = args.model.config()?;
     let (network, info) = args.model.open(config.as_ref(), BackendKind::Flex)?;
     export::write(&network, &info, args.format, &args.out)?;
+    if args.json {
+        let bytes = std::fs::metadata(&args.out)
+            .with_context(|| format!("cannot read {}", args.out.display()))?
+            .len();
+        return super::print_json(&serde_json::json!({
+            "out": args.out,
+            "format": args.format.to_possible_value().map(|v| v.get_name().to_string()),
+            "modality": info.network.model.modality.name(),
+            "classes": info.classes.len(),
+            "image_size": info.network.model.image_size,
+            "bytes": bytes,
+        }));
+    }
     println!(
         "wrote {} ({} model, {} classes, {}² inputs)",
         args.out.display(),

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod check;
+pub mod completions;
 pub mod demo;
 pub mod eval;
 pub mod export;
@@ -15,9 +16,9 @@ pub mod train;
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
-use rcfusion::backend::BackendKind;
+use rcfusion::backend::{self, BackendKind};
 use rcfusion::config::Config;
 use rcfusion::model::Network;
 use rcfusion::model::checkpoint::CheckpointInfo;
@@ -30,6 +31,49 @@ fn state_dict_settings(config: &Config) -> StateDictSettings<'_> {
         model: &config.model,
         data: &config.data,
     }
+}
+
+/// The config a command runs, and the backend that overrides the config's.
+#[derive(Args)]
+pub struct ConfigArgs {
+    /// TOML config ([model], [data], [train]; docs/training.md lists every key).
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// Backend, overriding the config's `backend`: flex, ndarray or wgpu (cuda in a build
+    /// with the cuda feature).
+    #[arg(long, value_enum)]
+    backend: Option<BackendKind>,
+}
+
+impl ConfigArgs {
+    /// The config, with `--backend` in place of its backend.
+    pub fn load(&self) -> Result<Config> {
+        let mut config = Config::load(&self.config)?;
+        if let Some(kind) = self.backend {
+            config.backend = kind;
+            backend::check_devices(kind, &config.devices).with_context(|| {
+                format!(
+                    "--backend {}: {}'s `devices` are for another backend; remove them or pass devices of this one",
+                    kind.name(),
+                    self.config.display()
+                )
+            })?;
+        }
+        Ok(config)
+    }
+
+    /// `--backend` as given, for a command line that runs this one again (`sweep --slurm`).
+    pub fn backend_args(&self) -> Vec<String> {
+        self.backend
+            .map(|kind| vec!["--backend".to_string(), kind.name().to_string()])
+            .unwrap_or_default()
+    }
+}
+
+/// Prints `value` as one line of JSON on stdout.
+pub fn print_json(value: &impl serde::Serialize) -> Result<()> {
+    println!("{}", serde_json::to_string(value)?);
+    Ok(())
 }
 
 /// What a training command (`train`, `sweep`) does with what an earlier run left behind.

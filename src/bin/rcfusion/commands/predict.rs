@@ -9,6 +9,7 @@ use rcfusion::data::depth::Intrinsics;
 use rcfusion::predict::{
     DepthInput, Pair, Predictor, pairs_in_dir, pairs_in_list, print_many, print_one,
 };
+use rcfusion::progress;
 
 #[derive(Args)]
 pub struct PredictArgs {
@@ -89,7 +90,9 @@ pub fn exec(args: PredictArgs) -> Result<()> {
             return print_one(&predictor.predict(&pair, args.top_k)?, args.json);
         }
     };
-    let answers = predictor.predict_many(&pairs, args.top_k, args.batch);
+    let job = progress::Job::new("predict", pairs.len() as u64, "pairs");
+    let answers = predictor.predict_many(&pairs, args.top_k, args.batch, &job);
+    job.finish();
     let failed = print_many(&pairs, answers, args.json)?;
     if failed > 0 {
         bail!("{failed} of {} pairs could not be predicted", pairs.len());

@@ -34,9 +34,14 @@ pub struct ServeArgs {
     /// JSON lines on stdin and stdout instead of HTTP.
     #[arg(long)]
     stdio: bool,
-    /// Backend, overriding the config's: flex, ndarray or wgpu.
+    /// Backend, overriding the config's: flex, ndarray or wgpu (cuda in a build with the cuda
+    /// feature).
     #[arg(long, value_enum)]
     backend: Option<BackendKind>,
+    /// The HTTP request log on stderr, a line per request (route, status, pairs, queue wait,
+    /// inference time): text or json. -q turns it off.
+    #[arg(long, value_enum, default_value = "text")]
+    log_format: serve::LogFormat,
 }
 
 pub fn exec(args: ServeArgs) -> Result<()> {
@@ -63,6 +68,7 @@ pub fn exec(args: ServeArgs) -> Result<()> {
         queue: args.queue,
         max_body: args.max_body_mib << 20,
         top_k: args.top_k,
+        log_format: Some(args.log_format),
     };
     let model = args.model;
     let open: serve::Open = Box::new(move || {

@@ -1,21 +1,17 @@
 //! `rcfusion sweep`.
 
-use std::path::PathBuf;
-
 use anyhow::{Context, Result};
 use clap::Args;
-use rcfusion::config::Config;
 use rcfusion::runs::parse_splits;
 use rcfusion::sweep::{self, Axis, Options};
 use rcfusion::train;
 
-use super::ExistingArgs;
+use super::{ConfigArgs, ExistingArgs};
 
 #[derive(Args)]
 pub struct SweepArgs {
-    /// TOML config ([model], [data], [train]): what every grid point starts from.
-    #[arg(long, value_name = "FILE")]
-    config: PathBuf,
+    #[command(flatten)]
+    config: ConfigArgs,
     /// One axis of the grid, as key=value,value: any [model] or [train] key (dotted for a
     /// sub-table, as train.max_norm_axes.classifier), values as TOML literals. Repeat it for
     /// more axes.
@@ -40,7 +36,7 @@ pub struct SweepArgs {
 }
 
 pub fn exec(args: SweepArgs) -> Result<()> {
-    let config = Config::load(&args.config)?;
+    let config = args.config.load()?;
     let axes: Vec<Axis> = args
         .grid
         .iter()
@@ -51,10 +47,11 @@ pub fn exec(args: SweepArgs) -> Result<()> {
     // Every point's config is checked before anything is trained or written.
     for point in &points {
         sweep::point_config(&config, point)
-            .with_context(|| format!("config {}", args.config.display()))?;
+            .with_context(|| format!("config {}", args.config.config.display()))?;
     }
     if args.slurm {
-        let mut sweep_args = vec!["--config".to_string(), absolute(&args.config)?];
+        let mut sweep_args = vec!["--config".to_string(), absolute(&args.config.config)?];
+        sweep_args.extend(args.config.backend_args());
         for g in &args.grid {
             sweep_args.extend(["--grid".to_string(), g.clone()]);
         }

@@ -28,6 +28,9 @@ pub struct SynthArgs {
     /// Largest crop side in pixels.
     #[arg(long, default_value_t = SynthSpec::default().crop[1])]
     max_crop: u32,
+    /// Print one JSON object: {"out", "frames", "categories", "instances", "frames_per_instance", "seed"}.
+    #[arg(long)]
+    json: bool,
 }
 
 pub fn exec(args: SynthArgs) -> Result<()> {
@@ -39,6 +42,16 @@ pub fn exec(args: SynthArgs) -> Result<()> {
         crop: [args.min_crop, args.max_crop],
     };
     let frames = generate(&args.out, &spec)?;
+    if args.json {
+        return super::print_json(&serde_json::json!({
+            "out": args.out,
+            "frames": frames,
+            "categories": spec.categories,
+            "instances": spec.instances,
+            "frames_per_instance": spec.frames,
+            "seed": spec.seed,
+        }));
+    }
     println!("wrote {frames} frames to {}", args.out.display());
     Ok(())
 }

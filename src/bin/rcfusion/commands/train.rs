@@ -1,52 +1,90 @@
 //! `rcfusion train`.
 
-use std::path::PathBuf;
-
 use anyhow::{Context, Result};
 use clap::Args;
-use rcfusion::config::Config;
 use rcfusion::recorded;
 use rcfusion::runs::parse_splits;
-use rcfusion::train;
+use rcfusion::train::{self, Event};
+use serde_json::json;
 
-use super::ExistingArgs;
+use super::{ConfigArgs, ExistingArgs};
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// TOML config ([model], [data], [train]).
-    #[arg(long, value_name = "FILE")]
-    config: PathBuf,
+    #[command(flatten)]
+    config: ConfigArgs,
     /// Splits to train: 3, 1-10 or 1,4,7.
     #[arg(long, alias = "split", default_value = "1")]
     splits: String,
     #[command(flatten)]
     existing: ExistingArgs,
+    /// Print one JSON object per line on stdout: each epoch as metrics.jsonl records it, with
+    /// "split", "stage" and "epochs" ({"split", "stage", "epochs", "epoch", "learning_rate",
+    /// "train_loss", "train_accuracy", "validation_accuracy", "validation_loss",
+    /// "pairs_per_s"}), then {"summary": {"output", "splits": [{"split", "stage",
+    /// "best_validation", "checkpoint"}]}}.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The `--json` line of a finished epoch (the stages are in the summary); steps go to stderr
+/// as lines.
+fn print_epoch_json(event: &Event) {
+    match event {
+        Event::Epoch {
+            split,
+            stage,
+            epochs,
+            metrics,
+        } => {
+            let mut line = serde_json::to_value(metrics).expect("epoch metrics serialise");
+            line["split"] = json!(split);
+            line["stage"] = json!(stage.name());
+            line["epochs"] = json!(epochs);
+            println!("{line}");
+        }
+        Event::Stage { .. } => {}
+        Event::Step { .. } => train::say(event),
+    }
 }
 
 pub fn exec(args: TrainArgs) -> Result<()> {
-    let config = Config::load(&args.config)?;
+    let config = args.config.load()?;
     config
         .training()
         .check()
-        .with_context(|| format!("config {}", args.config.display()))?;
+        .with_context(|| format!("config {}", args.config.config.display()))?;
     let splits = parse_splits(&args.splits)?;
     train::install_interrupt_handler()?;
-    recorded::train(
+    let observer: train::Observer = if args.json {
+        &print_epoch_json
+    } else {
+        &train::say
+    };
+    let trained = recorded::train(
         &config,
         &splits,
         args.existing.existing(),
         args.existing.break_lock,
         std::env::args().collect(),
-        |split, stage, best| match best {
-            Some(best) => println!(
-                "split {split} {}: best validation accuracy {:.1}%",
-                stage.name(),
-                100.0 * best
-            ),
-            None => println!(
-                "split {split} {}: trained without validation; the last epoch is kept",
-                stage.name()
-            ),
-        },
-    )
+        observer,
+    )?;
+    if args.json {
+        let runs = rcfusion::runs::RunDir::new(&config.train.output);
+        let stages: Vec<_> = trained
+            .iter()
+            .map(|&(split, stage, best)| {
+                json!({
+                    "split": split,
+                    "stage": stage.name(),
+                    "best_validation": best,
+                    "checkpoint": runs.best_checkpoint(split, stage),
+                })
+            })
+            .collect();
+        super::print_json(&json!({
+            "summary": {"output": config.train.output, "splits": stages}
+        }))?;
+    }
+    Ok(())
 }
