@@ -682,7 +682,7 @@ fn timing_check(
                 "all pairs, an upper bound until preprocessed".to_string(),
             )
         }));
-    let job = progress::Job::spinner("check: timing a training step", "steps");
+    let job = progress::Job::spinner("check: timing a training step");
     let start = Instant::now();
     let rate = train::synthetic_steps(
         &config.training(),
@@ -697,7 +697,6 @@ fn timing_check(
         step()?;
         Ok(batch as f64 / started.elapsed().as_secs_f64())
     });
-    job.inc(2);
     job.finish();
     match (rate, pairs) {
         (Ok(rate), Some((n, what))) => {

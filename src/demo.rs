@@ -48,7 +48,8 @@ pub fn run(out: &Path, backend: Option<BackendKind>) -> Result<()> {
     predict_first_test_pair(&config)?;
     let runs = RunDir::new(&config.train.output);
     println!(
-        "figures: {} and {}",
+        "report: {} (figures in {} and {})",
+        runs.report_dir().join("index.html").display(),
         runs.report_dir().display(),
         runs.split_report_dir(1).display()
     );

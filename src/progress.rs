@@ -76,6 +76,8 @@ pub struct Job {
     started: Instant,
     /// Whether a plain line is said at the end where no bar was drawn.
     line: bool,
+    /// Whether the job counts its items (a spinner does not).
+    counted: bool,
 }
 
 impl Job {
@@ -93,6 +95,7 @@ impl Job {
             unit,
             started: Instant::now(),
             line: true,
+            counted: true,
         }
     }
 
@@ -104,12 +107,14 @@ impl Job {
             unit: "",
             started: Instant::now(),
             line: false,
+            counted: false,
         }
     }
 
     /// A job whose size is not known ahead: a spinner with the time so far on a terminal.
-    pub fn spinner(label: impl Into<String>, unit: &'static str) -> Job {
-        let job = Job::new(label, 0, unit);
+    pub fn spinner(label: impl Into<String>) -> Job {
+        let mut job = Job::new(label, 0, "");
+        job.counted = false;
         job.bar.set_style(
             ProgressStyle::with_template("{prefix} {spinner} {elapsed} {msg}")
                 .expect("valid template"),
@@ -139,14 +144,19 @@ impl Job {
     pub fn finish(self) {
         let drawn = !self.bar.is_hidden();
         self.bar.finish_and_clear();
-        if !drawn && self.line {
+        if drawn || !self.line {
+            return;
+        }
+        let seconds = self.started.elapsed().as_secs_f64();
+        if self.counted {
             say(format_args!(
-                "{}: {} {} in {:.1} s",
+                "{}: {} {} in {seconds:.1} s",
                 self.label,
                 self.bar.position(),
-                self.unit,
-                self.started.elapsed().as_secs_f64()
+                self.unit
             ));
+        } else {
+            say(format_args!("{}: done in {seconds:.1} s", self.label));
         }
     }
 }

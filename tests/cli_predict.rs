@@ -200,3 +200,139 @@ fn corrupt_or_foreign_checkpoints_are_clear_errors() {
         assert!(!err.contains("panicked"), "{err}");
     }
 }
+
+/// A synthetic 160×120 frame: a colour gradient with texture, and a tilted plane of depth with
+/// a bump and a hole of missing depth.
+fn write_frame(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let (w, h) = (160u32, 120u32);
+    let rgb = image::RgbImage::from_fn(w, h, |x, y| {
+        let t = ((x * 7 + y * 13) % 32) as u8;
+        image::Rgb([(x + t as u32) as u8, (y * 2) as u8, (255 - x) as u8 ^ t])
+    });
+    let depth = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(w, h, |x, y| {
+        let (dx, dy) = (x as f64 - 60.0, y as f64 - 50.0);
+        let bump = 120.0 * (-(dx * dx + dy * dy) / 300.0).exp();
+        let hole = (100..110).contains(&x) && (70..80).contains(&y);
+        let mm = 700.0 + 2.0 * x as f64 + 3.0 * y as f64 - bump;
+        image::Luma([if hole { 0 } else { mm as u16 }])
+    });
+    let (rgb_path, depth_path) = (dir.join("frame_rgb.png"), dir.join("frame_depth.png"));
+    rgb.save(&rgb_path).unwrap();
+    depth.save(&depth_path).unwrap();
+    (rgb_path, depth_path)
+}
+
+#[test]
+fn each_box_of_a_frame_answers_as_its_crop_and_loc_do_even_at_the_edges() {
+    let case = common::case("gru_all_64");
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = case.write_native(dir.path(), "model");
+    let checkpoint = checkpoint.to_str().unwrap();
+    let (frame_rgb, frame_depth) = write_frame(dir.path());
+    // Inside; over the left and bottom edges; over the right and top edges; outside.
+    let boxes = [
+        [30, 20, 50, 40],
+        [-10, 90, 40, 50],
+        [140, -5, 40, 30],
+        [200, 0, 10, 10],
+    ];
+    let regions = [[30, 20, 50, 40], [0, 90, 30, 30], [140, 0, 20, 25]];
+    let boxes_file = dir.path().join("boxes.json");
+    std::fs::write(
+        &boxes_file,
+        serde_json::json!({ "boxes": boxes }).to_string(),
+    )
+    .unwrap();
+    let intrinsics = "300,310,80,60";
+    let out = rcfusion(&[
+        "predict",
+        "--checkpoint",
+        checkpoint,
+        "--frame-rgb",
+        frame_rgb.to_str().unwrap(),
+        "--frame-depth",
+        frame_depth.to_str().unwrap(),
+        "--boxes",
+        boxes_file.to_str().unwrap(),
+        "--intrinsics",
+        intrinsics,
+        "--json",
+    ]);
+    // The box outside the frame fails the command, after every box is answered in order.
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("1 of 4 boxes could not be predicted"), "{err}");
+    let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 4);
+    for (line, asked) in lines.iter().zip(&boxes) {
+        assert_eq!(line["box"], serde_json::json!(asked));
+    }
+    let error = lines[3]["error"].as_str().unwrap();
+    assert!(error.contains("outside the 160×120 frame"), "{error}");
+
+    // Each region cut by hand, with its 1-based corner in a _loc.txt, through predict --depth.
+    let rgb = image::open(&frame_rgb).unwrap().to_rgb8();
+    let depth = image::open(&frame_depth).unwrap().to_luma16();
+    for (i, (line, [x, y, w, h])) in lines.iter().zip(regions).enumerate() {
+        assert_eq!(line["region"], serde_json::json!([x, y, w, h]));
+        assert_eq!(line["clipped"], i > 0);
+        let stem = dir.path().join(format!("box{i}"));
+        let crop = format!("{}_crop.png", stem.display());
+        let depthcrop = format!("{}_depthcrop.png", stem.display());
+        image::imageops::crop_imm(&rgb, x, y, w, h)
+            .to_image()
+            .save(&crop)
+            .unwrap();
+        image::imageops::crop_imm(&depth, x, y, w, h)
+            .to_image()
+            .save(&depthcrop)
+            .unwrap();
+        std::fs::write(
+            format!("{}_loc.txt", stem.display()),
+            format!("{},{}", x + 1, y + 1),
+        )
+        .unwrap();
+        let expected = stdout_json(&rcfusion(&[
+            "predict",
+            "--checkpoint",
+            checkpoint,
+            "--rgb",
+            &crop,
+            "--depth",
+            &depthcrop,
+            "--intrinsics",
+            intrinsics,
+            "--json",
+        ]));
+        let expected: Vec<f64> = probabilities(&expected).iter().map(|&p| p as f64).collect();
+        let found = probabilities(line);
+        assert!(
+            max_abs_diff(&found, &expected) < 1e-5,
+            "box {i}: {found:?} vs {expected:?}"
+        );
+    }
+    // The location matters: the interior box's crop read as if at the frame's origin differs.
+    let at_origin = stdout_json(&rcfusion(&[
+        "predict",
+        "--checkpoint",
+        checkpoint,
+        "--rgb",
+        &format!("{}_crop.png", dir.path().join("box0").display()),
+        "--depth",
+        &format!("{}_depthcrop.png", dir.path().join("box0").display()),
+        "--loc",
+        "1,1",
+        "--intrinsics",
+        intrinsics,
+        "--json",
+    ]));
+    let origin: Vec<f64> = probabilities(&at_origin)
+        .iter()
+        .map(|&p| p as f64)
+        .collect();
+    assert!(max_abs_diff(&probabilities(&lines[0]), &origin) > 1e-4);
+}

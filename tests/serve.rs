@@ -819,3 +819,40 @@ fn stdio_answers_in_order_and_reports_bad_lines_without_stopping() {
     );
     assert!(error(6).contains("rgb_png is not base64"), "{}", error(6));
 }
+
+#[test]
+fn a_body_that_stops_arriving_is_answered_408_and_its_connection_closed() {
+    let model = Model::new("gru_all_64");
+    let server = Server::start(&model, &["--body-timeout-s", "1"]);
+    let mut stream = std::net::TcpStream::connect(server.address).unwrap();
+    stream
+        .write_all(
+            b"POST /v2/models/rcfusion/infer HTTP/1.1\r\nHost: localhost\r\n\
+              Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{\"inputs\": [",
+        )
+        .unwrap();
+    let sent = Instant::now();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    // The answer, then the end of the stream: the server closed the connection.
+    let mut answer = String::new();
+    std::io::Read::read_to_string(&mut stream, &mut answer).unwrap();
+    let waited = sent.elapsed();
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(answer.contains("--body-timeout-s"), "{answer}");
+    assert!(
+        waited >= Duration::from_millis(900) && waited < Duration::from_secs(15),
+        "{waited:?}"
+    );
+    // The server goes on serving.
+    assert_eq!(server.get("/v2/health/ready").0, 200);
+    let err = common::failure(rcfusion(&[
+        "serve",
+        "--checkpoint",
+        &model.checkpoint,
+        "--body-timeout-s",
+        "0",
+    ]));
+    assert!(err.contains("--body-timeout-s must be"), "{err}");
+}

@@ -172,6 +172,7 @@ pub fn measure(
         queue: 4 * clients,
         max_body: 64 << 20,
         top_k: 1,
+        body_timeout: Duration::from_secs(30),
         log_format: None,
     };
     let (config_for_server, server_classes) = (config.clone(), classes);

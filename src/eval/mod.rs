@@ -292,15 +292,13 @@ pub fn evaluate(setup: &Setup, splits: &[u32], figures: &Figures) -> Result<Eval
                     .iter()
                     .map(|&i| set.samples[i].label)
                     .collect();
-                let job =
-                    Job::spinner(format!("t-SNE split {split} {}", stage.name()), "embedding");
+                let job = Job::spinner(format!("t-SNE split {split} {}", stage.name()));
                 let embedded = embedding::tsne(
                     &inference.features,
                     &labels,
                     figures.tsne_points,
                     setup.seed,
                 );
-                job.inc(1);
                 job.finish();
                 if let Some(e) = embedded {
                     let labels: Vec<usize> = e.rows.iter().map(|&r| labels[r]).collect();

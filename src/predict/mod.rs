@@ -24,10 +24,12 @@ use crate::model::{Modality, ModelConfig};
 use crate::model::{Network, NetworkConfig, import};
 use crate::progress::Job;
 
+mod frame;
 mod output;
 mod pairs;
 
-pub use output::{print_many, print_one};
+pub use frame::{Frame, PixelBox, Region, read_boxes};
+pub use output::{print_boxes, print_many, print_one};
 pub use pairs::{DepthInput, Pair, pairs_in_dir, pairs_in_list};
 
 /// What a PyTorch state dict does not say itself: the `[model]` settings it was built with
@@ -327,23 +329,64 @@ impl Predictor {
     ) -> Vec<Result<Prediction>> {
         let mut answers = Vec::with_capacity(pairs.len());
         for chunk in pairs.chunks(batch.max(1)) {
-            let inputs: Vec<Result<PreparedPair>> =
-                chunk.par_iter().map(|pair| self.inputs(pair)).collect();
-            let ready: Vec<&PreparedPair> = inputs.iter().filter_map(|r| r.as_ref().ok()).collect();
-            let mut rows = self.probabilities(&ready).map(Vec::into_iter);
-            for input in inputs {
-                answers.push(input.and_then(|_| match &mut rows {
+            let inputs = chunk.par_iter().map(|pair| self.inputs(pair)).collect();
+            answers.extend(self.answer(inputs, top_k));
+            job.inc(chunk.len() as u64);
+        }
+        answers
+    }
+
+    /// Predicts the regions of `frame` that `boxes` cover, `batch` at a time: each box clipped
+    /// to the frame and cut from both images, its raw depth located at its corner. A box
+    /// outside the frame gets its error and the others still get answers.
+    pub fn predict_regions(
+        &self,
+        frame: &Frame,
+        boxes: &[PixelBox],
+        top_k: usize,
+        batch: usize,
+        job: &Job,
+    ) -> Vec<Result<(Region, Prediction)>> {
+        let mut answers = Vec::with_capacity(boxes.len());
+        for chunk in boxes.chunks(batch.max(1)) {
+            let regions: Vec<Result<Region>> = chunk.iter().map(|&b| frame.clip(b)).collect();
+            let inputs = regions
+                .par_iter()
+                .map(|r| match r {
+                    Ok(r) => self.spec.prepare(frame.cut(*r)),
+                    Err(e) => Err(anyhow::anyhow!("{e:#}")),
+                })
+                .collect();
+            let predictions = self.answer(inputs, top_k);
+            answers.extend(
+                regions
+                    .into_iter()
+                    .zip(predictions)
+                    .map(|(r, p)| Ok((r?, p?))),
+            );
+            job.inc(chunk.len() as u64);
+        }
+        answers
+    }
+
+    /// One forward pass over the inputs that could be prepared; each answer in order, or the
+    /// reason it has none.
+    fn answer(&self, inputs: Vec<Result<PreparedPair>>, top_k: usize) -> Vec<Result<Prediction>> {
+        let ready: Vec<&PreparedPair> = inputs.iter().filter_map(|r| r.as_ref().ok()).collect();
+        let mut rows = self.probabilities(&ready).map(Vec::into_iter);
+        inputs
+            .into_iter()
+            .map(|input| {
+                input.and_then(|_| match &mut rows {
                     Ok(rows) => Ok(rank(
                         &self.info.classes,
                         rows.next().expect("one row per readable pair"),
                         top_k,
                     )),
                     Err(e) => Err(anyhow::anyhow!("{e:#}")),
-                }));
-            }
-            job.inc(chunk.len() as u64);
-        }
-        answers
+                })
+            })
+            .collect()
     }
 
     /// Class probabilities for normalised input pairs, one forward pass, one row per pair.

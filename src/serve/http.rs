@@ -49,6 +49,8 @@ pub struct Shared {
     pub default_top_k: usize,
     /// The largest request body, in bytes.
     pub max_body: usize,
+    /// How long a request body may take to arrive (408 after it).
+    pub body_timeout: Duration,
     pub log_format: Option<LogFormat>,
 }
 
@@ -233,6 +235,13 @@ async fn infer(
     let mut response = infer_pairs(&shared, &name, body, &mut served)
         .await
         .unwrap_or_else(IntoResponse::into_response);
+    // A client too slow to send its body loses its connection, not only its request.
+    if response.status() == StatusCode::REQUEST_TIMEOUT {
+        response.headers_mut().insert(
+            header::CONNECTION,
+            header::HeaderValue::from_static("close"),
+        );
+    }
     response.extensions_mut().insert(served);
     response
 }
@@ -245,7 +254,17 @@ async fn infer_pairs(
     served: &mut Served,
 ) -> Result<Response, Failure> {
     let loaded = model(shared, name)?;
-    let body = read_body(body, shared.max_body).await?;
+    let body = tokio::time::timeout(shared.body_timeout, read_body(body, shared.max_body))
+        .await
+        .map_err(|_| {
+            Failure(
+                StatusCode::REQUEST_TIMEOUT,
+                format!(
+                    "the request body did not arrive within {} s (--body-timeout-s)",
+                    shared.body_timeout.as_secs_f64()
+                ),
+            )
+        })??;
     let asked = Asked {
         modality: loaded.spec.modality,
         classes: loaded.classes.len(),
@@ -356,6 +375,7 @@ mod tests {
             metrics,
             default_top_k: 5,
             max_body: 1 << 20,
+            body_timeout: Duration::from_secs(30),
             log_format: None,
         }))
     }

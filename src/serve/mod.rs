@@ -46,6 +46,9 @@ pub struct Options {
     pub max_body: usize,
     /// Classes listed when a request does not say `top_k`.
     pub top_k: usize,
+    /// How long a request body may take to arrive: a client still sending after it gets 408
+    /// and its connection closed.
+    pub body_timeout: std::time::Duration,
     /// The request log's format; none logs nothing (`bench --mode serve`, whose clients would
     /// time the log).
     pub log_format: Option<LogFormat>,
@@ -128,6 +131,7 @@ pub async fn serve_http(
         metrics: metrics.clone(),
         default_top_k: options.top_k,
         max_body: options.max_body,
+        body_timeout: options.body_timeout,
         log_format: options.log_format,
     });
     let (loaded_tx, loaded_rx) = oneshot::channel();

@@ -7,7 +7,8 @@ use clap::Args;
 use rcfusion::backend::{self, BackendKind};
 use rcfusion::data::depth::Intrinsics;
 use rcfusion::predict::{
-    DepthInput, Pair, Predictor, pairs_in_dir, pairs_in_list, print_many, print_one,
+    DepthInput, Frame, Pair, Predictor, pairs_in_dir, pairs_in_list, print_boxes, print_many,
+    print_one, read_boxes,
 };
 use rcfusion::progress;
 
@@ -41,14 +42,29 @@ pub struct PredictArgs {
     /// the list (tab-separated works too).
     #[arg(long, value_name = "FILE", conflicts_with_all = ["rgb", "normals", "depth"])]
     list: Option<PathBuf>,
-    /// Pairs per forward pass with --input-dir / --list.
+    /// Or a full colour frame (PNG), with --frame-depth and --boxes: each box is cut from
+    /// both frames and classified, its place in the frame located as a crop's _loc.txt does.
+    #[arg(long, value_name = "PNG", requires = "frame_depth",
+          conflicts_with_all = ["rgb", "normals", "depth", "loc", "input_dir", "list"])]
+    frame_rgb: Option<PathBuf>,
+    /// The raw 16-bit millimetre depth frame registered to --frame-rgb (the same size).
+    #[arg(long, value_name = "PNG", requires = "frame_rgb")]
+    frame_depth: Option<PathBuf>,
+    /// With --frame-rgb: the boxes, a JSON list of [x, y, w, h] pixel boxes (0-based top-left
+    /// corner) or {"boxes": [...]}; one answer per box, in order. A box reaching past the
+    /// frame is clipped to it, and the answer says so. Default: the whole frame.
+    #[arg(long, value_name = "JSON", requires = "frame_rgb")]
+    boxes: Option<PathBuf>,
+    /// Pairs (or boxes) per forward pass with --input-dir / --list / --boxes.
     #[arg(long, default_value_t = 16, value_name = "N")]
     batch: usize,
     /// How many of the most probable classes to list.
     #[arg(long, default_value_t = 5, value_name = "N")]
     top_k: usize,
     /// Print JSON: {"top": [{"label", "probability"}], "probabilities": [...]}; with
-    /// --input-dir / --list one line per pair, with "rgb" and "depth" (or "error").
+    /// --input-dir / --list one line per pair, with "rgb" and "depth" (or "error"); with
+    /// --boxes one line per box, with "box" (as asked), "region" (the part inside the frame,
+    /// classified) and "clipped" (or "error").
     #[arg(long)]
     json: bool,
     /// Backend, overriding the config's: flex, ndarray or wgpu.
@@ -74,6 +90,21 @@ pub fn exec(args: PredictArgs) -> Result<()> {
             .map(Intrinsics::parse)
             .transpose()?,
     );
+    if let (Some(rgb), Some(depth)) = (&args.frame_rgb, &args.frame_depth) {
+        let frame = Frame::read(rgb, depth)?;
+        let boxes = match &args.boxes {
+            Some(path) => read_boxes(path)?,
+            None => vec![frame.whole()],
+        };
+        let job = progress::Job::new("predict", boxes.len() as u64, "boxes");
+        let answers = predictor.predict_regions(&frame, &boxes, args.top_k, args.batch, &job);
+        job.finish();
+        let failed = print_boxes(&boxes, answers, args.json)?;
+        if failed > 0 {
+            bail!("{failed} of {} boxes could not be predicted", boxes.len());
+        }
+        return Ok(());
+    }
     let pairs = match (&args.input_dir, &args.list) {
         (Some(dir), _) => pairs_in_dir(dir)?,
         (None, Some(list)) => pairs_in_list(list)?,

@@ -3,7 +3,7 @@
 use std::net::SocketAddr;
 use std::time::Duration;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use rcfusion::backend::{self, BackendKind};
 use rcfusion::predict::Predictor;
@@ -38,6 +38,10 @@ pub struct ServeArgs {
     /// feature).
     #[arg(long, value_enum)]
     backend: Option<BackendKind>,
+    /// Seconds a request body may take to arrive once its headers have: a client still
+    /// sending after that gets 408 and its connection closed.
+    #[arg(long, default_value_t = 30.0, value_name = "S")]
+    body_timeout_s: f64,
     /// The HTTP request log on stderr, a line per request (route, status, pairs, queue wait,
     /// inference time): text or json. -q turns it off.
     #[arg(long, value_enum, default_value = "text")]
@@ -55,6 +59,10 @@ pub fn exec(args: ServeArgs) -> Result<()> {
             bail!("{name} must be at least 1");
         }
     }
+    let body_timeout = Duration::try_from_secs_f64(args.body_timeout_s)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .context("--body-timeout-s must be a positive number of seconds")?;
     let config = args.model.config()?;
     let kind = args
         .backend
@@ -68,6 +76,7 @@ pub fn exec(args: ServeArgs) -> Result<()> {
         queue: args.queue,
         max_body: args.max_body_mib << 20,
         top_k: args.top_k,
+        body_timeout,
         log_format: Some(args.log_format),
     };
     let model = args.model;
