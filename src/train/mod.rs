@@ -104,8 +104,8 @@ pub enum Event<'a> {
 /// Hears training's [`Event`]s.
 pub type Observer<'a> = &'a (dyn Fn(&Event) + Sync);
 
-/// The events as lines: per epoch on stderr, per step too with `-v`, neither with `-q`; each
-/// finished stage's result on stdout.
+/// The events as lines on stderr: a line per epoch and per stage, per step too with `-v`;
+/// nothing with `-q`.
 pub fn say(event: &Event) {
     match *event {
         Event::Step {
@@ -143,17 +143,19 @@ pub fn say(event: &Event) {
                 m.pairs_per_s
             ));
         }
-        Event::Stage { split, stage, best } => match best {
-            Some(best) => println!(
-                "split {split} {}: best validation accuracy {:.1}%",
-                stage.name(),
-                100.0 * best
-            ),
-            None => println!(
-                "split {split} {}: trained without validation; the last epoch is kept",
-                stage.name()
-            ),
-        },
+        Event::Stage { split, stage, best } => progress::say(format_args!(
+            "split {split} {}: {}",
+            stage.name(),
+            outcome(best)
+        )),
+    }
+}
+
+/// What a finished stage's best validation accuracy says of it.
+pub fn outcome(best: Option<f64>) -> String {
+    match best {
+        Some(best) => format!("best validation accuracy {:.1}%", 100.0 * best),
+        None => "trained without validation; the last epoch is kept".into(),
     }
 }
 

@@ -48,6 +48,16 @@ fn print_epoch_json(event: &Event) {
     }
 }
 
+/// Each finished stage's result on stdout, the other events as progress lines on stderr.
+fn print_text(event: &Event) {
+    match event {
+        Event::Stage { split, stage, best } => {
+            println!("split {split} {}: {}", stage.name(), train::outcome(*best))
+        }
+        _ => train::say(event),
+    }
+}
+
 pub fn exec(args: TrainArgs) -> Result<()> {
     let config = args.config.load()?;
     config
@@ -59,7 +69,7 @@ pub fn exec(args: TrainArgs) -> Result<()> {
     let observer: train::Observer = if args.json {
         &print_epoch_json
     } else {
-        &train::say
+        &print_text
     };
     let trained = recorded::train(
         &config,
