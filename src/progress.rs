@@ -76,8 +76,6 @@ pub struct Job {
     started: Instant,
     /// Whether a plain line is said at the end where no bar was drawn.
     line: bool,
-    /// Whether the job counts its items (a spinner does not).
-    counted: bool,
 }
 
 impl Job {
@@ -95,7 +93,6 @@ impl Job {
             unit,
             started: Instant::now(),
             line: true,
-            counted: true,
         }
     }
 
@@ -107,14 +104,13 @@ impl Job {
             unit: "",
             started: Instant::now(),
             line: false,
-            counted: false,
         }
     }
 
-    /// A job whose size is not known ahead: a spinner with the time so far on a terminal.
+    /// A job whose size is not known ahead (it counts no unit): a spinner with the time so
+    /// far on a terminal.
     pub fn spinner(label: impl Into<String>) -> Job {
-        let mut job = Job::new(label, 0, "");
-        job.counted = false;
+        let job = Job::new(label, 0, "");
         job.bar.set_style(
             ProgressStyle::with_template("{prefix} {spinner} {elapsed} {msg}")
                 .expect("valid template"),
@@ -136,10 +132,6 @@ impl Job {
         self.bar.inc(n);
     }
 
-    pub fn set_message(&self, message: impl Into<std::borrow::Cow<'static, str>>) {
-        self.bar.set_message(message);
-    }
-
     /// Clears the bar; without a terminal, says what was done.
     pub fn finish(self) {
         let drawn = !self.bar.is_hidden();
@@ -148,7 +140,7 @@ impl Job {
             return;
         }
         let seconds = self.started.elapsed().as_secs_f64();
-        if self.counted {
+        if !self.unit.is_empty() {
             say(format_args!(
                 "{}: {} {} in {seconds:.1} s",
                 self.label,

@@ -71,11 +71,9 @@ pub fn read_boxes(path: &Path) -> Result<Vec<PixelBox>> {
         .enumerate()
         .map(|(i, b)| {
             let what = format!("{} box {}", path.display(), i + 1);
-            let values: Option<Vec<i64>> = b
+            let values: Vec<i64> = b
                 .as_array()
-                .map(|a| a.iter().map(Value::as_i64).collect::<Option<Vec<_>>>())
-                .unwrap_or(None);
-            let values = values
+                .and_then(|a| a.iter().map(Value::as_i64).collect())
                 .with_context(|| format!("{what}: expected [x, y, w, h] integers, got {b}"))?;
             PixelBox::from_values(&values, &what)
         })
@@ -138,11 +136,9 @@ impl Frame {
     /// The part of `b` inside the frame; an error where it has none.
     pub fn clip(&self, b: PixelBox) -> Result<Region> {
         let (w, h) = (self.rgb.width() as i64, self.rgb.height() as i64);
+        let (right, bottom) = (b.x.saturating_add(b.width), b.y.saturating_add(b.height));
         let (x0, y0) = (b.x.max(0), b.y.max(0));
-        let (x1, y1) = (
-            b.x.saturating_add(b.width).min(w),
-            b.y.saturating_add(b.height).min(h),
-        );
+        let (x1, y1) = (right.min(w), bottom.min(h));
         if x1 <= x0 || y1 <= y0 {
             bail!(
                 "box [{}, {}, {}, {}] lies outside the {w}×{h} frame",
@@ -157,7 +153,7 @@ impl Frame {
             y: y0 as u32,
             width: (x1 - x0) as u32,
             height: (y1 - y0) as u32,
-            clipped: (x0, y0, x1, y1) != (b.x, b.y, b.x + b.width, b.y + b.height),
+            clipped: (x0, y0, x1, y1) != (b.x, b.y, right, bottom),
         })
     }
 
@@ -228,6 +224,17 @@ mod tests {
             height: 2,
         });
         assert!(format!("{:#}", outside.unwrap_err()).contains("outside the 6×4 frame"));
+        // A box whose size overflows i64 is clipped, not a panic.
+        let huge = f
+            .clip(PixelBox {
+                x: 2,
+                y: 1,
+                width: i64::MAX,
+                height: i64::MAX,
+            })
+            .unwrap();
+        assert_eq!(huge.as_array(), [2, 1, 4, 3]);
+        assert!(huge.clipped);
     }
 
     #[test]

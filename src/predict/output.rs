@@ -41,6 +41,40 @@ struct Line<'a> {
     error: Option<String>,
 }
 
+/// The best class and its probability, as a text line shows it.
+fn best(p: &Prediction) -> String {
+    format!(
+        "{} ({:.2}%)",
+        p.top.first().map_or("", |r| r.label.as_str()),
+        100.0 * p.top.first().map_or(0.0, |r| r.probability)
+    )
+}
+
+/// One answer of many: with `json` its JSON line (`line`, from the answer or its error) on
+/// stdout; else `text` on stdout, or the error after `failed` on stderr. Returns whether it
+/// failed.
+fn print_answer<P>(
+    answer: Result<P>,
+    json: bool,
+    line: impl FnOnce(Option<&P>, Option<String>) -> serde_json::Result<String>,
+    text: impl FnOnce(&P) -> String,
+    failed: &str,
+) -> Result<bool> {
+    match (answer, json) {
+        (Ok(p), true) => println!("{}", line(Some(&p), None)?),
+        (Ok(p), false) => println!("{}", text(&p)),
+        (Err(e), true) => {
+            println!("{}", line(None, Some(format!("{e:#}")))?);
+            return Ok(true);
+        }
+        (Err(e), false) => {
+            eprintln!("{failed}: {e:#}");
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}
+
 /// One line per pair (the best class, or the JSON line); a pair that failed is reported on
 /// stderr, or as a JSON line with `error`. Returns how many failed.
 pub fn print_many(pairs: &[Pair], answers: Vec<Result<Prediction>>, json: bool) -> Result<usize> {
@@ -48,31 +82,18 @@ pub fn print_many(pairs: &[Pair], answers: Vec<Result<Prediction>>, json: bool) 
     for (pair, answer) in pairs.iter().zip(answers) {
         let (rgb, depth) = pair.describe();
         let name = |p: Option<&Path>| p.map(|p| p.display().to_string());
-        let line = |prediction, error| Line {
-            rgb: name(rgb),
-            depth: name(depth),
-            prediction,
-            error,
+        let shown = name(rgb).unwrap_or_default();
+        let line = |prediction: Option<&Prediction>, error| {
+            serde_json::to_string(&Line {
+                rgb: name(rgb),
+                depth: name(depth),
+                prediction,
+                error,
+            })
         };
-        match (answer, json) {
-            (Ok(p), true) => println!("{}", serde_json::to_string(&line(Some(&p), None))?),
-            (Ok(p), false) => println!(
-                "{}: {} ({:.2}%)",
-                name(rgb).unwrap_or_default(),
-                p.top.first().map_or("", |r| r.label.as_str()),
-                100.0 * p.top.first().map_or(0.0, |r| r.probability)
-            ),
-            (Err(e), true) => {
-                failed += 1;
-                println!(
-                    "{}",
-                    serde_json::to_string(&line(None, Some(format!("{e:#}"))))?
-                );
-            }
-            (Err(e), false) => {
-                failed += 1;
-                eprintln!("skipped {}: {e:#}", name(rgb).unwrap_or_default());
-            }
+        let text = |p: &Prediction| format!("{shown}: {}", best(p));
+        if print_answer(answer, json, line, text, &format!("skipped {shown}"))? {
+            failed += 1;
         }
     }
     Ok(failed)
@@ -105,48 +126,27 @@ pub fn print_boxes(
     let mut failed = 0;
     for (i, (asked, answer)) in boxes.iter().zip(answers).enumerate() {
         let [x, y, w, h] = asked.as_array();
-        match (answer, json) {
-            (Ok((region, p)), true) => println!(
-                "{}",
-                serde_json::to_string(&BoxLine {
-                    asked: asked.as_array(),
-                    region: Some(region.as_array()),
-                    clipped: Some(region.clipped),
-                    prediction: Some(&p),
-                    error: None,
-                })?
-            ),
-            (Ok((region, p)), false) => {
-                let clipped = if region.clipped {
-                    let [rx, ry, rw, rh] = region.as_array();
-                    format!(" clipped to [{rx}, {ry}, {rw}, {rh}]")
-                } else {
-                    String::new()
-                };
-                println!(
-                    "box {} [{x}, {y}, {w}, {h}]{clipped}: {} ({:.2}%)",
-                    i + 1,
-                    p.top.first().map_or("", |r| r.label.as_str()),
-                    100.0 * p.top.first().map_or(0.0, |r| r.probability)
-                );
-            }
-            (Err(e), true) => {
-                failed += 1;
-                println!(
-                    "{}",
-                    serde_json::to_string(&BoxLine {
-                        asked: asked.as_array(),
-                        region: None,
-                        clipped: None,
-                        prediction: None,
-                        error: Some(format!("{e:#}")),
-                    })?
-                );
-            }
-            (Err(e), false) => {
-                failed += 1;
-                eprintln!("skipped box {} [{x}, {y}, {w}, {h}]: {e:#}", i + 1);
-            }
+        let shown = format!("box {} [{x}, {y}, {w}, {h}]", i + 1);
+        let line = |answered: Option<&(Region, Prediction)>, error| {
+            serde_json::to_string(&BoxLine {
+                asked: asked.as_array(),
+                region: answered.map(|(r, _)| r.as_array()),
+                clipped: answered.map(|(r, _)| r.clipped),
+                prediction: answered.map(|(_, p)| p),
+                error,
+            })
+        };
+        let text = |(region, p): &(Region, Prediction)| {
+            let clipped = if region.clipped {
+                let [rx, ry, rw, rh] = region.as_array();
+                format!(" clipped to [{rx}, {ry}, {rw}, {rh}]")
+            } else {
+                String::new()
+            };
+            format!("{shown}{clipped}: {}", best(p))
+        };
+        if print_answer(answer, json, line, text, &format!("skipped {shown}"))? {
+            failed += 1;
         }
     }
     Ok(failed)
