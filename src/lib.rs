@@ -10,7 +10,8 @@
 //! - [`train`] — the stages, the epoch loop, the optimizer (`[train]`);
 //! - [`eval`], [`predict`], [`serve`], [`export`] — test accuracy with the paper's figures;
 //!   classifying new pairs; the same kept loaded behind HTTP or JSON lines; the network out to
-//!   ONNX and PyTorch;
+//!   ONNX and PyTorch; [`ros2`](mod@ros2) the same as a ROS 2 node, frames and regions in,
+//!   labelled detections out (feature `ros2`);
 //! - [`recorded`], [`sweep`] — a configuration trained as a recorded run; the paper's grid
 //!   search, one recorded run per grid point;
 //! - [`check`], [`bench`](mod@bench), [`demo`] — the preflight before a run; timing the real
@@ -38,6 +39,8 @@ pub mod model;
 pub mod predict;
 pub mod progress;
 pub mod recorded;
+#[cfg(feature = "ros2")]
+pub mod ros2;
 pub mod runs;
 pub mod serve;
 pub mod sweep;

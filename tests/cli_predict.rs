@@ -203,7 +203,7 @@ fn corrupt_or_foreign_checkpoints_are_clear_errors() {
 
 /// A synthetic 160×120 frame: a colour gradient with texture, and a tilted plane of depth with
 /// a bump and a hole of missing depth.
-fn write_frame(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+pub fn write_frame(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
     let (w, h) = (160u32, 120u32);
     let rgb = image::RgbImage::from_fn(w, h, |x, y| {
         let t = ((x * 7 + y * 13) % 32) as u8;
@@ -220,6 +220,33 @@ fn write_frame(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
     rgb.save(&rgb_path).unwrap();
     depth.save(&depth_path).unwrap();
     (rgb_path, depth_path)
+}
+
+/// `predict --frame-rgb --frame-depth --boxes --json` with intrinsics 300,310,80,60.
+pub fn predict_frame(
+    checkpoint: &str,
+    (rgb, depth): (&Path, &Path),
+    boxes: &Path,
+    extra: &[&str],
+) -> Output {
+    let path = |p: &Path| p.to_str().unwrap().to_string();
+    let (rgb, depth, boxes) = (path(rgb), path(depth), path(boxes));
+    let mut args = vec![
+        "predict",
+        "--checkpoint",
+        checkpoint,
+        "--frame-rgb",
+        &rgb,
+        "--frame-depth",
+        &depth,
+        "--boxes",
+        &boxes,
+        "--intrinsics",
+        "300,310,80,60",
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    rcfusion(&args)
 }
 
 #[test]
@@ -244,20 +271,7 @@ fn each_box_of_a_frame_answers_as_its_crop_and_loc_do_even_at_the_edges() {
     )
     .unwrap();
     let intrinsics = "300,310,80,60";
-    let out = rcfusion(&[
-        "predict",
-        "--checkpoint",
-        checkpoint,
-        "--frame-rgb",
-        frame_rgb.to_str().unwrap(),
-        "--frame-depth",
-        frame_depth.to_str().unwrap(),
-        "--boxes",
-        boxes_file.to_str().unwrap(),
-        "--intrinsics",
-        intrinsics,
-        "--json",
-    ]);
+    let out = predict_frame(checkpoint, (&frame_rgb, &frame_depth), &boxes_file, &[]);
     // The box outside the frame fails the command, after every box is answered in order.
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);

@@ -24,6 +24,7 @@ mod protocol;
 mod readers;
 mod real_weights;
 mod resume;
+mod ros2;
 mod serve;
 mod slurm;
 mod sweep;

@@ -6,7 +6,7 @@ use crate::common;
 use std::io::{BufRead, BufReader, Write};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -703,14 +703,7 @@ fn sigterm_answers_the_requests_in_flight_and_exits_0() {
             assert!(Instant::now() < deadline, "requests never queued");
             std::thread::sleep(Duration::from_millis(10));
         }
-        let pid = server.child.id().to_string();
-        assert!(
-            Command::new("kill")
-                .args(["-TERM", &pid])
-                .status()
-                .unwrap()
-                .success()
-        );
+        common::sigterm(&server.child);
         handles
             .into_iter()
             .map(|h| h.join().unwrap())

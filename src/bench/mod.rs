@@ -20,6 +20,8 @@ use crate::kernels::tune;
 use crate::model::{Modality, NetworkConfig, random_inputs};
 use crate::train;
 
+#[cfg(feature = "ros2")]
+mod ros2;
 mod serve;
 
 pub use serve::ServeFigures;
@@ -42,6 +44,12 @@ pub enum Mode {
     /// `serve` over TCP: `--batch` concurrent clients sending one pair a request, beside a
     /// direct forward pass of that many pairs and the idle server's batch-1 latency.
     Serve,
+    /// `rcfusion ros2` over DDS, driven by a Cyclone DDS peer (Python's `cyclonedds`):
+    /// 640×480 frames with `--batch` regions each, one frame in flight; frames/s and latency
+    /// p50/p99 from publishing a frame to its detections' arrival, beside a direct forward
+    /// pass of `--batch` pairs. The rate is regions/s.
+    #[cfg(feature = "ros2")]
+    Ros2,
     /// Times every candidate plan of each convolution that inference and a training step
     /// run at `--batch`, keeps the winners in the plan cache (`RCFUSION_CACHE_DIR`, else
     /// ~/.cache/rcfusion), then times inference on them.
@@ -76,6 +84,10 @@ pub struct Report {
     /// `serve` mode: latencies and the direct passes it is compared with.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub serve: Option<ServeFigures>,
+    /// `ros2` mode: frames/s and latencies from the peer's side, and the direct pass.
+    #[cfg(feature = "ros2")]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ros2: Option<ros2::Ros2Figures>,
     /// `tune` mode: the plan each convolution got, and its time against the default's.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub tuned: Vec<tune::Entry>,
@@ -231,6 +243,22 @@ impl std::fmt::Display for Report {
                 s.idle_request_ms / s.forward_1_ms
             )?;
         }
+        #[cfg(feature = "ros2")]
+        if let Some(r) = &self.ros2 {
+            write!(
+                f,
+                "\n  {}×{} frames with {} regions: {:.2} frames/s, latency p50 {:.1} ms, p99 {:.1} ms \
+                 (publish to detections); direct forward of {} pairs {:.1} ms",
+                r.width,
+                r.height,
+                r.regions_per_frame,
+                r.frames_per_s,
+                r.latency_p50_ms,
+                r.latency_p99_ms,
+                r.regions_per_frame,
+                r.forward_ms
+            )?;
+        }
         Ok(())
     }
 }
@@ -357,18 +385,20 @@ pub fn run(
         profile,
     };
     let mut served = None;
+    #[cfg(feature = "ros2")]
+    let mut over_ros2 = None;
     let mut tuned = Vec::new();
     let (timed, gflops) = match mode {
         Mode::Serve => {
             let (rates, figures) = serve::measure(config, batch, steps, classes)?;
             served = Some(figures);
-            let flops = NetworkConfig::new(config.model.clone(), classes).forward_flops();
-            let g = flops * median(&rates) / 1e9;
-            let timed = Timed {
-                rates,
-                ..Timed::default()
-            };
-            (timed, Some(g))
+            forward_rates(config, classes, rates)
+        }
+        #[cfg(feature = "ros2")]
+        Mode::Ros2 => {
+            let (rates, figures) = ros2::measure(config, batch, steps, classes)?;
+            over_ros2 = Some(figures);
+            forward_rates(config, classes, rates)
         }
         Mode::Infer => infer(config, classes, timing)?,
         Mode::Tune => {
@@ -450,6 +480,8 @@ pub fn run(
         page_faults: timed.faults,
         peak_rss_mb: peak_rss_mb(),
         serve: served,
+        #[cfg(feature = "ros2")]
+        ros2: over_ros2,
         tuned,
         convolutions: timed.convolutions,
         streams_ms: timed
@@ -458,6 +490,18 @@ pub fn run(
             .map(|ends| ends.map(|end| end.as_secs_f64() * 1e3))
             .collect(),
     })
+}
+
+/// Pairs/s measured outside the timing loop (served, or over DDS), with the GFLOP/s of the
+/// forward passes they ran.
+fn forward_rates(config: &Config, classes: usize, rates: Vec<f64>) -> (Timed, Option<f64>) {
+    let flops = NetworkConfig::new(config.model.clone(), classes).forward_flops();
+    let g = flops * median(&rates) / 1e9;
+    let timed = Timed {
+        rates,
+        ..Timed::default()
+    };
+    (timed, Some(g))
 }
 
 /// Refuses `--profile` where the timed steps run no convolution of flex's kernels.

@@ -40,7 +40,7 @@ pub struct ServeFigures {
     pub forward_1_ms: f64,
 }
 
-fn predictor(config: &Config, classes: usize) -> Result<Predictor> {
+pub(super) fn predictor(config: &Config, classes: usize) -> Result<Predictor> {
     let device = backend::open(backend::DeviceSpec::of(config.backend))?;
     let network = NetworkConfig::new(config.model.clone(), classes);
     let info = CheckpointInfo {
@@ -53,7 +53,7 @@ fn predictor(config: &Config, classes: usize) -> Result<Predictor> {
 }
 
 /// Seconds of each of `steps` calls of `step`, after one warm-up call.
-fn seconds(steps: usize, mut step: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
+pub(super) fn seconds(steps: usize, mut step: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
     step()?;
     (0..steps.max(1))
         .map(|_| {
@@ -130,7 +130,7 @@ fn batch_sizes(agent: &ureq::Agent, base: &str) -> (f64, f64) {
     )
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
+pub(super) fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
     sorted[i]
 }

@@ -60,7 +60,7 @@ pub type Open = Box<dyn FnOnce() -> Result<Predictor> + Send>;
 
 /// Opens the model, warms it up with one forward pass, says so through `loaded`, then runs
 /// jobs until the queue is dropped.
-fn inference_thread(
+pub(crate) fn inference_thread(
     open: Open,
     jobs: batcher::Jobs,
     batching: Batching,
@@ -187,24 +187,48 @@ pub async fn serve_http(
     Ok(())
 }
 
-/// Resolves on SIGTERM or Ctrl-C.
-async fn signalled() {
-    let interrupt = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
+/// SIGINT and SIGTERM, caught from when they are installed.
+pub(crate) struct Signals {
     #[cfg(unix)]
-    let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
+    interrupt: tokio::signal::unix::Signal,
+    #[cfg(unix)]
+    terminate: tokio::signal::unix::Signal,
+}
+
+impl Signals {
+    /// Installs the handlers (inside a tokio runtime).
+    pub(crate) fn install() -> Result<Self> {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            Ok(Signals {
+                interrupt: signal(SignalKind::interrupt()).context("cannot catch SIGINT")?,
+                terminate: signal(SignalKind::terminate()).context("cannot catch SIGTERM")?,
+            })
         }
-    };
-    #[cfg(not(unix))]
-    let terminate = std::future::pending::<()>();
-    tokio::select! {
-        _ = interrupt => {}
-        _ = terminate => {}
+        #[cfg(not(unix))]
+        Ok(Signals {})
+    }
+
+    /// Resolves on the first of them.
+    pub(crate) async fn recv(mut self) {
+        #[cfg(unix)]
+        tokio::select! {
+            _ = self.interrupt.recv() => {}
+            _ = self.terminate.recv() => {}
+        }
+        #[cfg(not(unix))]
+        {
+            let _ = &mut self;
+            let _ = tokio::signal::ctrl_c().await;
+        }
+    }
+}
+
+/// Resolves on SIGTERM or Ctrl-C (where they cannot be caught, never).
+async fn signalled() {
+    match Signals::install() {
+        Ok(signals) => signals.recv().await,
+        Err(_) => std::future::pending::<()>().await,
     }
 }

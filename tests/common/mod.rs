@@ -90,6 +90,13 @@ pub fn missing_input(what: &str) {
     eprintln!("skipping: {what}");
 }
 
+/// Sends SIGTERM to `child`.
+pub fn sigterm(child: &std::process::Child) {
+    let pid = child.id().to_string();
+    let sent = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+    assert!(sent.success(), "kill -TERM {pid}");
+}
+
 /// The CI venv's interpreter (`target/test-data/venv`, or `RCFUSION_PYTHON`) where it can
 /// import `module`, or `None` (a failure in CI) where it cannot.
 pub fn venv_python(module: &str) -> Option<PathBuf> {

@@ -69,6 +69,21 @@ enum Command {
     ///
     /// Example: rcfusion serve --checkpoint runs/wrgbd/split_1/fusion/best.bpk --max-batch 16
     Serve(commands::serve::ServeArgs),
+    /// Run the model as a ROS 2 node: camera frames and regions in, labelled detections out.
+    ///
+    /// Subscribes to a colour sensor_msgs/Image (rgb8, bgr8), the depth image registered to
+    /// it (16UC1 millimetres, 32FC1 metres), the colour camera's CameraInfo and, optionally,
+    /// a detector's vision_msgs/Detection2DArray; pairs them by header stamp (within
+    /// --slop-ms); classifies each region as `predict --frame-rgb --frame-depth --boxes`
+    /// does; publishes a vision_msgs/Detection2DArray with the colour image's header, each
+    /// detection with its region's box and id and the top-k classes (class_id, score).
+    /// Inputs use sensor-data QoS; ROS_DOMAIN_ID picks the domain. A bad message is logged
+    /// and skipped; a frame arriving while the node is behind drops the oldest waiting.
+    /// SIGINT or SIGTERM answers the frames already paired and exits 0.
+    ///
+    /// Example: rcfusion ros2 --checkpoint best.bpk --regions-topic /detector/detections
+    #[cfg(feature = "ros2")]
+    Ros2(commands::ros2::Ros2Args),
     /// Write a trained model as ONNX (for ONNX Runtime, TensorRT) or as a PyTorch state dict.
     ///
     /// ONNX: inputs `rgb` and `depth` (the surface-normal image; a single-modality model has
@@ -219,6 +234,8 @@ fn main() -> ExitCode {
         Command::Predict(args) => commands::predict::exec(args),
         Command::Import(args) => commands::import::exec(args),
         Command::Serve(args) => commands::serve::exec(args),
+        #[cfg(feature = "ros2")]
+        Command::Ros2(args) => commands::ros2::exec(args),
         Command::Export(args) => commands::export::exec(args),
         Command::Synth(args) => commands::synth::exec(args),
         Command::Preprocess(args) => commands::preprocess::exec(args),

@@ -9,6 +9,8 @@ pub mod export;
 pub mod import;
 pub mod predict;
 pub mod preprocess;
+#[cfg(feature = "ros2")]
+pub mod ros2;
 pub mod serve;
 pub mod sweep;
 pub mod synth;
@@ -134,5 +136,22 @@ impl ModelArgs {
             self.classes.as_deref(),
             &rcfusion::backend::open(rcfusion::backend::DeviceSpec::of(backend))?,
         )
+    }
+
+    /// How `serve` and `ros2` open the model: on their inference thread (a device and its
+    /// network stay on the thread that made them), on `backend`, else the config's.
+    fn opener(self, backend: Option<BackendKind>) -> Result<rcfusion::serve::Open> {
+        let config = self.config()?;
+        let kind = backend
+            .or(config.as_ref().map(|c| c.backend))
+            .unwrap_or_default();
+        Ok(Box::new(move || {
+            rcfusion::predict::Predictor::open(
+                &self.checkpoint,
+                config.as_ref().map(state_dict_settings),
+                self.classes.as_deref(),
+                rcfusion::backend::open(rcfusion::backend::DeviceSpec::of(kind))?,
+            )
+        }))
     }
 }

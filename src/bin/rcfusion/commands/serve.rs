@@ -5,8 +5,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use rcfusion::backend::{self, BackendKind};
-use rcfusion::predict::Predictor;
+use rcfusion::backend::BackendKind;
 use rcfusion::serve::{self, Options, batcher::Batching};
 
 #[derive(Args)]
@@ -63,11 +62,7 @@ pub fn exec(args: ServeArgs) -> Result<()> {
         .ok()
         .filter(|d| !d.is_zero())
         .context("--body-timeout-s must be a positive number of seconds")?;
-    let config = args.model.config()?;
-    let kind = args
-        .backend
-        .or(config.as_ref().map(|c| c.backend))
-        .unwrap_or_default();
+    let open = args.model.opener(args.backend)?;
     let options = Options {
         batching: Batching {
             max_batch: args.max_batch,
@@ -79,15 +74,6 @@ pub fn exec(args: ServeArgs) -> Result<()> {
         body_timeout,
         log_format: Some(args.log_format),
     };
-    let model = args.model;
-    let open: serve::Open = Box::new(move || {
-        Predictor::open(
-            &model.checkpoint,
-            config.as_ref().map(super::state_dict_settings),
-            model.classes.as_deref(),
-            backend::open(backend::DeviceSpec::of(kind))?,
-        )
-    });
     if args.stdio {
         serve::run_stdio(open, options, std::io::stdin().lock(), std::io::stdout())
     } else {
