@@ -81,9 +81,10 @@ impl Drop for Node {
     }
 }
 
-/// A domain of this test run's own, so that runs side by side do not meet.
+/// A domain of this test run's own (100 to 159; the bench test takes the one 60 above), so
+/// that runs side by side do not meet.
 fn domain() -> u16 {
-    100 + (std::process::id() % 100) as u16
+    100 + (std::process::id() % 60) as u16
 }
 
 fn probabilities_by_class(prediction: &Value, classes: &[String]) -> Vec<f64> {
@@ -307,7 +308,7 @@ fn bench_drives_the_node_over_dds_with_vga_frames_and_reports_frames_per_second(
         ])
         .args(["--steps", "1", "--json"])
         .env("RCFUSION_PYTHON", &python)
-        .env("ROS_DOMAIN_ID", (domain() + 100).to_string())
+        .env("ROS_DOMAIN_ID", (domain() + 60).to_string())
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

@@ -849,3 +849,117 @@ fn a_body_that_stops_arriving_is_answered_408_and_its_connection_closed() {
     ]));
     assert!(err.contains("--body-timeout-s must be"), "{err}");
 }
+
+#[test]
+fn a_frame_with_boxes_is_answered_per_box_as_predict_answers_it_from_pngs_raw_json_or_binary() {
+    let model = Model::new("gru_all_64");
+    let server = Server::start(&model, &[]);
+    let dir = model.dir.path();
+    let (frame_rgb, frame_depth) = crate::cli_predict::write_frame(dir);
+    // Inside; over the left and bottom edges.
+    let boxes = [[30, 20, 50, 40], [-10, 90, 40, 50]];
+    let boxes_file = dir.join("boxes.json");
+    std::fs::write(&boxes_file, json!(boxes).to_string()).unwrap();
+    let predicted = crate::cli_predict::predict_frame(
+        &model.checkpoint,
+        (&frame_rgb, &frame_depth),
+        &boxes_file,
+        &[],
+    );
+    let expected: Vec<Vec<f64>> = String::from_utf8(predicted.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| floats(&serde_json::from_str::<Value>(l).unwrap()["probabilities"]))
+        .collect();
+    assert_eq!(expected.len(), 2);
+
+    let rgb = image::open(&frame_rgb).unwrap().to_rgb8();
+    let depth = image::open(&frame_depth).unwrap().to_luma16();
+    let (w, h) = rgb.dimensions();
+    let intrinsics = json!({"intrinsics": [300.0, 310.0, 80.0, 60.0]});
+    let boxes_input = json!({"name": "boxes", "datatype": "INT32", "shape": [2, 4], "data": boxes});
+    let pngs = json!({"inputs": [
+        images("rgb", vec![b64(&frame_rgb)]),
+        images("depth", vec![b64(&frame_depth)]),
+        boxes_input,
+    ], "parameters": intrinsics});
+    let raw = json!({"inputs": [
+        {"name": "rgb", "datatype": "UINT8", "shape": [h, w, 3], "data": rgb.as_raw()},
+        {"name": "depth", "datatype": "UINT16", "shape": [h, w], "data": depth.as_raw()},
+        boxes_input,
+    ], "parameters": intrinsics});
+    let mut answers = vec![server.infer(&pngs), server.infer(&raw)];
+
+    // The binary extension: the header's length, then the colour, depth and box bytes.
+    let mm: Vec<u8> = depth
+        .as_raw()
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    let box_bytes: Vec<u8> = boxes
+        .iter()
+        .flatten()
+        .flat_map(|v: &i32| v.to_le_bytes())
+        .collect();
+    let header = json!({"inputs": [
+        {"name": "rgb", "datatype": "UINT8", "shape": [h, w, 3], "parameters": {"binary_data_size": rgb.as_raw().len()}},
+        {"name": "depth", "datatype": "UINT16", "shape": [h, w], "parameters": {"binary_data_size": mm.len()}},
+        {"name": "boxes", "datatype": "INT32", "shape": [2, 4], "parameters": {"binary_data_size": box_bytes.len()}},
+    ], "parameters": intrinsics})
+    .to_string();
+    let mut body = header.clone().into_bytes();
+    body.extend_from_slice(rgb.as_raw());
+    body.extend_from_slice(&mm);
+    body.extend_from_slice(&box_bytes);
+    let mut response = agent()
+        .post(server.url("/v2/models/rcfusion/infer"))
+        .header("content-type", "application/octet-stream")
+        .header("inference-header-content-length", header.len().to_string())
+        .send(&body[..])
+        .unwrap();
+    let status = response.status().as_u16();
+    let text = response.body_mut().read_to_string().unwrap();
+    answers.push((status, serde_json::from_str(&text).unwrap()));
+
+    for (form, (status, answer)) in ["PNGs", "raw JSON", "binary"].iter().zip(&answers) {
+        assert_eq!(*status, 200, "{form}: {answer}");
+        let found = floats(&output(answer, "probabilities")["data"]);
+        assert_eq!(found.len(), 2 * model.classes.len(), "{form}");
+        for (row, want) in found.chunks(model.classes.len()).zip(&expected) {
+            // predict prints full f32 precision; compare as f32.
+            let row: Vec<f64> = row.iter().map(|&v| v as f32 as f64).collect();
+            let want: Vec<f64> = want.iter().map(|&v| v as f32 as f64).collect();
+            assert!(max_diff(&row, &want) < 1e-5, "{form}: {row:?} vs {want:?}");
+        }
+        assert_eq!(
+            output(answer, "region")["data"],
+            json!([30, 20, 50, 40, 0, 90, 30, 30])
+        );
+        assert_eq!(output(answer, "clipped")["data"], json!([false, true]));
+    }
+
+    // A box outside the frame refuses the request, naming it; so does a short binary part.
+    let outside = json!({"inputs": [
+        images("rgb", vec![b64(&frame_rgb)]),
+        images("depth", vec![b64(&frame_depth)]),
+        {"name": "boxes", "datatype": "INT32", "shape": [1, 4], "data": [200, 0, 10, 10]},
+    ]});
+    let (status, answer) = server.infer(&outside);
+    assert_eq!(status, 400);
+    let error = answer["error"].as_str().unwrap();
+    assert!(
+        error.contains("input \"boxes\" [0]") && error.contains("outside the 160×120 frame"),
+        "{error}"
+    );
+    let mut response = agent()
+        .post(server.url("/v2/models/rcfusion/infer"))
+        .header("inference-header-content-length", header.len().to_string())
+        .send(&body[..body.len() - 5])
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 400);
+    let text = response.body_mut().read_to_string().unwrap();
+    assert!(
+        text.contains("input \\\"boxes\\\" claims 32 bytes"),
+        "{text}"
+    );
+}

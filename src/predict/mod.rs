@@ -169,6 +169,23 @@ impl InputSpec {
         }
     }
 
+    /// Each box clipped to `frame` and cut from both images, its raw depth located at its
+    /// corner, and prepared, in parallel: a box outside the frame, or one that cannot be
+    /// prepared, gets its error.
+    pub fn prepare_regions(
+        &self,
+        frame: &Frame,
+        boxes: &[PixelBox],
+    ) -> Vec<Result<(Region, PreparedPair)>> {
+        boxes
+            .par_iter()
+            .map(|&b| {
+                let region = frame.clip(b)?;
+                Ok((region, self.prepare(frame.cut(region))?))
+            })
+            .collect()
+    }
+
     /// Normalises a pair: a raw depth crop is encoded, and both images are squared (padded
     /// or stretched, as the checkpoint's `square` says) and resized, exactly as `preprocess`
     /// does. An image the network does not read may be absent and is left as zeros.
@@ -336,9 +353,9 @@ impl Predictor {
         answers
     }
 
-    /// Predicts the regions of `frame` that `boxes` cover, `batch` at a time: each box clipped
-    /// to the frame and cut from both images, its raw depth located at its corner. A box
-    /// outside the frame gets its error and the others still get answers.
+    /// Predicts the regions of `frame` that `boxes` cover, `batch` at a time, as
+    /// [`InputSpec::prepare_regions`] prepares them. A box outside the frame gets its error and
+    /// the others still get answers.
     pub fn predict_regions(
         &self,
         frame: &Frame,
@@ -349,20 +366,21 @@ impl Predictor {
     ) -> Vec<Result<(Region, Prediction)>> {
         let mut answers = Vec::with_capacity(boxes.len());
         for chunk in boxes.chunks(batch.max(1)) {
-            let regions: Vec<Result<Region>> = chunk.iter().map(|&b| frame.clip(b)).collect();
-            let inputs = regions
-                .par_iter()
+            let (regions, inputs): (Vec<_>, Vec<_>) = self
+                .spec
+                .prepare_regions(frame, chunk)
+                .into_iter()
                 .map(|r| match r {
-                    Ok(r) => self.spec.prepare(frame.cut(*r)),
-                    Err(e) => Err(anyhow::anyhow!("{e:#}")),
+                    Ok((region, pair)) => (Some(region), Ok(pair)),
+                    Err(e) => (None, Err(e)),
                 })
-                .collect();
+                .unzip();
             let predictions = self.answer(inputs, top_k);
             answers.extend(
                 regions
                     .into_iter()
                     .zip(predictions)
-                    .map(|(r, p)| Ok((r?, p?))),
+                    .map(|(r, p)| p.map(|p| (r.expect("a prepared pair has its region"), p))),
             );
             job.inc(chunk.len() as u64);
         }

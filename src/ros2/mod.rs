@@ -19,7 +19,6 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, Result, anyhow, bail};
-use rayon::prelude::*;
 use ros2_client::{
     Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, Publisher, QosProfile,
     Subscription, qos::History,
@@ -539,30 +538,37 @@ fn prepare(
             .map(|b| (Ok(b), BoundingBox2D::of(b), String::new()))
             .collect(),
     };
-    let spec = spec.with_intrinsics(Some(intrinsics));
-    let prepared: Vec<_> = asked
-        .into_par_iter()
-        .enumerate()
-        .map(|(i, (pixels, bbox, id))| {
-            let pair = pixels
-                .and_then(|b| frame_image.clip(b))
-                .and_then(|r| spec.prepare(frame_image.cut(r)))
-                .with_context(|| format!("region {}", i + 1));
-            (pair, bbox, id)
-        })
-        .collect();
+    let skip = |i: usize, e: anyhow::Error| {
+        say(format_args!(
+            "frame {}: skipped region {}: {e:#}",
+            stamp(&header),
+            i + 1
+        ));
+        counters.add(|s| s.skipped += 1);
+    };
+    let mut boxes = Vec::with_capacity(asked.len());
+    let mut named = Vec::with_capacity(asked.len());
+    for (i, (pixels, bbox, id)) in asked.into_iter().enumerate() {
+        match pixels {
+            Ok(b) => {
+                boxes.push(b);
+                named.push((i, bbox, id));
+            }
+            Err(e) => skip(i, e),
+        }
+    }
+    let prepared = spec
+        .with_intrinsics(Some(intrinsics))
+        .prepare_regions(&frame_image, &boxes);
     let mut pairs = Vec::with_capacity(prepared.len());
     let mut regions = Vec::with_capacity(prepared.len());
-    for (pair, bbox, id) in prepared {
+    for ((i, bbox, id), pair) in named.into_iter().zip(prepared) {
         match pair {
-            Ok(p) => {
+            Ok((_, p)) => {
                 pairs.push(p);
                 regions.push((bbox, id));
             }
-            Err(e) => {
-                say(format_args!("frame {}: skipped {e:#}", stamp(&header)));
-                counters.add(|s| s.skipped += 1);
-            }
+            Err(e) => skip(i, e),
         }
     }
     let answer = if pairs.is_empty() {

@@ -19,8 +19,8 @@ use tokio::sync::oneshot;
 use super::LogFormat;
 use super::batcher::{Job, Queue, Refused};
 use super::metrics::{Metrics, Route, RouteStatus};
-use super::oip::{self, Asked, MODEL_NAME};
-use super::request::prepare;
+use super::oip::{self, Asked, MODEL_NAME, Work};
+use super::request::{prepare, prepare_frame};
 use crate::model::checkpoint::CheckpointInfo;
 use crate::predict::InputSpec;
 
@@ -177,7 +177,7 @@ async fn server_metadata() -> impl IntoResponse {
     axum::Json(json!({
         "name": "rcfusion",
         "version": env!("CARGO_PKG_VERSION"),
-        "extensions": [],
+        "extensions": ["binary_tensor_data"],
     }))
 }
 
@@ -229,10 +229,11 @@ async fn metrics(State(shared): State<Arc<Shared>>) -> impl IntoResponse {
 async fn infer(
     State(shared): State<Arc<Shared>>,
     Path(name): Path<String>,
+    headers: header::HeaderMap,
     body: Body,
 ) -> Response {
     let mut served = Served::default();
-    let mut response = infer_pairs(&shared, &name, body, &mut served)
+    let mut response = infer_pairs(&shared, &name, &headers, body, &mut served)
         .await
         .unwrap_or_else(IntoResponse::into_response);
     // A client too slow to send its body loses its connection, not only its request.
@@ -250,10 +251,23 @@ async fn infer(
 async fn infer_pairs(
     shared: &Shared,
     name: &str,
+    headers: &header::HeaderMap,
     body: Body,
     served: &mut Served,
 ) -> Result<Response, Failure> {
     let loaded = model(shared, name)?;
+    // The binary tensor extension: the JSON header's length; the tensors' bytes follow it.
+    let header_length = headers
+        .get("inference-header-content-length")
+        .map(|v| {
+            v.to_str()
+                .ok()
+                .and_then(|v| v.trim().parse::<usize>().ok())
+                .ok_or_else(|| {
+                    bad_request("Inference-Header-Content-Length is not a byte count".to_string())
+                })
+        })
+        .transpose()?;
     let body = tokio::time::timeout(shared.body_timeout, read_body(body, shared.max_body))
         .await
         .map_err(|_| {
@@ -270,19 +284,22 @@ async fn infer_pairs(
         classes: loaded.classes.len(),
         default_top_k: shared.default_top_k,
     };
-    let parsed = oip::parse(&body, asked).map_err(bad_request)?;
+    let parsed = oip::parse(&body, header_length, asked).map_err(bad_request)?;
     drop(body);
-    served.pairs = Some(parsed.pairs.len());
-    let slot = shared.queue.reserve(parsed.pairs.len()).map_err(refused)?;
+    served.pairs = Some(parsed.work.len());
+    let slot = shared.queue.reserve(parsed.work.len()).map_err(refused)?;
     let spec = loaded.spec.clone();
-    let pairs = parsed.pairs;
-    let prepared = tokio::task::spawn_blocking(move || {
-        use rayon::prelude::*;
-        pairs
-            .into_par_iter()
-            .enumerate()
-            .map(|(i, p)| prepare(&spec, p).map_err(|e| e.context(format!("pair {i}"))))
-            .collect::<Result<Vec<_>>>()
+    let (prepared, regions) = tokio::task::spawn_blocking(move || match parsed.work {
+        Work::Pairs(pairs) => {
+            use rayon::prelude::*;
+            pairs
+                .into_par_iter()
+                .enumerate()
+                .map(|(i, p)| prepare(&spec, p).map_err(|e| e.context(format!("pair {i}"))))
+                .collect::<Result<Vec<_>>>()
+                .map(|prepared| (prepared, None))
+        }
+        Work::Frame(frame) => prepare_frame(&spec, frame).map(|(p, r)| (p, Some(r))),
     })
     .await
     .map_err(|e| Failure(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
@@ -306,6 +323,7 @@ async fn infer_pairs(
     Ok(axum::Json(oip::answer(
         parsed.id,
         &predictions,
+        regions.as_deref(),
         parsed.top_k,
         &parsed.outputs,
         loaded.classes.len(),

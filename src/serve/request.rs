@@ -1,14 +1,17 @@
-//! A pair as a request carries it (encoded image bytes) → the network's input.
+//! A pair as a request carries it (encoded image bytes), or a full frame with boxes in it
+//! (encoded or raw pixels) → the network's input.
 
 use anyhow::{Context, Result, bail};
 use base64::Engine;
 use base64::engine::{DecodePaddingMode, GeneralPurpose, GeneralPurposeConfig};
 
-use crate::data::depth::Intrinsics;
+use image::RgbImage;
+
+use crate::data::depth::{DepthMap, Intrinsics};
 use crate::data::encode::{DepthPixels, depth_map};
 use crate::data::image::decode_bytes;
 use crate::model::Modality;
-use crate::predict::{DecodedPair, InputSpec, PreparedPair};
+use crate::predict::{DecodedPair, Frame, InputSpec, PixelBox, PreparedPair, Region};
 
 /// The largest side a served image may have. Camera frames and crops are far smaller; the
 /// limit refuses a PNG whose header claims a huge image before anything is allocated.
@@ -27,6 +30,10 @@ pub struct Encoded {
 }
 
 impl Encoded {
+    fn decode(&self) -> Result<image::DynamicImage> {
+        decode_bytes(&self.bytes, &self.what, MAX_SIDE)
+    }
+
     /// A base64 string's bytes.
     pub fn base64(what: String, text: &str) -> Result<Self> {
         let bytes = BASE64
@@ -83,11 +90,10 @@ pub fn check_inputs(modality: Modality, rgb: bool, depth: Option<DepthKind>) -> 
 
 /// Decodes and prepares one pair, within [`MAX_SIDE`].
 pub fn prepare(spec: &InputSpec, pair: EncodedPair) -> Result<PreparedPair> {
-    let image = |e: &Encoded| decode_bytes(&e.bytes, &e.what, MAX_SIDE);
     let rgb = pair
         .rgb
         .as_ref()
-        .map(|e| image(e).map(|i| i.to_rgb8()))
+        .map(|e| e.decode().map(|i| i.to_rgb8()))
         .transpose()?;
     let depth = match &pair.depth {
         None => None,
@@ -98,12 +104,12 @@ pub fn prepare(spec: &InputSpec, pair: EncodedPair) -> Result<PreparedPair> {
             if pair.intrinsics.is_some() {
                 bail!("`intrinsics` apply only to raw `depth`, not to `normals`");
             }
-            Some(DepthPixels::Encoded(image(e)?.to_rgb8()))
+            Some(DepthPixels::Encoded(e.decode()?.to_rgb8()))
         }
         Some((DepthKind::Raw, e)) => {
             let (x, y) = pair.loc.unwrap_or((1.0, 1.0));
             Some(DepthPixels::Raw {
-                depth: depth_map(image(e)?, &e.what)?,
+                depth: depth_map(e.decode()?, &e.what)?,
                 offset: (x - 1.0, y - 1.0),
                 mask: None,
             })
@@ -111,4 +117,65 @@ pub fn prepare(spec: &InputSpec, pair: EncodedPair) -> Result<PreparedPair> {
     };
     spec.with_intrinsics(pair.intrinsics)
         .prepare(DecodedPair { rgb, depth })
+}
+
+/// A full frame's colour image as a request carries it.
+pub enum FrameRgb {
+    Png(Encoded),
+    /// `UINT8 [H, W, 3]`.
+    Raw(RgbImage),
+}
+
+/// A full frame's raw depth image (millimetres) as a request carries it.
+pub enum FrameDepth {
+    Png(Encoded),
+    /// `UINT16 [H, W]`.
+    Raw(DepthMap),
+}
+
+/// A full frame, the depth registered to the colour, and the boxes to classify in it (none:
+/// the whole frame).
+pub struct EncodedFrame {
+    pub rgb: FrameRgb,
+    pub depth: FrameDepth,
+    pub boxes: Option<Vec<PixelBox>>,
+    pub intrinsics: Option<Intrinsics>,
+}
+
+impl EncodedFrame {
+    /// The regions it asks for.
+    pub fn len(&self) -> usize {
+        self.boxes.as_ref().map_or(1, Vec::len)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Decodes a frame and prepares each of its boxes as `predict --frame-rgb --frame-depth
+/// --boxes` does; a box outside the frame refuses the request, naming it.
+pub fn prepare_frame(
+    spec: &InputSpec,
+    frame: EncodedFrame,
+) -> Result<(Vec<PreparedPair>, Vec<Region>)> {
+    let rgb = match frame.rgb {
+        FrameRgb::Png(e) => e.decode()?.to_rgb8(),
+        FrameRgb::Raw(image) => image,
+    };
+    let depth = match frame.depth {
+        FrameDepth::Png(e) => depth_map(e.decode()?, &e.what)?,
+        FrameDepth::Raw(depth) => depth,
+    };
+    let image = Frame::new(rgb, depth)?;
+    let boxes = frame.boxes.unwrap_or_else(|| vec![image.whole()]);
+    let spec = spec.with_intrinsics(frame.intrinsics);
+    let mut pairs = Vec::with_capacity(boxes.len());
+    let mut regions = Vec::with_capacity(boxes.len());
+    for (i, prepared) in spec.prepare_regions(&image, &boxes).into_iter().enumerate() {
+        let (region, pair) = prepared.with_context(|| format!("input \"boxes\" [{i}]"))?;
+        pairs.push(pair);
+        regions.push(region);
+    }
+    Ok((pairs, regions))
 }

@@ -71,7 +71,7 @@ enum Command {
     Serve(commands::serve::ServeArgs),
     /// Run the model as a ROS 2 node: camera frames and regions in, labelled detections out.
     ///
-    /// Subscribes to a colour sensor_msgs/Image (rgb8, bgr8), the depth image registered to
+    /// Subscribes to a colour sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8), the depth image registered to
     /// it (16UC1 millimetres, 32FC1 metres), the colour camera's CameraInfo and, optionally,
     /// a detector's vision_msgs/Detection2DArray; pairs them by header stamp (within
     /// --slop-ms); classifies each region as `predict --frame-rgb --frame-depth --boxes`

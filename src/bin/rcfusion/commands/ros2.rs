@@ -14,7 +14,7 @@ use rcfusion::ros2::{self, Options, Topics};
 pub struct Ros2Args {
     #[command(flatten)]
     model: super::ModelArgs,
-    /// The colour image topic (sensor_msgs/Image, rgb8 or bgr8).
+    /// The colour image topic (sensor_msgs/Image: rgb8, bgr8, rgba8 or bgra8).
     #[arg(long, default_value = "/camera/color/image_raw", value_name = "TOPIC")]
     rgb_topic: String,
     /// The depth image registered to colour (sensor_msgs/Image, 16UC1 millimetres or 32FC1
