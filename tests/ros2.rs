@@ -154,6 +154,8 @@ fn detections_over_cyclone_dds_equal_predict_and_bad_messages_and_bursts_are_ski
             "--stats",
             "1",
             "--json",
+            "--dds-network",
+            "127.0.0.1",
         ],
         domain,
     );

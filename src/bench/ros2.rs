@@ -117,6 +117,8 @@ pub fn measure(
         topics,
         node_name: "rcfusion_bench".into(),
         domain_id: domain,
+        // The peer is on this machine: DDS stays on loopback.
+        networks: vec![std::net::Ipv4Addr::LOCALHOST.into()],
         boxes: None,
         intrinsics: None,
         slop: std::time::Duration::from_millis(1),

@@ -13,15 +13,17 @@ pub mod msgs;
 pub mod pairing;
 
 use std::collections::VecDeque;
+use std::net::IpAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, sync_channel};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, Result, anyhow, bail};
+use ros2_client::dds::rustdds::DomainParticipantBuilder;
 use ros2_client::{
-    Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, Publisher, QosProfile,
-    Subscription, qos::History,
+    Context, MessageTypeName, Name, NodeName, NodeOptions, Publisher, QosProfile, Subscription,
+    qos::History,
 };
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -53,6 +55,8 @@ pub struct Options {
     pub node_name: String,
     /// The DDS domain (`ROS_DOMAIN_ID`).
     pub domain_id: u16,
+    /// The addresses of this machine's interfaces DDS discovers and talks on (empty: all).
+    pub networks: Vec<IpAddr>,
     /// Without a regions topic, the boxes classified in every frame (none: the whole frame).
     pub boxes: Option<Vec<PixelBox>>,
     /// The colour camera's intrinsics, overriding its camera info.
@@ -313,8 +317,15 @@ pub fn run(open: Open, options: Options, stop: &AtomicBool) -> Result<Stats> {
     };
     let top_k = options.top_k.min(info.classes.len());
 
-    let context = Context::with_options(ContextOptions::new().domain_id(options.domain_id))
-        .map_err(|e| anyhow!("cannot join DDS domain {}: {e:?}", options.domain_id))?;
+    let mut participant = DomainParticipantBuilder::new(options.domain_id);
+    if !options.networks.is_empty() {
+        participant = participant.with_only_networks(options.networks.iter().copied());
+    }
+    let context = participant
+        .build()
+        .map_err(|e| anyhow!("{e:?}"))
+        .and_then(|p| Context::from_domain_participant(p).map_err(|e| anyhow!("{e:?}")))
+        .with_context(|| format!("cannot join DDS domain {}", options.domain_id))?;
     let mut node = context
         .new_node(
             NodeName::new("/", &options.node_name)
@@ -451,12 +462,8 @@ pub fn run(open: Open, options: Options, stop: &AtomicBool) -> Result<Stats> {
                 counters.add(|s| s.skipped += 1);
                 continue;
             };
-            let complete = [Some(frame.colour.at), Some(frame.depth.at)]
-                .into_iter()
-                .chain([frame.regions.as_ref().map(|r| r.at)])
-                .flatten()
-                .max()
-                .expect("a colour arrival");
+            let parts = frame.colour.at.max(frame.depth.at);
+            let complete = frame.regions.as_ref().map_or(parts, |r| parts.max(r.at));
             let ready = Ready {
                 frame,
                 intrinsics: k,

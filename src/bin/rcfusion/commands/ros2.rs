@@ -67,6 +67,10 @@ pub struct Ros2Args {
     /// Stats lines as JSON objects on stdout.
     #[arg(long)]
     json: bool,
+    /// An address of this machine's interface for DDS to discover and talk on, instead of
+    /// every interface (repeat for several): 127.0.0.1 keeps the node on this machine.
+    #[arg(long, value_name = "ADDR")]
+    dds_network: Vec<std::net::IpAddr>,
     /// The node's name.
     #[arg(long, default_value = "rcfusion", value_name = "NAME")]
     node_name: String,
@@ -102,6 +106,7 @@ pub fn exec(args: Ros2Args) -> Result<()> {
         },
         node_name: args.node_name,
         domain_id: ros2::domain_from_env()?,
+        networks: args.dds_network,
         boxes: args.boxes.as_deref().map(read_boxes).transpose()?,
         intrinsics: args
             .intrinsics
