@@ -292,7 +292,8 @@ fn detections_over_cyclone_dds_equal_predict_and_bad_messages_and_bursts_are_ski
         "every paired frame is answered, dropped or skipped as bad: {last}"
     );
     assert!(count("frames_in") >= 5, "{last}");
-    assert!(last["latency_p50_ms"].is_f64() || stats.len() > 1, "{last}");
+    // Each answered frame's line (--stats 1) closed its window, so the last line has none.
+    assert!(last["latency_p50_ms"].is_null(), "{last}");
     // A stats line per frame answered (--stats 1), then the last one.
     assert_eq!(stats.len() as u64, count("frames_out") + 1, "{stdout}");
     assert!(stats[0]["latency_p99_ms"].as_f64().unwrap() > 0.0);

@@ -147,7 +147,7 @@ pub struct Stats {
     pub unpaired: u64,
     /// Paired frames dropped because the node was behind.
     pub dropped: u64,
-    /// Frames or messages skipped as bad (logged).
+    /// Messages, frames and regions skipped as bad (logged).
     pub skipped: u64,
     /// Detection arrays published, one per frame answered.
     pub frames_out: u64,
